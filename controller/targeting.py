@@ -1,0 +1,56 @@
+"""Effect-site targeting on an internal PK model (Shafer & Gregg 1992, J Pharmacokinet Biopharm 20:147).
+
+The largest infusion over the next sample period that, followed by no infusion, keeps the model's
+predicted effect-site concentration at or below the target over a look-ahead horizon; saturated
+at the pump limit. Predictions are exact (ZOH matrices), precomputed once per patient.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from devices.patient.model import PatientTraits, schnider_parameters, state_space, zoh
+
+
+@dataclass
+class EffectSiteTargeting:
+    patients: tuple[PatientTraits, ...]
+    dt_s: float
+    max_rate_mg_per_s: float
+    horizon_s: float = 480.0
+    grid_s: float = 4.0
+
+    def __post_init__(self) -> None:
+        n = len(self.patients)
+        m = max(1, int(round(self.grid_s / self.dt_s)))
+        h = max(1, int(np.ceil(self.horizon_s / (m * self.dt_s))))
+        self.ad = np.empty((n, 4, 4))
+        self.bd = np.empty((n, 4))
+        self.g_free = np.empty((n, h + 1, 4))  # ce at dt + j*grid from the state now, zero input
+        self.g_unit = np.empty((n, h + 1))      # ce at dt + j*grid per mg/s over the first dt
+        for i, tr in enumerate(self.patients):
+            a, b = state_space(schnider_parameters(tr))
+            ad, bd = zoh(a, b, self.dt_s)
+            phi = np.linalg.matrix_power(ad, m)
+            self.ad[i], self.bd[i] = ad, bd
+            p = np.eye(4)
+            for j in range(h + 1):
+                self.g_free[i, j] = (p @ ad)[3]
+                self.g_unit[i, j] = (p @ bd)[3]
+                p = phi @ p
+        self.x = np.zeros((n, 4))
+
+    def advance(self, delivered_mg_per_s: np.ndarray) -> None:
+        """Drive the internal model with what the pump delivered over the last period."""
+        self.x = np.matmul(self.ad, self.x[:, :, None])[:, :, 0] + self.bd * delivered_mg_per_s[:, None]
+
+    @property
+    def ce_ug_per_ml(self) -> np.ndarray:
+        return self.x[:, 3]
+
+    def rate_for(self, target_ce_ug_per_ml: np.ndarray) -> np.ndarray:
+        """Largest rate (mg/s) whose predicted Ce peak does not exceed the target."""
+        free = np.matmul(self.g_free, self.x[:, :, None])[:, :, 0]
+        room = (target_ce_ug_per_ml[:, None] - free) / self.g_unit
+        return np.clip(room.min(axis=1), 0.0, self.max_rate_mg_per_s)

@@ -1,0 +1,158 @@
+"""Pure BIS-monitor core: measurement noise, nociceptive disturbance profiles, clamping. No I/O."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, Sequence
+
+import numpy as np
+
+
+class MonitorError(ValueError):
+    """A monitor configuration that cannot be used."""
+
+
+class NoiseSource(Protocol):
+    def next(self) -> float: ...
+
+
+@dataclass
+class BandLimitedNoise:
+    """Gaussian noise low-pass filtered to a correlation time, stationary std `std_bis`.
+
+    First-order Gauss-Markov process, exact discretisation: n[k+1] = a n[k] + sqrt(1 - a^2) std w[k],
+    a = exp(-dt/tau) (e.g. Soltesz et al. 2013's filtered white BIS noise, std about 3 BIS).
+    """
+
+    rng: np.random.Generator
+    dt_s: float = 1.0
+    std_bis: float = 3.0
+    tau_s: float = 2.0
+    block: int = 4096
+
+    def __post_init__(self) -> None:
+        if self.std_bis < 0 or self.tau_s <= 0 or self.dt_s <= 0:
+            raise MonitorError("noise needs std >= 0, tau > 0 and dt > 0")
+        self._a = float(np.exp(-self.dt_s / self.tau_s))
+        self._g = float(np.sqrt(1.0 - self._a**2) * self.std_bis)
+        self._buf = np.empty(0)
+        self._i = 0
+        self._n = float(self._draw() * self.std_bis)  # start in the stationary distribution
+
+    def _draw(self) -> float:
+        if self._i >= self._buf.size:
+            self._buf = self.rng.standard_normal(self.block)
+            self._i = 0
+        w = self._buf[self._i]
+        self._i += 1
+        return w
+
+    def next(self) -> float:
+        out = self._n
+        self._n = self._a * self._n + self._g * self._draw()
+        return out
+
+    def take(self, n: int) -> np.ndarray:
+        return np.array([self.next() for _ in range(n)])
+
+
+@dataclass
+class ReplayedNoise:
+    """Noise replayed from a recorded sequence, so a run is reproduced sample for sample."""
+
+    samples: Sequence[float]
+    _i: int = 0
+
+    def next(self) -> float:
+        if self._i >= len(self.samples):
+            raise MonitorError(f"replayed noise exhausted after {len(self.samples)} samples")
+        v = float(self.samples[self._i])
+        self._i += 1
+        return v
+
+
+class ZeroNoise:
+    def next(self) -> float:
+        return 0.0
+
+
+# Struys et al. 2004 (Anesthesiology 100:640) surgical stimulation profile in BIS units, as
+# tabulated by the Python Anesthesia Simulator ("realistic"): (time_min, added BIS).
+STRUYS_PROFILE_MIN_BIS = (
+    (0.0, 0.0), (9.9, 0.0), (10.0, 20.0), (12.0, 20.0), (13.0, 0.0), (19.9, 0.0), (20.2, 20.0),
+    (21.0, 20.0), (21.5, 0.0), (26.0, -20.0), (27.0, 20.0), (28.0, 10.0), (36.0, 10.0), (37.0, 30.0),
+    (37.5, 30.0), (38.0, 10.0), (41.0, 10.0), (41.5, 30.0), (42.0, 30.0), (43.0, 10.0), (47.0, 10.0),
+    (47.5, 30.0), (50.0, 30.0), (51.0, 10.0), (56.0, 10.0), (56.5, 0.0),
+)
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """A nociceptive disturbance profile added to the BIS: piecewise linear in time."""
+
+    name: str
+    points_min_bis: tuple[tuple[float, float], ...]
+    repeat_min: float | None = None  # repeat the profile with this period (long cases)
+
+    def at(self, t_s: float) -> float:
+        t_min = t_s / 60.0
+        if self.repeat_min:
+            t_min = t_min % self.repeat_min
+        ts = [p[0] for p in self.points_min_bis]
+        vs = [p[1] for p in self.points_min_bis]
+        if t_min <= ts[0] or t_min >= ts[-1]:
+            return vs[0] if t_min <= ts[0] else vs[-1]
+        return float(np.interp(t_min, ts, vs))
+
+    def array(self, t_s: np.ndarray) -> np.ndarray:
+        return np.array([self.at(float(t)) for t in t_s])
+
+
+def disturbance_by_name(name: str) -> Disturbance:
+    """none | step (+10 BIS from minute 10 to 20, ERRATA) | struys (Struys et al. 2004)."""
+    table = {
+        "none": Disturbance("none", ((0.0, 0.0), (1.0, 0.0))),
+        "step": Disturbance("step", ((0.0, 0.0), (10.0, 0.0), (10.0001, 10.0), (20.0, 10.0), (20.0001, 0.0))),
+        "struys": Disturbance("struys", STRUYS_PROFILE_MIN_BIS, repeat_min=None),
+        "struys-repeat": Disturbance("struys-repeat", STRUYS_PROFILE_MIN_BIS, repeat_min=60.0),
+    }
+    try:
+        return table[name]
+    except KeyError:
+        raise MonitorError(f"unknown disturbance {name!r}; choose one of {sorted(table)}") from None
+
+
+def measured_bis(true_bis, disturbance_bis, noise_bis):
+    """The displayed BIS: true BIS + disturbance + noise, clamped to the monitor's 0-100 range."""
+    return np.clip(true_bis + disturbance_bis + noise_bis, 0.0, 100.0)
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One BIS reading: the displayed value, signal quality (0-100 %) and validity."""
+
+    bis: float
+    signal_quality_pct: float
+    valid: bool
+
+
+@dataclass
+class BisMonitor:
+    """BIS monitor core: reading = clamp(true BIS + disturbance + noise, 0, 100).
+
+    `electrode_off` and `artefact` are simulated faults: they drop the signal quality and mark the
+    reading invalid (a real monitor blanks the BIS when its SQI falls below 50 %).
+    """
+
+    noise: NoiseSource
+    disturbance: Disturbance
+    electrode_off: bool = False
+    artefact: bool = False
+
+    def measure(self, true_bis: float, t_s: float) -> Reading:
+        n = self.noise.next()  # drawn every sample, so faults do not shift the noise sequence
+        value = float(measured_bis(true_bis, self.disturbance.at(t_s), n))
+        if self.electrode_off:
+            return Reading(0.0, 0.0, False)
+        if self.artefact:
+            return Reading(value, 30.0, False)
+        return Reading(value, 95.0, True)

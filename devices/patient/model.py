@@ -1,0 +1,280 @@
+"""Pure patient core: Schnider propofol PK/PD, exact zero-order-hold stepping, no I/O.
+
+Time is in seconds, infusion in mg/s, concentrations in ug/mL (= mg/L), volumes in L.
+All arrays carry a leading patient axis of length N so one core steps many patients at once;
+a device process uses N = 1.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, replace
+from functools import lru_cache
+from importlib import resources
+from typing import Literal
+
+import numpy as np
+from scipy.linalg import expm
+
+Sex = Literal["F", "M"]
+
+
+class PatientError(ValueError):
+    """A patient description that cannot be simulated."""
+
+
+class InvalidDemographics(PatientError):
+    def __init__(self, what: str, value: object) -> None:
+        super().__init__(f"invalid patient demographics: {what} = {value!r}")
+
+
+@dataclass(frozen=True)
+class PatientTraits:
+    """Demographics and Hill PD parameters of one patient (seed paper, Table 1)."""
+
+    age_yr: float
+    height_cm: float
+    weight_kg: float
+    sex: Sex
+    ce50_ug_per_ml: float
+    gamma: float
+    e0_bis: float
+    emax_bis: float
+    id: str = "custom"
+
+    def __post_init__(self) -> None:
+        if self.sex not in ("F", "M"):
+            raise InvalidDemographics("sex (expected 'F' or 'M')", self.sex)
+        for name in ("age_yr", "height_cm", "weight_kg", "ce50_ug_per_ml", "gamma", "emax_bis"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise InvalidDemographics(name + " (must be a positive finite number)", v)
+        if not (0 < self.e0_bis <= 100):
+            raise InvalidDemographics("e0_bis (must be in (0, 100])", self.e0_bis)
+        if lean_body_mass_kg(self.weight_kg, self.height_cm, self.sex) <= 0:
+            raise InvalidDemographics(
+                "lean body mass (James formula is negative for this weight and height)",
+                (self.weight_kg, self.height_cm),
+            )
+        pk = schnider_parameters(self)
+        for name in ("v2_l", "cl1_l_per_min", "cl2_l_per_min"):
+            if getattr(pk, name) <= 0:
+                raise InvalidDemographics(f"Schnider {name} (non-positive for these demographics)", getattr(pk, name))
+
+
+def lean_body_mass_kg(weight_kg: float, height_cm: float, sex: str) -> float:
+    """James lean body mass (seed paper Eq. 3; James 1976), height in cm."""
+    if sex == "M":
+        return 1.1 * weight_kg - 128.0 * (weight_kg / height_cm) ** 2
+    return 1.07 * weight_kg - 148.0 * (weight_kg / height_cm) ** 2
+
+
+@dataclass(frozen=True)
+class PKParameters:
+    """Three-compartment propofol PK with an effect site; volumes in L, clearances in L/min."""
+
+    v1_l: float
+    v2_l: float
+    v3_l: float
+    cl1_l_per_min: float
+    cl2_l_per_min: float
+    cl3_l_per_min: float
+    ke0_per_min: float
+
+
+def schnider_parameters(t: PatientTraits | object) -> PKParameters:
+    """Schnider et al. 1998 (Anesthesiology 88:1170) / 1999 (90:1502) propofol PK.
+
+    V3 = 238 L and the 0.0456 / 0.0264 Cl1 coefficients are the published values; the seed paper
+    prints 2.38, 0.456 and 0.264 (see ERRATA).
+    """
+    lbm = lean_body_mass_kg(t.weight_kg, t.height_cm, t.sex)
+    return PKParameters(
+        v1_l=4.27,
+        v2_l=18.9 - 0.391 * (t.age_yr - 53.0),
+        v3_l=238.0,
+        cl1_l_per_min=1.89 + 0.0456 * (t.weight_kg - 77.0) - 0.0681 * (lbm - 59.0) + 0.0264 * (t.height_cm - 177.0),
+        cl2_l_per_min=1.29 - 0.024 * (t.age_yr - 53.0),
+        cl3_l_per_min=0.836,
+        ke0_per_min=0.456,
+    )
+
+
+def state_space(pk: PKParameters) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous (A, B) of seed Eq. 1 in seconds: x = [c1, c2, c3, ce] ug/mL, u in mg/s."""
+    k10 = pk.cl1_l_per_min / pk.v1_l
+    k12 = pk.cl2_l_per_min / pk.v1_l
+    k13 = pk.cl3_l_per_min / pk.v1_l
+    k21 = pk.cl2_l_per_min / pk.v2_l
+    k31 = pk.cl3_l_per_min / pk.v3_l
+    ke0 = pk.ke0_per_min  # k1e = ke0 (seed Eq. 1, Schnider 1999)
+    # Concentration form of the mammillary model (dC2/dt = k21 (C1 - C2), ...). Seed Eq. 1 writes
+    # the amount form (k21 c2 into c1) over concentrations; that is only right if V1 = V2 = V3.
+    a_per_min = np.array(
+        [
+            [-(k10 + k12 + k13), k12, k13, 0.0],
+            [k21, -k21, 0.0, 0.0],
+            [k31, 0.0, -k31, 0.0],
+            [ke0, 0.0, 0.0, -ke0],
+        ]
+    )
+    b = np.array([1.0 / pk.v1_l, 0.0, 0.0, 0.0])  # mg/s into V1 L gives ug/mL per s
+    return a_per_min / 60.0, b
+
+
+def zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation via the matrix exponential of [[A, B], [0, 0]]."""
+    n = a.shape[0]
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n] = a
+    m[:n, n] = b
+    e = expm(m * dt_s)
+    return e[:n, :n], e[:n, n]
+
+
+@dataclass(frozen=True)
+class DiscretePK:
+    """ZOH-discretised PK of N patients for one sample time: x[k+1] = Ad x[k] + Bd u[k]."""
+
+    dt_s: float
+    ad: np.ndarray  # (N, 4, 4)
+    bd: np.ndarray  # (N, 4)
+
+    @classmethod
+    def build(cls, pks: list[PKParameters], dt_s: float) -> "DiscretePK":
+        if not (dt_s > 0 and np.isfinite(dt_s)):
+            raise PatientError(f"sample time must be positive, got {dt_s!r}")
+        mats = [zoh(*state_space(pk), dt_s) for pk in pks]
+        return cls(dt_s, np.stack([m[0] for m in mats]), np.stack([m[1] for m in mats]))
+
+    def step(self, x: np.ndarray, rate_mg_per_s: np.ndarray) -> np.ndarray:
+        """One exact step with the infusion held constant over dt; x (N, 4), rate (N,)."""
+        return np.matmul(self.ad, x[:, :, None])[:, :, 0] + self.bd * rate_mg_per_s[:, None]
+
+
+def hill_bis(ce_ug_per_ml: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.ndarray, emax: np.ndarray) -> np.ndarray:
+    """Hill curve (seed Eq. 4), BIS clamped to the monitor's 0-100 range (ERRATA: Emax > E0)."""
+    ce = np.maximum(ce_ug_per_ml, 0.0)
+    r = (ce / ce50) ** gamma
+    return np.clip(e0 - emax * r / (1.0 + r), 0.0, 100.0)
+
+
+def inverse_hill(bis: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.ndarray, emax: np.ndarray,
+                 ce_max_ug_per_ml: float = 20.0) -> np.ndarray:
+    """Inverse Hill (seed Eq. 5): the effect-site concentration that gives this BIS.
+
+    BIS at or above E0 maps to 0; BIS at or below E0 - Emax (unreachable) maps to ce_max.
+    """
+    num = e0 - bis
+    den = emax - e0 + bis
+    ok = (num > 0) & (den > 0)
+    ratio = np.where(ok, num / np.where(den > 0, den, 1.0), 0.0)
+    ce = ce50 * np.where(ok, ratio, 0.0) ** (1.0 / gamma)
+    ce = np.where((num > 0) & (den <= 0), ce_max_ug_per_ml, ce)
+    return np.minimum(ce, ce_max_ug_per_ml)
+
+
+@dataclass
+class PatientBatch:
+    """N virtual patients stepped together; the pure core of the patient device."""
+
+    traits: tuple[PatientTraits, ...]
+    dt_s: float
+    pks: tuple[PKParameters, ...] | None = None  # None: Schnider from the demographics
+    x: np.ndarray = field(init=False)  # (N, 4) ug/mL
+
+    @classmethod
+    def from_population(cls, patients: list[VariedPatient], dt_s: float) -> "PatientBatch":
+        return cls(tuple(p.traits for p in patients), dt_s, tuple(p.pk for p in patients))
+
+    def __post_init__(self) -> None:
+        self.traits = tuple(self.traits)
+        if not self.traits:
+            raise PatientError("no patients given")
+        pks = self.pks if self.pks is not None else tuple(schnider_parameters(t) for t in self.traits)
+        if len(pks) != len(self.traits):
+            raise PatientError("one PK parameter set per patient is needed")
+        self.pk = DiscretePK.build(list(pks), self.dt_s)
+        self.ce50 = np.array([t.ce50_ug_per_ml for t in self.traits])
+        self.gamma = np.array([t.gamma for t in self.traits])
+        self.e0 = np.array([t.e0_bis for t in self.traits])
+        self.emax = np.array([t.emax_bis for t in self.traits])
+        self.x = np.zeros((len(self.traits), 4))
+
+    @property
+    def n(self) -> int:
+        return len(self.traits)
+
+    @property
+    def cp_ug_per_ml(self) -> np.ndarray:
+        return self.x[:, 0]
+
+    @property
+    def ce_ug_per_ml(self) -> np.ndarray:
+        return self.x[:, 3]
+
+    def bis(self) -> np.ndarray:
+        """True (noise-free) BIS of each patient at the current state."""
+        return hill_bis(self.x[:, 3], self.ce50, self.gamma, self.e0, self.emax)
+
+    def step(self, rate_mg_per_s: np.ndarray) -> np.ndarray:
+        """Advance by dt with the delivered infusion held over the step; returns the new state."""
+        self.x = self.pk.step(self.x, np.asarray(rate_mg_per_s, dtype=float))
+        return self.x
+
+
+def load_table1() -> dict[int, PatientTraits]:
+    """The 13 patients of the seed paper's Table 1, shipped as a data file."""
+    data = json.loads(resources.files(__package__).joinpath("table1_patients.json").read_text())
+    out = {}
+    for p in data["patients"]:
+        pid = p.pop("id")
+        out[pid] = PatientTraits(id=str(pid), **p)
+    return out
+
+
+@lru_cache(maxsize=1)
+def table1() -> dict[int, PatientTraits]:
+    return load_table1()
+
+
+def patient_by_id(pid: int) -> PatientTraits:
+    try:
+        return table1()[int(pid)]
+    except (KeyError, ValueError):
+        raise PatientError(f"unknown patient id {pid!r}: Table 1 has patients 1-13") from None
+
+
+# Log-normal inter-individual variability, standard deviations of the log (omega), from
+# Eleveld et al. 2018 (Br J Anaesth 120:942) for PK and Ce50; gamma and Emax as in Ionescu 2008's spread.
+OMEGA = {
+    "v1": 0.610 ** 0.5, "v2": 0.565 ** 0.5, "v3": 0.597 ** 0.5,
+    "cl1": 0.265 ** 0.5, "cl2": 0.346 ** 0.5, "cl3": 0.209 ** 0.5,
+    "ce50": 0.242 ** 0.5, "gamma": 0.3, "emax": 0.15,
+}
+
+
+@dataclass(frozen=True)
+class VariedPatient:
+    """A patient drawn from a population: nominal traits with PK and PD scaled log-normally."""
+
+    traits: PatientTraits
+    pk: PKParameters
+
+
+def draw_population(nominal: PatientTraits, n: int, rng: np.random.Generator) -> list[VariedPatient]:
+    """Draw n patients around a nominal one with log-normal PK/PD variability (see OMEGA)."""
+    pk0 = schnider_parameters(nominal)
+    out = []
+    for i in range(n):
+        eta = {k: rng.normal(0.0, w) for k, w in OMEGA.items()}
+        pk = PKParameters(
+            v1_l=pk0.v1_l * np.exp(eta["v1"]), v2_l=pk0.v2_l * np.exp(eta["v2"]), v3_l=pk0.v3_l * np.exp(eta["v3"]),
+            cl1_l_per_min=pk0.cl1_l_per_min * np.exp(eta["cl1"]), cl2_l_per_min=pk0.cl2_l_per_min * np.exp(eta["cl2"]),
+            cl3_l_per_min=pk0.cl3_l_per_min * np.exp(eta["cl3"]), ke0_per_min=pk0.ke0_per_min,
+        )
+        tr = replace(nominal, id=f"{nominal.id}-pop{i}",
+                     ce50_ug_per_ml=nominal.ce50_ug_per_ml * float(np.exp(eta["ce50"])),
+                     gamma=nominal.gamma * float(np.exp(eta["gamma"])),
+                     emax_bis=nominal.emax_bis * float(np.exp(eta["emax"])))
+        out.append(VariedPatient(tr, pk))
+    return out

@@ -1,0 +1,1 @@
+"""Virtual syringe infusion pump: drug library limits, bolus, syringe, delivered volume."""

@@ -1,0 +1,101 @@
+"""Pure infusion-pump core: what the pump delivers over each step, exactly as it reports it.
+
+Rates in mL/h at the pump's interface (the drug library's unit), delivered drug in mg. Arrays carry
+a leading pump axis of length N so the in-process runner drives many pumps at once; the pump device
+uses N = 1. Command checking (sequence, lease, staleness) lives in `devices.pump.safety`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class PumpError(ValueError):
+    """A pump configuration that cannot be used."""
+
+
+@dataclass(frozen=True)
+class DrugLibraryEntry:
+    """Hard limits of one drug (propofol 10 mg/mL by default).
+
+    1200 mL/h is a common syringe-pump maximum; closed-loop propofol studies use 6.67 mg/s
+    (2400 mL/h of 10 mg/mL, ERRATA). Max dose per hour bounds the running one-hour total.
+    """
+
+    drug: str = "propofol"
+    concentration_mg_per_ml: float = 10.0
+    max_rate_ml_per_h: float = 1200.0
+    max_bolus_ml: float = 30.0
+    max_dose_mg_per_h: float = 4000.0
+
+    def __post_init__(self) -> None:
+        for name in ("concentration_mg_per_ml", "max_rate_ml_per_h", "max_bolus_ml", "max_dose_mg_per_h"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise PumpError(f"drug library {name} must be positive, got {v!r}")
+
+    @property
+    def max_rate_mg_per_s(self) -> float:
+        return ml_per_h_to_mg_per_s(self.max_rate_ml_per_h, self.concentration_mg_per_ml)
+
+
+def ml_per_h_to_mg_per_s(rate_ml_per_h, concentration_mg_per_ml):
+    """mL/h of a mg/mL solution to mg/s."""
+    return rate_ml_per_h * concentration_mg_per_ml / 3600.0
+
+
+def mg_per_s_to_ml_per_h(rate_mg_per_s, concentration_mg_per_ml):
+    """mg/s to mL/h of a mg/mL solution."""
+    return rate_mg_per_s * 3600.0 / concentration_mg_per_ml
+
+
+@dataclass
+class PumpCore:
+    """N syringe pumps. `set_rate`/`bolus` take checked values; `step(dt)` delivers and reports.
+
+    A bolus runs at the maximum rate until its volume is in, then the set rate resumes. Delivery is
+    limited by the syringe contents; an occluded pump delivers nothing.
+    """
+
+    drug: DrugLibraryEntry
+    n: int = 1
+    syringe_ml: float = 500.0
+
+    def __post_init__(self) -> None:
+        if not (self.syringe_ml > 0):
+            raise PumpError(f"syringe volume must be positive, got {self.syringe_ml!r}")
+        self.rate_ml_per_h = np.zeros(self.n)
+        self.bolus_remaining_ml = np.zeros(self.n)
+        self.remaining_ml = np.full(self.n, float(self.syringe_ml))
+        self.infused_ml = np.zeros(self.n)
+        self.occluded = np.zeros(self.n, dtype=bool)
+
+    def set_rate(self, rate_ml_per_h: np.ndarray) -> None:
+        self.rate_ml_per_h = np.asarray(rate_ml_per_h, dtype=float).copy()
+
+    def bolus(self, volume_ml: np.ndarray) -> None:
+        self.bolus_remaining_ml = self.bolus_remaining_ml + np.asarray(volume_ml, dtype=float)
+
+    @property
+    def syringe_empty(self) -> np.ndarray:
+        return self.remaining_ml <= 0.0
+
+    def step(self, dt_s: float) -> np.ndarray:
+        """Deliver over dt seconds; returns the drug delivered in mg per pump (N,)."""
+        max_step_ml = self.drug.max_rate_ml_per_h * dt_s / 3600.0
+        bolus_ml = np.minimum(self.bolus_remaining_ml, max_step_ml)
+        bolus_time_s = bolus_ml / self.drug.max_rate_ml_per_h * 3600.0
+        basal_ml = self.rate_ml_per_h * (dt_s - bolus_time_s) / 3600.0
+        want_ml = np.where(self.occluded, 0.0, bolus_ml + basal_ml)
+        got_ml = np.minimum(want_ml, self.remaining_ml)
+        # the bolus is served first from what the syringe holds
+        self.bolus_remaining_ml = np.where(self.occluded, self.bolus_remaining_ml,
+                                           self.bolus_remaining_ml - np.minimum(bolus_ml, got_ml))
+        self.remaining_ml = self.remaining_ml - got_ml
+        self.infused_ml = self.infused_ml + got_ml
+        return got_ml * self.drug.concentration_mg_per_ml
+
+    @property
+    def infused_mg(self) -> np.ndarray:
+        return self.infused_ml * self.drug.concentration_mg_per_ml

@@ -22,7 +22,7 @@ class UnknownController(ControllerError):
         super().__init__(f"unknown controller {name!r}; available: {', '.join(available())}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Observation:
     """What a controller sees at one sample: t_s, measured BIS, its validity, and the infusion the
     pump reports as delivered over the previous sample period (average mg/s)."""
@@ -33,7 +33,7 @@ class Observation:
     delivered_mg_per_s: np.ndarray
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Command:
     """A controller's decision: the infusion rate to ask for, and its internal signals for display."""
 

@@ -1,4 +1,9 @@
-"""Second-order low-pass filters 1/(T s + 1)^2 (seed Eq. 6), discretised exactly (ZOH)."""
+"""Second-order low-pass filters 1/(T s + 1)^2 (seed Eq. 6), discretised exactly (ZOH).
+
+Time constants are in seconds (see `controller.model_based` for the unit decision). Every
+operation is element-wise over the channel axis, so one channel's output never depends on how
+many channels the filter carries.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -8,27 +13,55 @@ import numpy as np
 from devices.patient.model import zoh
 
 
+def lowpass2_coefficients(time_constant_s: float, dt_s: float) -> tuple[float, float, float, float, float]:
+    """(a11, a21, a22, b1, b2) of the ZOH-discretised 1/(T s + 1)^2, states [x1, x2], output x2.
+
+    Needs T > 0; T = 0 (pass-through) is handled by `SecondOrderLowPass`.
+    """
+    if not (time_constant_s > 0):
+        raise ValueError(f"filter time constant must be > 0 here, got {time_constant_s!r}")
+    p = 1.0 / time_constant_s
+    a = np.array([[-p, 0.0], [p, -p]])
+    b = np.array([p, 0.0])
+    ad, bd = zoh(a, b, dt_s)
+    return float(ad[0, 0]), float(ad[1, 0]), float(ad[1, 1]), float(bd[0]), float(bd[1])
+
+
 @dataclass
 class SecondOrderLowPass:
-    """F(s) = 1/(T s + 1)^2 for N channels, states [x1, x2], output x2, unit DC gain."""
+    """F(s) = 1/(T s + 1)^2 for N channels, states [x1, x2], output x2, unit DC gain.
+
+    `time_constant_s` = 0 makes the filter a pass-through. `schedule(mask, T)` changes the time
+    constant of the channels in `mask` (gain scheduling); the states carry over, so the output is
+    continuous at the switch.
+    """
 
     time_constant_s: float
     dt_s: float
     n: int
 
     def __post_init__(self) -> None:
-        if self.time_constant_s < 0:
+        if not (self.time_constant_s >= 0):
             raise ValueError(f"filter time constant must be >= 0, got {self.time_constant_s!r}")
         self.passthrough = self.time_constant_s == 0
+        self.tc_s = np.full(self.n, float(self.time_constant_s))
         if not self.passthrough:
-            p = 1.0 / self.time_constant_s
-            a = np.array([[-p, 0.0], [p, -p]])
-            b = np.array([p, 0.0])
-            ad, bd = zoh(a, b, self.dt_s)
-            self.a11, self.a21, self.a22 = ad[0, 0], ad[1, 0], ad[1, 1]
-            self.b1, self.b2 = bd[0], bd[1]
+            c = lowpass2_coefficients(self.time_constant_s, self.dt_s)
+            self.a11, self.a21, self.a22, self.b1, self.b2 = (np.full(self.n, v) for v in c)
         self.x1 = np.zeros(self.n)
         self.x2 = np.zeros(self.n)
+
+    def schedule(self, mask: np.ndarray, time_constant_s: float) -> None:
+        """Give the channels in `mask` the time constant `time_constant_s` (> 0)."""
+        if self.passthrough:
+            raise ValueError("a pass-through filter (T = 0) cannot be scheduled")
+        mask = np.asarray(mask, dtype=bool)
+        c = lowpass2_coefficients(time_constant_s, self.dt_s)
+        for name, v in zip(("a11", "a21", "a22", "b1", "b2"), c):
+            arr = getattr(self, name).copy()
+            arr[mask] = v
+            setattr(self, name, arr)
+        self.tc_s = np.where(mask, float(time_constant_s), self.tc_s)
 
     def reset(self, value: np.ndarray) -> None:
         """Start in steady state at `value`."""
@@ -40,5 +73,7 @@ class SecondOrderLowPass:
         if self.passthrough:
             return np.asarray(u, dtype=float)
         y = self.x2
-        self.x1, self.x2 = self.a11 * self.x1 + self.b1 * u, self.a21 * self.x1 + self.a22 * self.x2 + self.b2 * u
+        x1 = self.x1
+        self.x1 = self.a11 * x1 + self.b1 * u
+        self.x2 = self.a21 * x1 + self.a22 * y + self.b2 * u
         return y

@@ -3,16 +3,36 @@
 target BIS -> inverse Hill (Eq. 5, Table 2 average PD, measured E0) -> target Ce; measured BIS ->
 F1 -> inverse Hill -> apparent Ce; innovation i = F2(apparent Ce - model Ce) corrects the model's
 target (target - i), so a persistent PD mismatch is removed (zero steady-state error); the
-deviation d = (target - i) - model Ce becomes an infusion by effect-site targeting.
+deviation d = (target - i) - model Ce becomes an infusion by effect-site targeting
+(`controller.targeting`, Shafer & Gregg 1992), saturated at the pump limit.
 
-Filter time constants are in seconds: with seconds the Eq. 8 worst-case degradation of our Fig. 6
-sweep crosses 30 % near the paper's Tf2 = 9.79 (README, `mcps figures`), in minutes it never does.
+**Time unit of Tf1 and Tf2: seconds.** The paper prints Tf1 = 0.1 and Tf2 = 9.7871 without a
+unit. `mcps.tuning.degradation_curve` repeats its Fig. 6 procedure (Eq. 8 worst case over the 13
+Table 1 patients; IAE of Eq. 7 over the whole 40 min case with a +10 BIS step from minute 10 to
+20; IAE_n without F1/F2 and without noise; IAE_n,filter with F1 = 0.1 and F2 = Tf2). Noise-free,
+the worst-case degradation crosses 30 % at Tf2 = 9.9 s (with Tf in minutes the same crossing is at
+Tf2 = 0.17 min, and at Tf2 = 9.79 min the degradation is > 1000 %). With BIS noise (std 3,
+seeded) in IAE_n,filter the curve is U-shaped with its minimum also at Tf2 ~ 10 s (the noise/
+regulation balance the paper describes). Both readings put the paper's 9.7871 in seconds. Tf1 =
+0.1 s is then far below the 1 s sample time, i.e. F1 is nearly a pass-through, as the paper says
+("eliminating the potential disturbance with no free of affecting the system").
+
+**Induction refinement (gain-scheduled F2).** The paper tunes F2 "by gain scheduling" and only
+for the maintenance stage (Fig. 6). During induction the innovation is not an estimate of the
+steady-state PD mismatch: for a patient whose Hill curve is much steeper than the average one
+(patient 9, gamma 6.89), apparent Ce - model Ce first falls (the BIS has not moved yet) and then
+recovers, so an innovation that follows it instantly raises the corrected target above its final
+value, and effect-site targeting loads the effect site to that transient peak: nadir 44.3. We
+therefore use a slower F2 (`tf2_induction_s`, 20 s) until the F1-filtered BIS first reaches
+target + `induction_band_bis`, then switch each patient to the maintenance Tf2 (the filter states
+carry over, so the switch is bumpless). With this every Table 1 patient keeps its nadir >= 45 (see
+tests/test_controllers.py); TT stays < 4 min and the steady-state error is zero.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from controller.base import Command, ControllerSetup, Observation, register
+from controller.base import Command, ControllerError, ControllerSetup, Observation, register
 from controller.filters import SecondOrderLowPass
 from controller.targeting import EffectSiteTargeting
 from devices.patient.model import inverse_hill
@@ -23,30 +43,49 @@ AVERAGE_PD = {"emax_bis": 87.5, "gamma": 2.69, "ce50_ug_per_ml": 4.92}
 
 @register("model-based")
 class ModelBasedController:
+    """Model-based propofol controller; filter time constants in seconds (see module docstring)."""
+
     def __init__(self, setup: ControllerSetup, target_bis: float = 50.0, tf1_s: float = 0.1,
-                 tf2_s: float = 9.7871, ce_max_ug_per_ml: float = 10.0) -> None:
+                 tf2_s: float = 9.7871, tf2_induction_s: float | None = 20.0,
+                 induction_band_bis: float = 5.0, ce_max_ug_per_ml: float = 10.0) -> None:
         if not (0 < target_bis < 100):
-            raise ValueError(f"target BIS must be in (0, 100), got {target_bis!r}")
+            raise ControllerError(f"target BIS must be in (0, 100), got {target_bis!r}")
+        if tf1_s < 0 or tf2_s < 0 or (tf2_induction_s is not None and tf2_induction_s <= 0):
+            raise ControllerError("filter time constants must be >= 0 (tf2_induction_s > 0 or None)")
+        if tf2_induction_s is not None and tf2_s == 0:
+            raise ControllerError("tf2_induction_s needs a filtered F2 (tf2_s > 0); pass tf2_induction_s=None")
+        if not (ce_max_ug_per_ml > 0):
+            raise ControllerError(f"ce_max_ug_per_ml must be positive, got {ce_max_ug_per_ml!r}")
         self.setup = setup
         n = len(setup.patients)
         self.target_bis = float(target_bis)
         self.tf1_s, self.tf2_s, self.ce_max = float(tf1_s), float(tf2_s), float(ce_max_ug_per_ml)
+        self.tf2_induction_s = None if tf2_induction_s is None else float(tf2_induction_s)
+        self.induction_band = float(induction_band_bis)
         self.law = EffectSiteTargeting(setup.patients, setup.dt_s, setup.max_rate_mg_per_s)
         self.f1 = SecondOrderLowPass(self.tf1_s, setup.dt_s, n)
         self.f2 = SecondOrderLowPass(self.tf2_s, setup.dt_s, n)
-        self.e0 = None  # measured baseline, from the first valid BIS
+        self.inducing = np.full(n, self.tf2_induction_s is not None)
+        self._inducing_any = self.tf2_induction_s is not None
+        if self.tf2_induction_s is not None:
+            self.f2.schedule(self.inducing, self.tf2_induction_s)
+        self.e0: np.ndarray | None = None  # measured baseline, from the first valid BIS
         self.innovation = np.zeros(n)
+        self._ce_target = np.zeros(n)
         self._last_target = np.zeros(n)
-        self._started = False
 
     def parameters(self) -> dict[str, float | str]:
         return {"algorithm": self.name, "target_bis": self.target_bis, "tf1_s": self.tf1_s,
-                "tf2_s": self.tf2_s, "ce_max_ug_per_ml": self.ce_max, **AVERAGE_PD}
+                "tf2_s": self.tf2_s,
+                "tf2_induction_s": self.tf2_induction_s if self.tf2_induction_s is not None else 0.0,
+                "induction_band_bis": self.induction_band, "ce_max_ug_per_ml": self.ce_max, **AVERAGE_PD}
 
     def set_target_bis(self, bis: float) -> None:
         if not (0 < bis < 100):
-            raise ValueError(f"target BIS must be in (0, 100), got {bis!r}")
+            raise ControllerError(f"target BIS must be in (0, 100), got {bis!r}")
         self.target_bis = float(bis)
+        if self.e0 is not None:
+            self._ce_target = self._inv(np.full(len(self.e0), self.target_bis))
 
     def _inv(self, bis: np.ndarray) -> np.ndarray:
         return inverse_hill(bis, AVERAGE_PD["ce50_ug_per_ml"], AVERAGE_PD["gamma"], self.e0,
@@ -55,23 +94,32 @@ class ModelBasedController:
     def step(self, obs: Observation) -> Command:
         self.law.advance(obs.delivered_mg_per_s)
         valid = np.asarray(obs.bis_valid, dtype=bool)
+        all_valid = bool(valid.all())
         if self.e0 is None:
-            if not valid.all():
+            if not all_valid:
                 return self._hold(obs, "waiting-for-bis")
             self.e0 = np.array(obs.bis, dtype=float)
             self.f1.reset(self.e0)
-        y = self.f1.step(np.where(valid, obs.bis, self.f1.x2))
-        apparent = self._inv(y)
-        raw = apparent - self.law.ce_ug_per_ml
-        # BIS invalid: freeze the innovation and keep targeting on the model (open loop)
-        i_now = self.f2.step(np.where(valid, raw, self.innovation))
-        self.innovation = np.where(valid, i_now, self.innovation)
-        ce_target = self._inv(np.full_like(y, self.target_bis))
-        target = np.clip(ce_target - self.innovation, 0.0, self.ce_max)
+            self._ce_target = self._inv(np.full(len(self.e0), self.target_bis))
+        bis = np.asarray(obs.bis, dtype=float)
+        y = self.f1.step(bis if all_valid else np.where(valid, bis, self.f1.x2))
+        if self._inducing_any:
+            ended = self.inducing & valid & (y <= self.target_bis + self.induction_band)
+            if ended.any():
+                self.f2.schedule(ended, self.tf2_s)
+                self.inducing = self.inducing & ~ended
+                self._inducing_any = bool(self.inducing.any())
+        raw = self._inv(y) - self.law.ce_ug_per_ml
+        if all_valid:
+            self.innovation = self.f2.step(raw)
+        else:  # BIS invalid: freeze the innovation and keep targeting on the model (open loop)
+            i_now = self.f2.step(np.where(valid, raw, self.innovation))
+            self.innovation = np.where(valid, i_now, self.innovation)
+        target = np.minimum(np.maximum(self._ce_target - self.innovation, 0.0), self.ce_max)
         self._last_target = target
         rate = self.law.rate_for(target)
-        mode = "closed-loop" if valid.all() else "open-loop-fallback"
-        return Command(rate, target, self.law.ce_ug_per_ml.copy(), self.innovation.copy(), mode)
+        mode = "closed-loop" if all_valid else "open-loop-fallback"
+        return Command(rate, target, self.law.ce_ug_per_ml.copy(), self.innovation, mode)
 
     def _hold(self, obs: Observation, mode: str) -> Command:
         z = np.zeros(len(obs.bis))

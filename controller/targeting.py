@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from devices.patient.model import PatientTraits, schnider_parameters, state_space, zoh
+from devices.patient.model import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply
 
 
 @dataclass
@@ -40,17 +40,24 @@ class EffectSiteTargeting:
                 self.g_unit[i, j] = (p @ bd)[3]
                 p = phi @ p
         self.x = np.zeros((n, 4))
+        self._cols = tuple(np.ascontiguousarray(self.ad[:, :, j]) for j in range(4))
+        self._g = tuple(np.ascontiguousarray(self.g_free[:, :, j]) for j in range(4))
 
     def advance(self, delivered_mg_per_s: np.ndarray) -> None:
         """Drive the internal model with what the pump delivered over the last period."""
-        self.x = np.matmul(self.ad, self.x[:, :, None])[:, :, 0] + self.bd * delivered_mg_per_s[:, None]
+        self.x = zoh_apply(self._cols, self.bd, self.x, np.asarray(delivered_mg_per_s, dtype=float))
 
     @property
     def ce_ug_per_ml(self) -> np.ndarray:
         return self.x[:, 3]
 
     def rate_for(self, target_ce_ug_per_ml: np.ndarray) -> np.ndarray:
-        """Largest rate (mg/s) whose predicted Ce peak does not exceed the target."""
-        free = np.matmul(self.g_free, self.x[:, :, None])[:, :, 0]
+        """Largest rate (mg/s) whose predicted Ce peak does not exceed the target.
+
+        Element-wise per patient (see `zoh_apply`); the minimum over the horizon is exact.
+        """
+        x = self.x
+        g0, g1, g2, g3 = self._g
+        free = g0 * x[:, 0:1] + g1 * x[:, 1:2] + g2 * x[:, 2:3] + g3 * x[:, 3:4]
         room = (target_ce_ug_per_ml[:, None] - free) / self.g_unit
-        return np.clip(room.min(axis=1), 0.0, self.max_rate_mg_per_s)
+        return np.minimum(np.maximum(room.min(axis=1), 0.0), self.max_rate_mg_per_s)

@@ -64,37 +64,68 @@ class CaseResult:
                 for i in range(len(self.patients))]
 
 
+def _noise(config: CaseConfig, traits: tuple[PatientTraits, ...], steps: int) -> np.ndarray:
+    """Measurement noise (N, steps): patient i uses stream = its Table 1 id (else its index)."""
+    n = len(traits)
+    if config.noise_seed is None:
+        return np.zeros((n, steps))
+    streams = [int(tr.id) if tr.id.isdigit() else i for i, tr in enumerate(traits)]
+    return np.stack([BandLimitedNoise(noise_rng(config.noise_seed, s), config.dt_s, config.noise_std_bis).take(steps)
+                     for s in streams])
+
+
 def run_case(config: CaseConfig, patients: PatientBatch | None = None, progress=None) -> CaseResult:
-    """Simulate the case; `patients` overrides the Table 1 ids (e.g. a drawn population)."""
+    """Simulate the case; `patients` overrides the Table 1 ids (e.g. a drawn population).
+
+    Per sample k: true BIS of state k -> monitor (+ disturbance(t_k) + noise_k, clamped) ->
+    controller.step -> pump.set_rate(mL/h) -> pump.step(dt) -> delivered mg/s -> patient.step.
+    Every core call is element-wise over patients, so column i is what a one-patient run of the
+    same patient, seed and controller computes, bit for bit. `progress(k, steps)` is called every
+    `max(1, steps // 100)` samples and at the end.
+    """
     batch = patients or PatientBatch(tuple(patient_by_id(i) for i in config.patient_ids), config.dt_s)
+    if abs(batch.dt_s - config.dt_s) > 0:
+        raise ValueError(f"patient batch dt {batch.dt_s} s differs from the case's {config.dt_s} s")
     n, dt = batch.n, config.dt_s
     steps = int(round(config.duration_s / dt))
+    if steps < 1:
+        raise ValueError(f"duration {config.duration_s!r} s is shorter than one sample of {dt} s")
     drug = config.drug()
+    conc = drug.concentration_mg_per_ml
     pump = PumpCore(drug, n, config.syringe_ml)
     ctrl = create(config.controller, ControllerSetup(batch.traits, dt, drug.max_rate_mg_per_s), **config.controller_params)
     t = np.arange(steps) * dt
     dist = disturbance_by_name(config.disturbance).array(t)
-    if config.noise_seed is None:
-        noise = np.zeros((n, steps))
-    else:
-        streams = [int(tr.id) if tr.id.isdigit() else i for i, tr in enumerate(batch.traits)]
-        noise = np.stack([BandLimitedNoise(noise_rng(config.noise_seed, s), dt, config.noise_std_bis).take(steps)
-                          for s in streams])
-    out = {k: np.empty((steps, n)) for k in ("bis_true", "bis_measured", "bis_observed", "rate", "cp", "ce", "tce", "mce", "inn")}
+    noise = np.ascontiguousarray(_noise(config, batch.traits, steps).T)  # (steps, N)
+    bis_true_s = np.empty((steps, n))
+    bis_meas_s = np.empty((steps, n))
+    rate_s = np.empty((steps, n))
+    cp_s = np.empty((steps, n))
+    ce_s = np.empty((steps, n))
+    tce_s = np.empty((steps, n))
+    mce_s = np.empty((steps, n))
+    inn_s = np.empty((steps, n))
     delivered = np.zeros(n)
     valid = np.ones(n, dtype=bool)
+    every = max(1, steps // 100)
     for k in range(steps):
+        x = batch.x
         bis_true = batch.bis()
-        y = measured_bis(bis_true, dist[k], noise[:, k])
+        y = measured_bis(bis_true, dist[k], noise[k])
         cmd = ctrl.step(Observation(float(t[k]), y, valid, delivered))
-        pump.set_rate(mg_per_s_to_ml_per_h(cmd.rate_mg_per_s, drug.concentration_mg_per_ml))
+        pump.set_rate(mg_per_s_to_ml_per_h(cmd.rate_mg_per_s, conc))
         delivered = pump.step(dt) / dt
-        out["bis_true"][k], out["bis_measured"][k] = bis_true, y
-        out["bis_observed"][k] = measured_bis(bis_true, dist[k], 0.0)
-        out["rate"][k], out["cp"][k], out["ce"][k] = delivered, batch.x[:, 0], batch.x[:, 3]
-        out["tce"][k], out["mce"][k], out["inn"][k] = cmd.target_ce_ug_per_ml, cmd.model_ce_ug_per_ml, cmd.innovation_ug_per_ml
+        bis_true_s[k] = bis_true
+        bis_meas_s[k] = y
+        rate_s[k] = delivered
+        cp_s[k] = x[:, 0]
+        ce_s[k] = x[:, 3]
+        tce_s[k] = cmd.target_ce_ug_per_ml
+        mce_s[k] = cmd.model_ce_ug_per_ml
+        inn_s[k] = cmd.innovation_ug_per_ml
         batch.step(delivered)
-        if progress is not None:
+        if progress is not None and ((k + 1) % every == 0 or k + 1 == steps):
             progress(k + 1, steps)
-    return CaseResult(config, batch.traits, t, out["bis_true"], out["bis_measured"], out["bis_observed"], out["rate"],
-                      out["cp"], out["ce"], out["tce"], out["mce"], out["inn"])
+    bis_obs_s = measured_bis(bis_true_s, dist[:, None], 0.0)  # element-wise, as per sample
+    return CaseResult(config, batch.traits, t, bis_true_s, bis_meas_s, bis_obs_s, rate_s,
+                      cp_s, ce_s, tce_s, mce_s, inn_s)

@@ -52,7 +52,23 @@ class BandLimitedNoise:
         return out
 
     def take(self, n: int) -> np.ndarray:
-        return np.array([self.next() for _ in range(n)])
+        """The next n samples: the same numbers, in the same order, as n calls of `next()`."""
+        out = np.empty(n)
+        a, g, v = self._a, self._g, self._n
+        i = 0
+        while i < n:
+            if self._i >= self._buf.size:
+                self._buf = self.rng.standard_normal(self.block)
+                self._i = 0
+            k = min(n - i, self._buf.size - self._i)
+            w = self._buf[self._i:self._i + k].tolist()
+            for j in range(k):
+                out[i + j] = v
+                v = a * v + g * w[j]
+            self._i += k
+            i += k
+        self._n = v
+        return out
 
 
 @dataclass
@@ -93,18 +109,25 @@ class Disturbance:
     points_min_bis: tuple[tuple[float, float], ...]
     repeat_min: float | None = None  # repeat the profile with this period (long cases)
 
+    def __post_init__(self) -> None:
+        ts = np.array([p[0] for p in self.points_min_bis], dtype=float)
+        if ts.size < 2 or np.any(np.diff(ts) < 0):
+            raise MonitorError(f"disturbance {self.name!r}: need >= 2 points with non-decreasing times")
+        if self.repeat_min is not None and not (self.repeat_min > 0):
+            raise MonitorError(f"disturbance {self.name!r}: repeat period must be positive")
+
     def at(self, t_s: float) -> float:
-        t_min = t_s / 60.0
+        """Added BIS at time t_s (seconds); constant before the first and after the last point."""
+        return float(self.array(np.array([t_s], dtype=float))[0])
+
+    def array(self, t_s: np.ndarray) -> np.ndarray:
+        """Added BIS at each time of t_s (seconds); element for element the same as `at`."""
+        t_min = np.asarray(t_s, dtype=float) / 60.0
         if self.repeat_min:
             t_min = t_min % self.repeat_min
         ts = [p[0] for p in self.points_min_bis]
         vs = [p[1] for p in self.points_min_bis]
-        if t_min <= ts[0] or t_min >= ts[-1]:
-            return vs[0] if t_min <= ts[0] else vs[-1]
-        return float(np.interp(t_min, ts, vs))
-
-    def array(self, t_s: np.ndarray) -> np.ndarray:
-        return np.array([self.at(float(t)) for t in t_s])
+        return np.interp(t_min, ts, vs, left=vs[0], right=vs[-1])
 
 
 def disturbance_by_name(name: str) -> Disturbance:
@@ -123,7 +146,8 @@ def disturbance_by_name(name: str) -> Disturbance:
 
 def measured_bis(true_bis, disturbance_bis, noise_bis):
     """The displayed BIS: true BIS + disturbance + noise, clamped to the monitor's 0-100 range."""
-    return np.clip(true_bis + disturbance_bis + noise_bis, 0.0, 100.0)
+    # minimum(maximum(.)) is np.clip's result without its Python-level overhead
+    return np.minimum(np.maximum(true_bis + disturbance_bis + noise_bis, 0.0), 100.0)
 
 
 @dataclass(frozen=True)

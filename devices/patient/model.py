@@ -146,16 +146,31 @@ class DiscretePK:
         mats = [zoh(*state_space(pk), dt_s) for pk in pks]
         return cls(dt_s, np.stack([m[0] for m in mats]), np.stack([m[1] for m in mats]))
 
+    def __post_init__(self) -> None:
+        # Columns of Ad as contiguous (N, 4) arrays for `step`.
+        object.__setattr__(self, "_cols", tuple(np.ascontiguousarray(self.ad[:, :, j]) for j in range(4)))
+
     def step(self, x: np.ndarray, rate_mg_per_s: np.ndarray) -> np.ndarray:
         """One exact step with the infusion held constant over dt; x (N, 4), rate (N,)."""
-        return np.matmul(self.ad, x[:, :, None])[:, :, 0] + self.bd * rate_mg_per_s[:, None]
+        return zoh_apply(self._cols, self.bd, x, rate_mg_per_s)
+
+
+def zoh_apply(cols: tuple[np.ndarray, ...], bd: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """x' = Ad x + Bd u for N systems, written element-wise: ((Ad[:,0] x0 + Ad[:,1] x1) + ...) + Bd u.
+
+    A batched matrix product would hand each patient to BLAS, whose kernels may sum in an order
+    that depends on memory layout; element-wise ufuncs round every patient exactly alike, so a
+    patient's numbers do not depend on the batch size N.
+    """
+    c0, c1, c2, c3 = cols
+    return c0 * x[:, 0:1] + c1 * x[:, 1:2] + c2 * x[:, 2:3] + c3 * x[:, 3:4] + bd * u[:, None]
 
 
 def hill_bis(ce_ug_per_ml: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.ndarray, emax: np.ndarray) -> np.ndarray:
     """Hill curve (seed Eq. 4), BIS clamped to the monitor's 0-100 range (ERRATA: Emax > E0)."""
     ce = np.maximum(ce_ug_per_ml, 0.0)
     r = (ce / ce50) ** gamma
-    return np.clip(e0 - emax * r / (1.0 + r), 0.0, 100.0)
+    return np.minimum(np.maximum(e0 - emax * r / (1.0 + r), 0.0), 100.0)  # = np.clip, faster
 
 
 def inverse_hill(bis: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.ndarray, emax: np.ndarray,
@@ -167,6 +182,8 @@ def inverse_hill(bis: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.nd
     num = e0 - bis
     den = emax - e0 + bis
     ok = (num > 0) & (den > 0)
+    if ok.all():  # fast path; the same numbers as the general expression below
+        return np.minimum(ce50 * (num / den) ** (1.0 / gamma), ce_max_ug_per_ml)
     ratio = np.where(ok, num / np.where(den > 0, den, 1.0), 0.0)
     ce = ce50 * np.where(ok, ratio, 0.0) ** (1.0 / gamma)
     ce = np.where((num > 0) & (den <= 0), ce_max_ug_per_ml, ce)

@@ -27,7 +27,7 @@ class DrugLibraryEntry:
     concentration_mg_per_ml: float = 10.0
     max_rate_ml_per_h: float = 1200.0
     max_bolus_ml: float = 30.0
-    max_dose_mg_per_h: float = 4000.0
+    max_dose_mg_per_h: float = 3000.0
 
     def __post_init__(self) -> None:
         for name in ("concentration_mg_per_ml", "max_rate_ml_per_h", "max_bolus_ml", "max_dose_mg_per_h"):
@@ -83,6 +83,13 @@ class PumpCore:
 
     def step(self, dt_s: float) -> np.ndarray:
         """Deliver over dt seconds; returns the drug delivered in mg per pump (N,)."""
+        if not self._bolus_or_occlusion():
+            # Fast path, same numbers as the general one: with no bolus, bolus_ml = bolus_time = 0
+            # and x + 0.0, x - 0.0 are exact, so want = rate * dt / 3600.
+            got_ml = np.minimum(self.rate_ml_per_h * dt_s / 3600.0, self.remaining_ml)
+            self.remaining_ml = self.remaining_ml - got_ml
+            self.infused_ml = self.infused_ml + got_ml
+            return got_ml * self.drug.concentration_mg_per_ml
         max_step_ml = self.drug.max_rate_ml_per_h * dt_s / 3600.0
         bolus_ml = np.minimum(self.bolus_remaining_ml, max_step_ml)
         bolus_time_s = bolus_ml / self.drug.max_rate_ml_per_h * 3600.0
@@ -95,6 +102,9 @@ class PumpCore:
         self.remaining_ml = self.remaining_ml - got_ml
         self.infused_ml = self.infused_ml + got_ml
         return got_ml * self.drug.concentration_mg_per_ml
+
+    def _bolus_or_occlusion(self) -> bool:
+        return bool(self.bolus_remaining_ml.any() or self.occluded.any())
 
     @property
     def infused_mg(self) -> np.ndarray:

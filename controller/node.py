@@ -1,0 +1,278 @@
+"""Plug-and-play controller process.
+
+Finds the patient record, BIS monitor and pump of its room by their liveliness tokens and DeviceInfo
+(no ids configured), checks they are compatible (drug, concentration, clock, sample time, schema
+versions) and only then closes the loop. Its internal model is driven by the pump's reported
+delivery, never by what it asked for. A second controller stands by while another holds the pump's
+lease, tracking the case passively, and takes over when the active one disappears.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller.base import ControllerSetup, Observation, create
+from devices.patient.model import PatientTraits
+from devices.pump.model import mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
+from mcps import keys
+from mcps.messages import (BisMeasurement, ControllerState, DeviceInfo, OperatorCommand, PumpAnswer, PumpCommand,
+                           PumpStatus, schema_versions)
+from mcps.net import Node, ZenohOptions
+
+log = logging.getLogger("mcps.controller")
+
+NEEDS = ("patient", "monitor", "pump")
+
+
+class Incompatible(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class ControllerNodeConfig:
+    algorithm: str = "model-based"
+    params: dict = field(default_factory=dict)
+    room: str = "or1"
+    dev_id: str = "controller1"
+    clock: str = "wall"
+    dt_s: float = 1.0
+    drug: str = "propofol"
+    ttl_s: float = 5.0
+    net: ZenohOptions = field(default_factory=ZenohOptions)
+
+
+def check_compatible(info: DeviceInfo, cfg: ControllerNodeConfig) -> None:
+    """Raise Incompatible with a clear reason if this device cannot be in our loop."""
+    ours = schema_versions()
+    for name, v in info.schema_versions.items():
+        if name in ours and ours[name] != v:
+            raise Incompatible(f"{info.kind} {info.source}: schema {name} v{v}, controller speaks v{ours[name]}")
+    if info.clock != cfg.clock:
+        raise Incompatible(f"{info.kind} {info.source}: clock {info.clock}, controller runs {cfg.clock}")
+    if info.kind in ("monitor", "pump") and abs(info.dt_s - cfg.dt_s) > 1e-9:
+        raise Incompatible(f"{info.kind} {info.source}: sample time {info.dt_s} s, controller needs {cfg.dt_s} s")
+    if info.kind == "pump":
+        if info.drug != cfg.drug:
+            raise Incompatible(f"pump {info.source}: drug {info.drug!r}, controller doses {cfg.drug!r}")
+        if not (info.concentration_mg_per_ml > 0 and info.max_rate_ml_per_h > 0):
+            raise Incompatible(f"pump {info.source}: no concentration or rate limit in its information")
+    if info.kind == "patient":
+        for f in ("age_yr", "height_cm", "weight_kg", "sex"):
+            if f not in info.detail:
+                raise Incompatible(f"patient {info.source}: record lacks {f}")
+
+
+def traits_from_record(info: DeviceInfo) -> PatientTraits:
+    d = info.detail
+    # The controller only knows demographics; PD placeholders are Table 2's averages (unused by the PK).
+    return PatientTraits(age_yr=float(d["age_yr"]), height_cm=float(d["height_cm"]), weight_kg=float(d["weight_kg"]),
+                         sex=d["sex"], ce50_ug_per_ml=4.92, gamma=2.69, e0_bis=93.0, emax_bis=87.5,
+                         id=d.get("patient", info.source))
+
+
+class ControllerNode:
+    def __init__(self, cfg: ControllerNodeConfig) -> None:
+        self.cfg = cfg
+        create(cfg.algorithm, ControllerSetup((traits_from_record_default(),), cfg.dt_s), **cfg.params)  # validate early
+        self.node = Node("controller", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s,
+                         {"detail": {"algorithm": cfg.algorithm}})
+        self.seen: dict[str, dict[str, str]] = {k: {} for k in NEEDS}   # kind -> id -> key (alive)
+        self.selected: dict[str, DeviceInfo] = {}
+        self.rejected: dict[str, str] = {}
+        self.ctrl = None
+        self.algorithm = cfg.algorithm
+        self.params = dict(cfg.params)
+        self.mode = "waiting-for-devices"
+        self.paused_rate: float | None = None
+        self.last_delivered = 0.0
+        self.delivered: dict[int, float] = {}
+        self.bis_wait: dict[int, BisMeasurement] = {}
+        self.k_next = 0
+        self.last_cmd: dict | None = None
+        self.answers: dict[int, PumpAnswer] = {}
+        self.state_key = keys.controller_state(cfg.room, cfg.dev_id)
+        self._reported = ""
+        self.node.watch_presence(keys.any_alive(cfg.room), self._on_presence)
+        self.node.subscribe(keys.any_of(cfg.room, "monitor", "bis"), BisMeasurement, self._on_bis)
+        self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_status)
+        self.node.subscribe(keys.any_of(cfg.room, "pump", "answer"), PumpAnswer, self._on_answer)
+        self.node.subscribe(keys.operator_command(cfg.room, "*"), OperatorCommand, self._on_operator)
+        self.node.announce()
+
+    # -- discovery ------------------------------------------------------------------------------
+    def _on_presence(self, key: str, alive: bool) -> None:
+        room, kind, dev, _ = keys.parse(key)
+        if kind not in NEEDS:
+            return
+        if alive:
+            self.seen[kind][dev] = key
+        else:
+            self.seen[kind].pop(dev, None)
+            self.rejected.pop(f"{kind}/{dev}", None)
+            if kind in self.selected and self.selected[kind].source == dev:
+                del self.selected[kind]
+                self._set_mode("waiting-for-devices", f"{kind} {dev} left")
+
+    def _discover(self) -> None:
+        for kind in NEEDS:
+            if kind in self.selected:
+                continue
+            for dev in sorted(self.seen[kind]):
+                if f"{kind}/{dev}" in self.rejected:
+                    continue
+                info = self.node.query_info(self.cfg.room, kind, dev, timeout_s=1.0)
+                if info is None:
+                    continue
+                try:
+                    check_compatible(info, self.cfg)
+                except Incompatible as e:
+                    self.rejected[f"{kind}/{dev}"] = str(e)
+                    log.error("refusing closed loop with %s/%s: %s", kind, dev, e)
+                    self.node.raise_alarm(f"{self.cfg.dev_id}.incompatible", "medium", "incompatible-device", str(e), 0.0)
+                    continue
+                self.selected[kind] = info
+                log.info("found %s %s", kind, dev)
+                break
+        if all(k in self.selected for k in NEEDS) and self.ctrl is None:
+            self._build()
+        if self.ctrl is not None and all(k in self.selected for k in NEEDS) and self.mode == "waiting-for-devices":
+            self._set_mode("closed-loop", "all devices present")
+        missing = [k for k in NEEDS if k not in self.selected]
+        if missing:
+            msg = "closed loop refused: missing " + ", ".join(missing)
+            if self.rejected:
+                msg += " (incompatible: " + "; ".join(self.rejected.values()) + ")"
+            if msg != self._reported:
+                log.warning("%s", msg)
+                self._reported = msg
+
+    def _build(self) -> None:
+        pump = self.selected["pump"]
+        self.conc = pump.concentration_mg_per_ml
+        self.max_rate = ml_per_h_to_mg_per_s(pump.max_rate_ml_per_h, self.conc)
+        self.traits = traits_from_record(self.selected["patient"])
+        self.ctrl = create(self.algorithm, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate), **self.params)
+
+    def _set_mode(self, mode: str, why: str) -> None:
+        if mode != self.mode:
+            log.info("mode %s -> %s (%s)", self.mode, mode, why)
+            self.mode = mode
+
+    @property
+    def ready(self) -> bool:
+        return self.ctrl is not None and all(k in self.selected for k in NEEDS)
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def _on_status(self, key: str, st: PumpStatus) -> None:
+        if "pump" not in self.selected or keys.parse(key)[2] != self.selected["pump"].source:
+            return
+        self.last_delivered = st.delivered_mg_per_s
+        if self.cfg.clock == "sim":
+            self.delivered[st.step] = st.delivered_mg_per_s
+            self._run_sim()
+
+    def _on_answer(self, key: str, a: PumpAnswer) -> None:
+        if a.command_source == self.cfg.dev_id and not a.accepted:
+            log.warning("pump refused command %d: %s", a.command_seq, a.reason)
+
+    def _on_bis(self, key: str, m: BisMeasurement) -> None:
+        if not self.ready or keys.parse(key)[2] != self.selected["monitor"].source:
+            return
+        if self.cfg.clock == "sim":
+            if m.step < self.k_next:
+                if self.last_cmd is not None and m.step == self.k_next - 1:
+                    self._send(self.last_cmd)  # a re-sent sample: re-send our answer to it
+                return
+            self.bis_wait[m.step] = m
+            self._run_sim()
+        else:
+            self._control(m, self.last_delivered)
+
+    def _run_sim(self) -> None:
+        if not self.ready:
+            return
+        while self.k_next in self.bis_wait and (self.k_next == 0 or self.k_next - 1 in self.delivered):
+            k = self.k_next
+            m = self.bis_wait.pop(k)
+            d = 0.0 if k == 0 else self.delivered.pop(k - 1)
+            self._control(m, d)
+            self.k_next = k + 1
+
+    def _control(self, m: BisMeasurement, delivered: float) -> None:
+        cmd = self.ctrl.step(Observation(m.t_s, np.array([m.bis]), np.array([m.valid]), np.array([delivered])))
+        rate = float(cmd.rate_mg_per_s[0])
+        mode = self.mode if self.mode != "closed-loop" else cmd.mode
+        if self.paused_rate is not None:
+            rate, mode = self.paused_rate, "paused"
+        fields = dict(controller_id=self.cfg.dev_id, t_s=m.t_s, step=m.step, action="rate",
+                      rate_ml_per_h=float(mg_per_s_to_ml_per_h(rate, self.conc)), ttl_s=self.cfg.ttl_s)
+        self.last_cmd = fields
+        self._send(fields)
+        num = lambda a: None if not np.isfinite(a[0]) else float(a[0])  # noqa: E731
+        self.node.publish(self.state_key, ControllerState, t_s=m.t_s, step=m.step, algorithm=self.algorithm,
+                          mode=mode, target_bis=float(getattr(self.ctrl, "target_bis", 50.0)),
+                          requested_rate_mg_per_s=rate, target_ce_ug_per_ml=num(cmd.target_ce_ug_per_ml),
+                          model_ce_ug_per_ml=num(cmd.model_ce_ug_per_ml), innovation_ug_per_ml=num(cmd.innovation_ug_per_ml))
+
+    def _send(self, fields: dict) -> None:
+        self.node.publish(keys.pump_command(self.cfg.room, self.selected["pump"].source), PumpCommand, **fields)
+
+    def _on_operator(self, key: str, op: OperatorCommand) -> None:
+        log.info("operator: %s %s %s", op.action, op.value, op.algorithm)
+        if op.action == "set-target-bis" and self.ctrl is not None:
+            try:
+                self.ctrl.set_target_bis(op.value)
+                self.params["target_bis"] = op.value
+            except ValueError as e:
+                log.error("operator command refused: %s", e)
+        elif op.action == "set-target-ce" and self.ctrl is not None and hasattr(self.ctrl, "set_target_ce"):
+            self.ctrl.set_target_ce(op.value)
+        elif op.action == "pause" and self.ctrl is not None:
+            self.paused_rate = float(ml_per_h_to_mg_per_s((self.last_cmd or {}).get("rate_ml_per_h", 0.0), self.conc))
+        elif op.action == "resume":
+            self.paused_rate = None
+        elif op.action == "bolus" and self.ready:
+            ml = op.value / self.conc
+            self._send(dict(controller_id=self.cfg.dev_id, t_s=(self.last_cmd or {}).get("t_s", 0.0),
+                            step=(self.last_cmd or {}).get("step", -1), action="bolus", bolus_ml=ml, ttl_s=self.cfg.ttl_s))
+        elif op.action == "switch-algorithm":
+            self._switch(op.algorithm)
+
+    def _switch(self, name: str) -> None:
+        if self.ctrl is None:
+            self.algorithm = name
+            return
+        try:
+            new = create(name, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate))
+        except ValueError as e:
+            log.error("algorithm switch refused: %s", e)
+            return
+        handover = getattr(new, "take_over_from", None)
+        if handover is not None:
+            handover(self.ctrl)
+        self.ctrl, self.algorithm, self.params = new, name, {}
+        log.info("switched algorithm to %s", name)
+
+    def tick(self) -> float:
+        if not self.ready:
+            self._discover()
+            return 0.05
+        return 0.2
+
+    def run(self) -> None:
+        try:
+            self.node.run_until_stopped(self.tick)
+        finally:
+            self.node.close()
+
+
+def traits_from_record_default() -> PatientTraits:
+    return PatientTraits(age_yr=38, height_cm=169, weight_kg=65, sex="F", ce50_ug_per_ml=4.92, gamma=2.69,
+                         e0_bis=93.0, emax_bis=87.5)
+
+
+def main(cfg: ControllerNodeConfig) -> None:
+    ControllerNode(cfg).run()

@@ -1,0 +1,75 @@
+"""BIS monitor device process: measures each patient state it receives (every `decimate`-th) and
+publishes a BisMeasurement. A re-sent patient state for a step already measured gets the same
+measurement again (noise is drawn once per step), so lockstep runs stay deterministic."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from devices.monitor.model import BandLimitedNoise, BisMonitor, ZeroNoise, disturbance_by_name
+from mcps import keys
+from mcps.messages import BisMeasurement, FaultInjection, PatientState
+from mcps.net import Node, ZenohOptions
+from mcps.sim import noise_rng
+
+log = logging.getLogger("mcps.monitor")
+
+
+@dataclass(frozen=True)
+class MonitorNodeConfig:
+    room: str = "or1"
+    dev_id: str = "monitor1"
+    dt_s: float = 1.0
+    decimate: int = 1
+    clock: str = "wall"
+    noise_seed: int | None = None
+    noise_stream: int = 0
+    noise_std_bis: float = 3.0
+    disturbance: str = "none"
+    net: ZenohOptions = ZenohOptions()
+
+
+class MonitorNode:
+    def __init__(self, cfg: MonitorNodeConfig) -> None:
+        self.cfg = cfg
+        noise = (ZeroNoise() if cfg.noise_seed is None else
+                 BandLimitedNoise(noise_rng(cfg.noise_seed, cfg.noise_stream), cfg.dt_s, cfg.noise_std_bis))
+        self.core = BisMonitor(noise, disturbance_by_name(cfg.disturbance))
+        self.node = Node("monitor", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s * cfg.decimate)
+        self.last: tuple[int, dict] | None = None
+        self.key = keys.bis(cfg.room, cfg.dev_id)
+        self.node.subscribe(keys.any_of(cfg.room, "patient", "state"), PatientState, self._on_state)
+        self.node.subscribe(keys.fault(cfg.room, "monitor", cfg.dev_id), FaultInjection, self._on_fault)
+        self.node.announce()
+
+    def _on_fault(self, key: str, f: FaultInjection) -> None:
+        if f.fault == "electrode-off":
+            self.core.electrode_off = f.active
+        elif f.fault == "artefact":
+            self.core.artefact = f.active
+        log.warning("simulated fault %s %s", f.fault, "on" if f.active else "off")
+
+    def _on_state(self, key: str, st: PatientState) -> None:
+        if st.step % self.cfg.decimate:
+            return
+        if self.last is not None and self.last[0] == st.step:
+            fields = self.last[1]  # a re-sent state: same reading
+        elif self.last is not None and st.step < self.last[0] and self.cfg.clock == "sim":
+            return  # an old state re-sent late
+        else:
+            r = self.core.measure(st.bis_true, st.t_s)
+            fields = dict(t_s=st.t_s, step=st.step, bis=r.bis, signal_quality_pct=r.signal_quality_pct, valid=r.valid)
+            self.last = (st.step, fields)
+        self.node.publish(self.key, BisMeasurement, **fields)
+        if st.end_of_case:
+            self.node.stop.set()
+
+    def run(self) -> None:
+        try:
+            self.node.run_until_stopped()
+        finally:
+            self.node.close()
+
+
+def main(cfg: MonitorNodeConfig) -> None:
+    MonitorNode(cfg).run()

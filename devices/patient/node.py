@@ -1,0 +1,120 @@
+"""Patient device process: the patient core on Zenoh.
+
+Publishes PatientState (simulation truth) and steps on the infusion the pump reports as delivered.
+sim clock: step k+1 only once the pump's status for step k has arrived (lockstep; the state is
+re-sent every 0.2 s while waiting, so late joiners catch up). wall clock: a timer at dt/speed
+uses the latest delivered rate (0 while no pump is present).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from devices.patient.model import PatientBatch, PatientTraits
+from mcps import keys
+from mcps.messages import PatientState, PumpStatus
+from mcps.net import Node, ZenohOptions
+
+log = logging.getLogger("mcps.patient")
+
+
+@dataclass(frozen=True)
+class PatientNodeConfig:
+    traits: PatientTraits
+    room: str = "or1"
+    dev_id: str = "patient1"
+    dt_s: float = 1.0
+    clock: str = "wall"
+    speed: float = 1.0
+    duration_s: float = 1200.0
+    net: ZenohOptions = ZenohOptions()
+    resend_s: float = 0.2
+
+
+def demographics(t: PatientTraits) -> dict[str, str]:
+    """What the patient record tells a controller: id and demographics (not the hidden PD)."""
+    return {"patient": t.id, "age_yr": repr(t.age_yr), "height_cm": repr(t.height_cm),
+            "weight_kg": repr(t.weight_kg), "sex": t.sex}
+
+
+class PatientNode:
+    def __init__(self, cfg: PatientNodeConfig) -> None:
+        self.cfg = cfg
+        self.core = PatientBatch((cfg.traits,), cfg.dt_s)
+        self.node = Node("patient", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s,
+                         {"detail": demographics(cfg.traits)})
+        self.k = 0
+        self.steps = int(round(cfg.duration_s / cfg.dt_s))
+        self.delivered: dict[int, float] = {}  # sim: step -> mg/s delivered over [k, k+1]
+        self.latest_rate = 0.0
+        self.pumps_alive: set[str] = set()
+        self.t0 = time.monotonic()
+        self.last_sent = 0.0
+        self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_pump)
+        self.node.watch_presence(keys.alive(cfg.room, "pump", "*"), self._on_presence)
+        self.node.announce()
+
+    def _on_presence(self, key: str, alive: bool) -> None:
+        (self.pumps_alive.add if alive else self.pumps_alive.discard)(key)
+        if not self.pumps_alive:
+            self.latest_rate = 0.0  # a pump that is gone delivers nothing
+
+    def _on_pump(self, key: str, st: PumpStatus) -> None:
+        self.latest_rate = st.delivered_mg_per_s
+        if self.cfg.clock == "sim" and st.step >= self.k:
+            self.delivered[st.step] = st.delivered_mg_per_s
+            self._advance_sim()
+
+    def _publish(self, end: bool = False) -> None:
+        x = self.core.x[0]
+        self.node.publish(keys.patient_state(self.cfg.room, self.cfg.dev_id), PatientState,
+                          t_s=self.k * self.cfg.dt_s, step=self.k, cp_ug_per_ml=float(max(x[0], 0.0)),
+                          ce_ug_per_ml=float(max(x[3], 0.0)), bis_true=float(self.core.bis()[0]), end_of_case=end)
+        self.last_sent = time.monotonic()
+
+    def _advance_sim(self) -> None:
+        while self.k in self.delivered and self.k < self.steps:
+            self.core.step(np.array([self.delivered.pop(self.k)]))
+            self.k += 1
+            self._publish(end=self.k >= self.steps)
+        if self.k >= self.steps:
+            self.node.stop.set()
+
+    def tick(self) -> float:
+        now = time.monotonic()
+        if self.cfg.clock == "sim":
+            if now - self.last_sent >= self.cfg.resend_s:
+                self._publish(end=self.k >= self.steps)
+            return self.cfg.resend_s
+        period = self.cfg.dt_s / self.cfg.speed
+        due = self.t0 + self.k * period
+        if now >= due:
+            if self.k > 0:
+                self.core.step(np.array([self.latest_rate]))
+            self._publish(end=self.k >= self.steps)
+            if self.k >= self.steps:
+                self.node.stop.set()
+            self.k += 1
+            return max(0.0, self.t0 + self.k * period - time.monotonic())
+        return due - now
+
+    def run(self) -> None:
+        try:
+            with self.node.lock:
+                self.t0 = time.monotonic()
+                if self.cfg.clock == "wall":
+                    self.k = 0
+                else:
+                    self._publish()
+            self.node.run_until_stopped(self.tick)
+            if self.k >= self.steps:
+                time.sleep(0.2)  # let the last state reach its subscribers before closing
+        finally:
+            self.node.close()
+
+
+def main(cfg: PatientNodeConfig) -> None:
+    PatientNode(cfg).run()

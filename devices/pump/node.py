@@ -1,0 +1,201 @@
+"""Infusion pump device process: the pump core behind the command gate, on Zenoh.
+
+Every command gets a PumpAnswer (accepted with the applied rate, or refused with the reason); every
+step a PumpStatus with what was delivered. sim clock: one step per command of the controlling
+controller for the current step. wall clock: a timer at dt/speed delivers, and a watchdog takes
+the pump to its safe state if the lease holder falls silent or its liveliness token disappears.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from devices.pump.model import DrugLibraryEntry, PumpCore, ml_per_h_to_mg_per_s
+from devices.pump.safety import CommandGate, SafetyConfig, Watchdog
+from mcps import keys
+from mcps.messages import FaultInjection, PumpAnswer, PumpCommand, PumpStatus
+from mcps.net import Node, ZenohOptions
+
+log = logging.getLogger("mcps.pump")
+
+ALARM_PRIORITY = {"rate-limit": "medium", "bolus-limit": "medium", "dose-limit": "high",
+                  "command-without-lease": "medium", "command-out-of-sequence": "low", "stale-command": "medium",
+                  "controller-silent": "high", "syringe-empty": "high", "occlusion": "high"}
+
+
+@dataclass(frozen=True)
+class PumpNodeConfig:
+    room: str = "or1"
+    dev_id: str = "pump1"
+    drug: DrugLibraryEntry = DrugLibraryEntry()
+    safety: SafetyConfig = SafetyConfig()
+    syringe_ml: float = 500.0
+    dt_s: float = 1.0
+    clock: str = "wall"
+    speed: float = 1.0
+    net: ZenohOptions = field(default_factory=ZenohOptions)
+
+
+class PumpNode:
+    def __init__(self, cfg: PumpNodeConfig) -> None:
+        self.cfg = cfg
+        self.core = PumpCore(cfg.drug, 1, cfg.syringe_ml)
+        self.gate = CommandGate(cfg.drug, cfg.safety)
+        self.watchdog = Watchdog(cfg.safety)
+        d = cfg.drug
+        self.node = Node("pump", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s, {
+            "drug": d.drug, "concentration_mg_per_ml": d.concentration_mg_per_ml,
+            "max_rate_ml_per_h": d.max_rate_ml_per_h, "max_bolus_ml": d.max_bolus_ml,
+            "detail": {"max_dose_mg_per_h": repr(d.max_dose_mg_per_h), "lease_s": repr(cfg.safety.lease_s),
+                       "watchdog_s": repr(cfg.safety.watchdog_s)}})
+        self.k = 0
+        self.t0 = time.monotonic()
+        self.last_status: dict | None = None
+        self.last_valid_s = 0.0
+        self.supervised = False
+        self.holder_present = True
+        self.alive_controllers: set[str] = set()
+        self.active_alarms: set[str] = set()
+        self.history: list[float] = []  # delivered mg/s per step, for controller takeover
+        self.held_rate = 0.0
+        self.status_key = keys.pump_status(cfg.room, cfg.dev_id)
+        self.answer_key = keys.pump_answer(cfg.room, cfg.dev_id)
+        self.node.subscribe(keys.pump_command(cfg.room, cfg.dev_id), PumpCommand, self._on_command)
+        self.node.subscribe(keys.fault(cfg.room, "pump", cfg.dev_id), FaultInjection, self._on_fault)
+        self.node.watch_presence(keys.alive(cfg.room, "controller", "*"), self._on_controller)
+        self.node.announce()
+
+    # -- time -----------------------------------------------------------------------------------
+    def now_s(self) -> float:
+        if self.cfg.clock == "sim":
+            return self.k * self.cfg.dt_s
+        return (time.monotonic() - self.t0) * self.cfg.speed
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def _on_controller(self, key: str, alive: bool) -> None:
+        dev = keys.parse(key)[2]
+        (self.alive_controllers.add if alive else self.alive_controllers.discard)(dev)
+        self.holder_present = (not self.gate.lease_holder) or self.gate.lease_holder in self.alive_controllers
+        if not alive and dev == self.gate.lease_holder and self.cfg.clock == "wall":
+            self._supervise()
+
+    def _on_fault(self, key: str, f: FaultInjection) -> None:
+        if f.fault == "occlusion":
+            self.core.occluded[:] = f.active
+            self._alarm("occlusion", "occlusion: no flow" if f.active else "occlusion cleared", f.active)
+        elif f.fault == "syringe-empty" and f.active:
+            self.core.remaining_ml[:] = 0.0
+
+    def _on_command(self, key: str, cmd: PumpCommand) -> None:
+        now = self.now_s()
+        if self.cfg.clock == "sim" and cmd.step < self.k:
+            if self.last_status is not None and cmd.step == self.k - 1:  # a re-sent command: re-send the outcome
+                self.node.publish(self.status_key, PumpStatus, **self.last_status)
+            return
+        age = max(0.0, (time.time_ns() - cmd.stamp_ns) / 1e9)
+        dec = self.gate.check(controller=cmd.controller_id, seq=cmd.seq, action=cmd.action,
+                              rate_ml_per_h=cmd.rate_ml_per_h, bolus_ml=cmd.bolus_ml,
+                              age_s=0.0 if self.cfg.clock == "sim" else age, ttl_s=cmd.ttl_s, now_s=now,
+                              step_ok=self.cfg.clock != "sim" or cmd.step == self.k)
+        if dec.accepted:
+            self.supervised = self.supervised or cmd.action != "release"
+            self.last_valid_s = now
+            self.holder_present = True
+            if self.watchdog.state != "running":
+                self._alarm("controller-silent", "lease holder back: supervision restored", False)
+            self.watchdog.state = "running"
+            if cmd.action == "rate":
+                self.core.set_rate(np.array([cmd.rate_ml_per_h]))
+            elif cmd.action == "bolus":
+                self.core.bolus(np.array([cmd.bolus_ml]))
+            elif cmd.action == "stop":
+                self.core.set_rate(np.array([0.0]))
+                self.core.bolus_remaining_ml[:] = 0.0
+            elif cmd.action == "release":
+                self.supervised = False
+            self.held_rate = float(self.core.rate_ml_per_h[0])
+        else:
+            log.warning("refused command %d from %s: %s", cmd.seq, cmd.controller_id, dec.reason)
+            if dec.alarm:
+                self._alarm(dec.alarm, f"refused command from {cmd.controller_id}: {dec.reason}", True, transient=True)
+        self.node.publish(self.answer_key, PumpAnswer, command_source=cmd.controller_id, command_seq=cmd.seq,
+                          t_s=now, step=cmd.step if self.cfg.clock == "sim" else -1, accepted=dec.accepted,
+                          applied_rate_ml_per_h=float(self.core.rate_ml_per_h[0]), reason=dec.reason)
+        # lockstep: the controlling controller's command for this step advances the pump one step
+        # (an unleased pump steps for whoever asked, so a refused first command does not stall it)
+        if self.cfg.clock == "sim" and cmd.step == self.k and self.gate.lease_holder in (cmd.controller_id, ""):
+            self._deliver()
+
+    # -- delivery -------------------------------------------------------------------------------
+    def _alarm(self, condition: str, text: str, active: bool, transient: bool = False) -> None:
+        if active and not transient and condition in self.active_alarms:
+            return
+        if not active and condition not in self.active_alarms and not transient:
+            return
+        if not transient:
+            (self.active_alarms.add if active else self.active_alarms.discard)(condition)
+        self.node.raise_alarm(f"{self.cfg.dev_id}.{condition}", ALARM_PRIORITY.get(condition, "medium"),
+                              condition, text, self.now_s(), active)
+
+    def _supervise(self) -> None:
+        now = self.now_s()
+        if self.supervised and self.gate.lease_holder and now - self.gate.lease_renewed_s > self.cfg.safety.lease_s:
+            pass  # the lease expires by time inside the gate
+        state = self.watchdog.update(now, self.last_valid_s, self.holder_present, self.supervised)
+        if state == "safe-hold" and "controller-silent" not in self.active_alarms:
+            self._alarm("controller-silent", f"lease holder {self.gate.lease_holder or '?'} silent: holding "
+                        f"{self.held_rate:.1f} mL/h for at most {self.cfg.safety.hold_s:.0f} s", True)
+            self.core.bolus_remaining_ml[:] = 0.0
+            self.core.set_rate(np.array([min(self.held_rate, self.cfg.drug.max_rate_ml_per_h)]))
+        elif state == "fallback" and self.core.rate_ml_per_h[0] != self.cfg.safety.fallback_rate_ml_per_h:
+            log.warning("watchdog: fallback rate %.1f mL/h", self.cfg.safety.fallback_rate_ml_per_h)
+            self.core.set_rate(np.array([self.cfg.safety.fallback_rate_ml_per_h]))
+            self.gate.expire()  # the silent controller loses the lease; a standby may take over
+
+    def _deliver(self) -> None:
+        now = self.now_s()
+        mg = float(self.core.step(self.cfg.dt_s)[0])
+        rate = mg / self.cfg.dt_s
+        self.history.append(rate)
+        if not self.gate.record_delivery(now, mg):
+            self.core.set_rate(np.array([0.0]))
+            self._alarm("dose-limit", "maximum dose per hour reached: infusion stopped", True)
+        if self.core.syringe_empty[0]:
+            self._alarm("syringe-empty", "syringe empty", True)
+        if self.watchdog.state in ("safe-hold", "fallback"):
+            state = self.watchdog.state
+        elif self.active_alarms & {"occlusion", "syringe-empty", "dose-limit"}:
+            state = "alarm"
+        else:
+            state = "infusing" if rate > 0 else "idle"
+        self.last_status = dict(
+            t_s=now, step=self.k if self.cfg.clock == "sim" else -1, state=state,
+            rate_ml_per_h=float(self.core.rate_ml_per_h[0]), delivered_mg_per_s=rate,
+            infused_ml=float(self.core.infused_ml[0]), infused_mg=float(self.core.infused_mg[0]),
+            remaining_ml=float(max(self.core.remaining_ml[0], 0.0)),
+            bolus_remaining_ml=float(self.core.bolus_remaining_ml[0]),
+            lease_holder=self.gate.lease_holder, alarms=sorted(self.active_alarms))
+        self.k += 1
+        self.node.publish(self.status_key, PumpStatus, **self.last_status)
+
+    def tick(self) -> float:
+        if self.cfg.clock == "sim":
+            return 0.5
+        self._supervise()
+        self._deliver()
+        period = self.cfg.dt_s / self.cfg.speed
+        return max(0.0, self.t0 + self.k * period - time.monotonic())
+
+    def run(self) -> None:
+        try:
+            self.t0 = time.monotonic()
+            self.node.run_until_stopped(self.tick)
+        finally:
+            self.node.close()
+
+
+def main(cfg: PumpNodeConfig) -> None:
+    PumpNode(cfg).run()

@@ -1,0 +1,3 @@
+from mcps.cli import app
+
+app(prog_name="mcps")

@@ -1,0 +1,1 @@
+from mcps.cli import app  # placeholder until the simulation commands land

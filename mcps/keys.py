@@ -1,0 +1,107 @@
+"""Every Zenoh key expression of the system, built in one place.
+
+Shape: `<prefix>/<room>/<kind>/<id>/<signal>`. The room (operating room / bed) keeps several cases
+on one Zenoh network apart. Only subscribers use wildcards.
+"""
+from __future__ import annotations
+
+import re
+
+PREFIX = "mcps"
+KINDS = ("patient", "monitor", "pump", "controller", "recorder", "operator")
+_SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+class InvalidKey(ValueError):
+    """A room, kind or id that cannot be a key segment."""
+
+
+def _seg(what: str, value: str) -> str:
+    if not _SEGMENT.match(value or ""):
+        raise InvalidKey(f"invalid {what} {value!r}: use 1-64 of A-Z a-z 0-9 _ . -")
+    return value
+
+
+def _key(room: str, kind: str, dev: str, signal: str) -> str:
+    if kind not in KINDS and kind != "*":
+        raise InvalidKey(f"unknown device kind {kind!r}")
+    r = room if room in ("*",) else _seg("room", room)
+    d = dev if dev in ("*",) else _seg("device id", dev)
+    return f"{PREFIX}/{r}/{kind}/{d}/{signal}"
+
+
+def patient_state(room: str, dev: str) -> str:
+    return _key(room, "patient", dev, "state")
+
+
+def bis(room: str, dev: str) -> str:
+    return _key(room, "monitor", dev, "bis")
+
+
+def pump_command(room: str, pump: str) -> str:
+    return _key(room, "pump", pump, "command")
+
+
+def pump_answer(room: str, pump: str) -> str:
+    return _key(room, "pump", pump, "answer")
+
+
+def pump_status(room: str, pump: str) -> str:
+    return _key(room, "pump", pump, "status")
+
+
+def controller_state(room: str, dev: str) -> str:
+    return _key(room, "controller", dev, "state")
+
+
+def alarm(room: str, kind: str, dev: str) -> str:
+    return _key(room, kind, dev, "alarm")
+
+
+def operator_command(room: str, dev: str) -> str:
+    return _key(room, "operator", dev, "command")
+
+
+def recorder_event(room: str, dev: str) -> str:
+    return _key(room, "recorder", dev, "event")
+
+
+def fault(room: str, kind: str, dev: str) -> str:
+    """Simulated-fault injection for tests (FaultInjection messages)."""
+    return _key(room, kind, dev, "fault")
+
+
+def info(room: str, kind: str, dev: str) -> str:
+    """Queryable that answers with the device's DeviceInfo."""
+    return _key(room, kind, dev, "info")
+
+
+def alive(room: str, kind: str, dev: str) -> str:
+    """Liveliness token of a device."""
+    return _key(room, kind, dev, "alive")
+
+
+def pump_history(room: str, pump: str) -> str:
+    """Queryable answering the pump's delivered-infusion history (for controller takeover)."""
+    return _key(room, "pump", pump, "history")
+
+
+# Subscriber-side wildcards
+def any_alive(room: str = "*") -> str:
+    return f"{PREFIX}/{room if room == '*' else _seg('room', room)}/*/*/alive"
+
+
+def room_all(room: str = "*") -> str:
+    return f"{PREFIX}/{room if room == '*' else _seg('room', room)}/**"
+
+
+def any_of(room: str, kind: str, signal: str) -> str:
+    return _key(room, kind, "*", signal)
+
+
+def parse(key: str) -> tuple[str, str, str, str]:
+    """(room, kind, id, signal) of a concrete key; InvalidKey if it is not one of ours."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != PREFIX or parts[2] not in KINDS:
+        raise InvalidKey(f"not an mcps key: {key!r}")
+    return parts[1], parts[2], parts[3], parts[4]

@@ -1,0 +1,224 @@
+"""Typed messages of the device network; `schemas/*.json` are generated from these (`mcps schemas`).
+
+Every message carries its schema name and version in the `schema` tag, the sender's id, its own
+sequence number (per publisher, from 0, for gap detection) and the sender's wall-clock time in ns.
+Units are in the field names. Decoding validates types, ranges and unknown fields; a message that
+fails is refused with `MessageError` and never acted on.
+"""
+from __future__ import annotations
+
+from typing import Annotated, Literal, Union
+
+import msgspec
+from msgspec import Meta
+
+SCHEMA_VERSION = 1
+
+Bis = Annotated[float, Meta(ge=0.0, le=100.0, description="Bispectral index, 0 (isoelectric) to 100 (awake)")]
+Conc = Annotated[float, Meta(ge=0.0, le=1000.0, description="concentration in ug/mL (= mg/L)")]
+RateMlH = Annotated[float, Meta(ge=0.0, le=100000.0, description="infusion rate in mL/h")]
+RateMgS = Annotated[float, Meta(ge=0.0, le=1000.0, description="drug rate in mg/s")]
+Volume = Annotated[float, Meta(ge=0.0, le=100000.0, description="volume in mL")]
+Dose = Annotated[float, Meta(ge=0.0, le=1.0e7, description="drug mass in mg")]
+TimeS = Annotated[float, Meta(ge=0.0, le=1.0e9, description="case time in seconds since the case started")]
+Step = Annotated[int, Meta(ge=-1, le=1 << 40, description="simulation step index (sim clock); -1 when not stepped")]
+Seq = Annotated[int, Meta(ge=0, le=1 << 62, description="the publisher's own message counter, from 0")]
+StampNs = Annotated[int, Meta(ge=0, description="sender's wall-clock time, ns since the Unix epoch")]
+Id = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$", description="identifier")]
+Text = Annotated[str, Meta(max_length=2000)]
+Signed = Annotated[float, Meta(ge=-1000.0, le=1000.0)]
+
+
+class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="schema"):
+    source: Id
+    seq: Seq
+    stamp_ns: StampNs
+
+
+def _tag(name: str) -> str:
+    return f"mcps.{name}/{SCHEMA_VERSION}"
+
+
+class DeviceInfo(Message, tag=_tag("DeviceInfo")):
+    """Who a device is and what it can do; answered to queries on its info key."""
+
+    kind: Literal["patient", "monitor", "pump", "controller", "recorder"]
+    room: Id
+    software_version: Annotated[str, Meta(max_length=64)]
+    clock: Literal["wall", "sim"]
+    dt_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="sample period in seconds")]
+    schema_versions: dict[str, int]
+    drug: Annotated[str, Meta(max_length=64)] = ""
+    concentration_mg_per_ml: Annotated[float, Meta(ge=0.0, le=1000.0)] = 0.0
+    max_rate_ml_per_h: RateMlH = 0.0
+    max_bolus_ml: Volume = 0.0
+    detail: dict[str, str] = {}
+
+
+class PatientState(Message, tag=_tag("PatientState")):
+    """Simulation truth from the virtual patient (not a measurement): concentrations and true BIS."""
+
+    t_s: TimeS
+    step: Step
+    cp_ug_per_ml: Conc
+    ce_ug_per_ml: Conc
+    bis_true: Bis
+    simulation_truth: bool = True
+    end_of_case: bool = False
+
+
+class BisMeasurement(Message, tag=_tag("BisMeasurement")):
+    """A BIS monitor reading; `valid` is false on electrode-off or artefact (signal quality < 50 %)."""
+
+    t_s: TimeS
+    step: Step
+    bis: Bis
+    signal_quality_pct: Annotated[float, Meta(ge=0.0, le=100.0)]
+    valid: bool
+
+
+class PumpCommand(Message, tag=_tag("PumpCommand")):
+    """A controller's command to a pump: set a rate, give a bolus, or stop. Acknowledged by PumpAnswer."""
+
+    controller_id: Id
+    t_s: TimeS
+    step: Step
+    action: Literal["rate", "bolus", "stop", "release"]
+    rate_ml_per_h: RateMlH = 0.0
+    bolus_ml: Volume = 0.0
+    ttl_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="refused if older than this")] = 5.0
+
+
+class PumpAnswer(Message, tag=_tag("PumpAnswer")):
+    """The pump's answer to one command: accepted with the applied rate, or refused with a reason."""
+
+    command_source: Id
+    command_seq: Seq
+    t_s: TimeS
+    step: Step
+    accepted: bool
+    applied_rate_ml_per_h: RateMlH
+    reason: Text = ""
+
+
+class PumpStatus(Message, tag=_tag("PumpStatus")):
+    """What the pump is delivering and has delivered; `delivered_mg_per_s` is the average over the step."""
+
+    t_s: TimeS
+    step: Step
+    state: Literal["idle", "infusing", "safe-hold", "fallback", "stopped", "alarm"]
+    rate_ml_per_h: RateMlH
+    delivered_mg_per_s: RateMgS
+    infused_ml: Volume
+    infused_mg: Dose
+    remaining_ml: Volume
+    bolus_remaining_ml: Volume
+    lease_holder: Annotated[str, Meta(max_length=64)]
+    alarms: list[Annotated[str, Meta(max_length=64)]]
+
+
+class ControllerState(Message, tag=_tag("ControllerState")):
+    """The controller's internal signals at one sample (seed Fig. 8)."""
+
+    t_s: TimeS
+    step: Step
+    algorithm: Id
+    mode: Id
+    target_bis: Bis
+    requested_rate_mg_per_s: RateMgS
+    target_ce_ug_per_ml: Annotated[float | None, Meta(description="model target Ce, ug/mL")] = None
+    model_ce_ug_per_ml: Annotated[float | None, Meta(description="internal-model Ce, ug/mL")] = None
+    innovation_ug_per_ml: Annotated[float | None, Meta(description="filtered innovation i(t), ug/mL")] = None
+
+
+class Alarm(Message, tag=_tag("Alarm")):
+    """An alarm condition (IEC 60601-1-8 priorities); active=false when it ends or is acknowledged."""
+
+    t_s: TimeS
+    alarm_id: Id
+    priority: Literal["low", "medium", "high"]
+    condition: Id
+    text: Text
+    active: bool = True
+    acknowledged: bool = False
+
+
+class OperatorCommand(Message, tag=_tag("OperatorCommand")):
+    """The anaesthetist's hand: target BIS, manual bolus, pause/resume, algorithm switch, alarm ack."""
+
+    action: Literal["set-target-bis", "bolus", "pause", "resume", "switch-algorithm", "ack-alarm", "set-target-ce"]
+    value: Annotated[float, Meta(ge=0.0, le=1000.0)] = 0.0
+    algorithm: Annotated[str, Meta(max_length=64)] = ""
+    alarm_id: Annotated[str, Meta(max_length=64)] = ""
+
+
+class FaultInjection(Message, tag=_tag("FaultInjection")):
+    """A simulated device fault for testing (never sent in a clinical deployment)."""
+
+    fault: Literal["electrode-off", "artefact", "occlusion", "syringe-empty"]
+    active: bool
+
+
+class RecorderEvent(Message, tag=_tag("RecorderEvent")):
+    """What the recorder saw that is not a sample: presence changes, gaps, invalid messages."""
+
+    kind: Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started"]
+    key: Annotated[str, Meta(max_length=512)]
+    detail: Text = ""
+    missing_from_seq: int = -1
+    missing_count: int = 0
+
+
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    DeviceInfo, PatientState, BisMeasurement, PumpCommand, PumpAnswer, PumpStatus, ControllerState,
+    Alarm, OperatorCommand, FaultInjection, RecorderEvent,
+)
+AnyMessage = Union[DeviceInfo, PatientState, BisMeasurement, PumpCommand, PumpAnswer, PumpStatus,
+                   ControllerState, Alarm, OperatorCommand, FaultInjection, RecorderEvent]
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected type."""
+
+    def __init__(self, key: str, reason: str) -> None:
+        self.key, self.reason = key, reason
+        super().__init__(f"refused message on {key}: {reason}")
+
+
+_encoder = msgspec.json.Encoder()
+_any = msgspec.json.Decoder(AnyMessage)
+_decoders: dict[type, msgspec.json.Decoder] = {t: msgspec.json.Decoder(t) for t in MESSAGE_TYPES}
+
+MAX_PAYLOAD_BYTES = 64 * 1024
+
+
+def schema_name(t: type[Message]) -> str:
+    return t.__struct_config__.tag
+
+
+def encode(msg: Message) -> bytes:
+    return _encoder.encode(msg)
+
+
+def decode(payload: bytes, expected: type[Message] | None = None, key: str = "?") -> Message:
+    """Decode and validate; raises MessageError naming the key and the reason."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError(key, f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        return (_decoders[expected] if expected else _any).decode(payload)
+    except (msgspec.ValidationError, msgspec.DecodeError) as e:
+        raise MessageError(key, str(e)) from None
+
+
+def json_schema(t: type[Message]) -> dict:
+    """The JSON Schema of one message type, as written to schemas/<Name>.json and into MCAP."""
+    s = msgspec.json.schema(t)
+    name = t.__name__
+    out = {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": f"{schema_name(t)}",
+           "title": name, "description": (t.__doc__ or "").strip()}
+    out.update(s)
+    return out
+
+
+def schema_versions() -> dict[str, int]:
+    return {t.__name__: SCHEMA_VERSION for t in MESSAGE_TYPES}

@@ -1,0 +1,226 @@
+"""Zenoh sessions and the thin node scaffold every device process shares.
+
+Default (embedded): peers on loopback, multicast scouting off, no router. A process started with no
+endpoints listens on tcp/127.0.0.1:7447 if it is free, else on a free port while connecting to 7447;
+Zenoh's gossip then meshes the peers directly. `--connect/--listen/--mode/--config` follow zenoh's
+own examples for deployments across hosts.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import zenoh
+
+from mcps import __version__, keys
+from mcps.messages import Alarm, DeviceInfo, Message, MessageError, decode, encode, schema_versions
+
+log = logging.getLogger("mcps")
+
+DEFAULT_PORT = 7447
+
+
+class NetError(RuntimeError):
+    """A Zenoh configuration or session that cannot be used."""
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a process joins the Zenoh network (zenoh's usual options)."""
+
+    mode: str = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast: bool = False
+    lease_ms: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise NetError(f"unknown zenoh mode {self.mode!r}: use peer, client or router")
+
+    def to_args(self) -> list[str]:
+        """Command-line form, to hand the same network to a child process."""
+        out = ["--mode", self.mode]
+        for c in self.connect:
+            out += ["--connect", c]
+        for lst in self.listen:
+            out += ["--listen", lst]
+        if self.config_file:
+            out += ["--config", self.config_file]
+        return out
+
+
+def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -> zenoh.Config:
+    if opts.config_file:
+        path = Path(opts.config_file)
+        if not path.exists():
+            raise NetError(f"zenoh config file not found: {path}")
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as e:
+            raise NetError(f"invalid zenoh config {path}: {e}") from None
+    else:
+        conf = zenoh.Config()
+    try:
+        conf.insert_json5("mode", json.dumps(opts.mode))
+        if not opts.config_file:
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast))
+            conf.insert_json5("scouting/delay", "0")
+            conf.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}")
+        listen = listen_override if listen_override is not None else list(opts.listen)
+        if listen or not opts.config_file:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if opts.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+        if opts.lease_ms:
+            conf.insert_json5("transport/link/tx/lease", str(int(opts.lease_ms)))
+    except zenoh.ZError as e:
+        raise NetError(f"invalid zenoh option: {e}") from None
+    return conf
+
+
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open a session; with no endpoints given, the embedded loopback default (see module doc)."""
+    if opts.connect or opts.listen or opts.config_file or opts.multicast:
+        try:
+            return zenoh.open(zenoh_config(opts))
+        except zenoh.ZError as e:
+            raise NetError(f"cannot open zenoh session: {e}") from None
+    hub = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+    try:
+        return zenoh.open(zenoh_config(opts, [hub]))
+    except zenoh.ZError:
+        opts2 = ZenohOptions(opts.mode, (hub,), ("tcp/127.0.0.1:0",), None, False, opts.lease_ms)
+        return zenoh.open(zenoh_config(opts2))
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM set `stop`, so the node closes its session and exits."""
+    def handler(signum, frame):  # noqa: ARG001
+        stop.set()
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+@dataclass
+class Node:
+    """One device's presence on Zenoh: session, liveliness token, info queryable, numbered publishers,
+    validating subscribers and alarms. Handlers run under one lock, so a node's logic is sequential."""
+
+    kind: str
+    dev_id: str
+    room: str
+    net: ZenohOptions
+    clock: str = "wall"
+    dt_s: float = 1.0
+    info_fields: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        keys.info(self.room, self.kind, self.dev_id)  # validates room and id
+        self.lock = threading.RLock()
+        self.stop = threading.Event()
+        self.session = open_session(self.net)
+        self._seq: dict[str, int] = {}
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._subs: list = []
+        self.refused = 0
+        self._info_q = self.session.declare_queryable(keys.info(self.room, self.kind, self.dev_id), self._on_info)
+        self._token = None
+
+    # -- presence -------------------------------------------------------------------------------
+    def announce(self) -> None:
+        """Declare the liveliness token (after the subscribers, so peers see a ready device)."""
+        self._token = self.session.liveliness().declare_token(keys.alive(self.room, self.kind, self.dev_id))
+
+    def info(self) -> DeviceInfo:
+        return DeviceInfo(source=self.dev_id, seq=0, stamp_ns=time.time_ns(), kind=self.kind, room=self.room,
+                          software_version=__version__, clock=self.clock, dt_s=self.dt_s,
+                          schema_versions=schema_versions(), **self.info_fields)
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, encode(self.info()))
+
+    # -- publishing -----------------------------------------------------------------------------
+    def publish(self, key: str, msg_type: type[Message], **fields) -> Message:
+        with self.lock:
+            seq = self._seq.get(key, 0)
+            self._seq[key] = seq + 1
+            msg = msg_type(source=self.dev_id, seq=seq, stamp_ns=time.time_ns(), **fields)
+            pub = self._pubs.get(key)
+            if pub is None:
+                pub = self._pubs[key] = self.session.declare_publisher(
+                    key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK,
+                    express=True)
+            pub.put(encode(msg))
+            return msg
+
+    def raise_alarm(self, alarm_id: str, priority: str, condition: str, text: str, t_s: float,
+                    active: bool = True) -> None:
+        (log.warning if active else log.info)("alarm %s [%s] %s: %s", alarm_id, priority, condition, text)
+        self.publish(keys.alarm(self.room, self.kind, self.dev_id), Alarm, t_s=max(0.0, t_s), alarm_id=alarm_id,
+                     priority=priority, condition=condition, text=text[:2000], active=active)
+
+    # -- subscribing ----------------------------------------------------------------------------
+    def subscribe(self, key_expr: str, msg_type: type[Message], handler: Callable[[str, Message], None]) -> None:
+        """Decode and validate every sample; a bad one is logged with its key and reason, never handled."""
+        def cb(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            try:
+                msg = decode(sample.payload.to_bytes(), msg_type, key)
+            except MessageError as e:
+                self.refused += 1
+                log.warning("%s", e)
+                return
+            with self.lock:
+                if self.stop.is_set():
+                    return
+                try:
+                    handler(key, msg)
+                except Exception:  # a handler bug must not kill the zenoh callback thread silently
+                    log.exception("handler failed on %s", key)
+                    self.stop.set()
+        self._subs.append(self.session.declare_subscriber(key_expr, cb))
+
+    def watch_presence(self, key_expr: str, handler: Callable[[str, bool], None]) -> None:
+        """handler(key, alive) for every liveliness token matching key_expr (existing ones too)."""
+        def cb(sample: zenoh.Sample) -> None:
+            with self.lock:
+                if not self.stop.is_set():
+                    handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
+
+    def query_info(self, room: str, kind: str, dev: str, timeout_s: float = 2.0) -> DeviceInfo | None:
+        key = keys.info(room, kind, dev)
+        for r in self.session.get(key, timeout=timeout_s):
+            if r.ok is not None:
+                try:
+                    return decode(r.ok.payload.to_bytes(), DeviceInfo, key)
+                except MessageError as e:
+                    log.warning("%s", e)
+        return None
+
+    # -- life cycle -----------------------------------------------------------------------------
+    def run_until_stopped(self, tick: Callable[[], float | None] | None = None) -> None:
+        """Block until SIGINT/SIGTERM or self.stop; `tick()` returns seconds to wait before the next call."""
+        install_stop_handlers(self.stop)
+        wait = 0.1
+        while not self.stop.is_set():
+            if tick is not None:
+                with self.lock:
+                    w = tick()
+                wait = 0.1 if w is None else max(0.0, w)
+            self.stop.wait(wait)
+
+    def close(self) -> None:
+        self.stop.set()
+        try:
+            self.session.close()
+        except zenoh.ZError:  # already closed
+            pass

@@ -1,0 +1,69 @@
+"""`mcps cmd`: one operator command, published for the room's controller (or a simulated fault)."""
+from __future__ import annotations
+
+import time
+
+from mcps import keys
+from mcps.messages import FaultInjection, OperatorCommand, encode
+from mcps.net import ZenohOptions, open_session
+
+ACTIONS = ("set-target-bis", "set-target-ce", "bolus", "pause", "resume", "switch-algorithm", "ack-alarm", "fault")
+
+
+class OperatorError(ValueError):
+    pass
+
+
+def build(action: str, args: list[str], dev_id: str) -> tuple[str, object]:
+    """(signal kind, message) for an action and its arguments; OperatorError on bad input."""
+    now = time.time_ns()
+    if action not in ACTIONS:
+        raise OperatorError(f"unknown action {action!r}; use one of {', '.join(ACTIONS)}")
+    if action == "fault":
+        if len(args) != 3 or args[2] not in ("on", "off") or "/" not in args[0]:
+            raise OperatorError("usage: mcps cmd fault KIND/ID FAULT on|off (e.g. monitor/monitor1 electrode-off on)")
+        if args[1] not in ("electrode-off", "artefact", "occlusion", "syringe-empty"):
+            raise OperatorError(f"unknown fault {args[1]!r}")
+        return args[0], FaultInjection(source=dev_id, seq=now, stamp_ns=now, fault=args[1], active=args[2] == "on")
+    fields: dict = {}
+    if action in ("set-target-bis", "set-target-ce", "bolus"):
+        if len(args) != 1:
+            raise OperatorError(f"{action} needs one number")
+        try:
+            value = float(args[0])
+        except ValueError:
+            raise OperatorError(f"{action}: {args[0]!r} is not a number") from None
+        lim = {"set-target-bis": (1, 99), "set-target-ce": (0, 15), "bolus": (0, 500)}[action]
+        if not lim[0] <= value <= lim[1]:
+            raise OperatorError(f"{action}: {value} outside {lim[0]}-{lim[1]}")
+        fields["value"] = value
+    elif action == "switch-algorithm":
+        from controller.base import available
+        if len(args) != 1 or args[0] not in available():
+            raise OperatorError(f"switch-algorithm needs one of {', '.join(available())}")
+        fields["algorithm"] = args[0]
+    elif action == "ack-alarm":
+        if len(args) != 1:
+            raise OperatorError("ack-alarm needs an alarm id")
+        fields["alarm_id"] = args[0]
+    return "operator", OperatorCommand(source=dev_id, seq=now, stamp_ns=now, action=action, **fields)
+
+
+def send(action: str, args: list[str], room: str, dev_id: str, net: ZenohOptions) -> None:
+    target, msg = build(action, args, dev_id)
+    if target == "operator":
+        key = keys.operator_command(room, dev_id)
+    else:
+        kind, dev = target.split("/", 1)
+        key = keys.fault(room, kind, dev)
+    s = open_session(net)
+    try:
+        # wait briefly for a subscriber so the command is not lost on a fresh session
+        pub = s.declare_publisher(key)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and not pub.matching_status.matching:
+            time.sleep(0.01)
+        pub.put(encode(msg))
+        time.sleep(0.05)
+    finally:
+        s.close()

@@ -18,7 +18,7 @@ class EffectSiteTargeting:
     patients: tuple[PatientTraits, ...]
     dt_s: float
     max_rate_mg_per_s: float
-    horizon_s: float = 480.0
+    horizon_s: float = 240.0  # 2.6x the latest binding point seen (92 s) in 13 x 1 h, noise + Struys
     grid_s: float = 4.0
 
     def __post_init__(self) -> None:

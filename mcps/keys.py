@@ -99,6 +99,32 @@ def any_of(room: str, kind: str, signal: str) -> str:
     return _key(room, kind, "*", signal)
 
 
+SIGNAL_TYPES = {
+    ("patient", "state"): "PatientState", ("monitor", "bis"): "BisMeasurement", ("pump", "command"): "PumpCommand",
+    ("pump", "answer"): "PumpAnswer", ("pump", "status"): "PumpStatus", ("controller", "state"): "ControllerState",
+    ("operator", "command"): "OperatorCommand", ("recorder", "event"): "RecorderEvent",
+}
+
+
+def message_type_name(key: str) -> str | None:
+    """Name of the message type carried on a concrete key (None: not a data key of ours)."""
+    try:
+        _, kind, _, signal = parse(key)
+    except InvalidKey:
+        return None
+    if signal == "alarm":
+        return "Alarm"
+    if signal == "fault":
+        return "FaultInjection"
+    return SIGNAL_TYPES.get((kind, signal))
+
+
+def with_room(key: str, room: str) -> str:
+    """The same key in another room (replay into a room that does not collide with a live case)."""
+    _, kind, dev, signal = parse(key)
+    return _key(room, kind, dev, signal)
+
+
 def parse(key: str) -> tuple[str, str, str, str]:
     """(room, kind, id, signal) of a concrete key; InvalidKey if it is not one of ours."""
     parts = key.split("/")

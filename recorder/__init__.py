@@ -1,0 +1,1 @@
+"""Session recorder and the tools on recordings: info, replay, audit, recover, view."""

@@ -1,0 +1,150 @@
+"""Reading recordings: tolerant of a missing summary (crash), with clear errors for bad files."""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecordingError(ValueError):
+    """A file that is not a readable MCAP recording."""
+
+    def __init__(self, path: Path, why: str) -> None:
+        super().__init__(f"{path}: {why}")
+
+
+@dataclass(frozen=True)
+class Rec:
+    topic: str
+    encoding: str
+    schema_name: str
+    log_time: int
+    publish_time: int
+    sequence: int
+    data: bytes
+    channel_metadata: dict
+
+
+@dataclass
+class Recording:
+    path: Path
+    messages: list[Rec]
+    metadata: list[tuple[str, dict]]
+    attachments: list[tuple[str, str, bytes]]
+    complete: bool  # False: summary missing (recovered from a crash) or truncated
+
+    def of_type(self, type_name: str) -> list[Rec]:
+        return [m for m in self.messages if m.channel_metadata.get("type") == type_name and m.encoding == "json"]
+
+    def meta(self, name: str) -> dict:
+        for n, d in self.metadata:
+            if n == name:
+                return d
+        return {}
+
+
+def check_magic(path: Path) -> None:
+    if not path.exists():
+        raise RecordingError(path, "no such file")
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head != MAGIC:
+        raise RecordingError(path, "not an MCAP file (bad magic bytes)")
+
+
+def stream_records(path: Path) -> Iterator[object]:
+    """Every complete record, in file order; stops quietly at a truncated tail."""
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                yield rec
+        except (McapError, struct.error, EOFError, ValueError):
+            return
+
+
+def load(path: str | Path) -> Recording:
+    """Read a recording whole; a file without its summary (recorder killed) is read up to its last chunk."""
+    path = Path(path)
+    check_magic(path)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    msgs: list[Rec] = []
+    meta: list[tuple[str, dict]] = []
+    atts: list[tuple[str, str, bytes]] = []
+    complete = False
+    try:
+        with open(path, "rb") as f:
+            r = make_reader(f)
+            r.get_summary()
+            for schema, channel, m in r.iter_messages(log_time_order=False):
+                msgs.append(Rec(channel.topic, channel.message_encoding, schema.name if schema else "", m.log_time,
+                                m.publish_time, m.sequence, m.data, dict(channel.metadata)))
+            meta = [(x.name, dict(x.metadata)) for x in r.iter_metadata()]
+            atts = [(a.name, a.media_type, a.data) for a in r.iter_attachments()]
+            complete = True
+    except (McapError, struct.error, EOFError, ValueError, KeyError):
+        msgs, meta, atts = [], [], []
+        for rec in stream_records(path):
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                ch = channels.get(rec.channel_id)
+                if ch is None:
+                    continue
+                sc = schemas.get(ch.schema_id)
+                msgs.append(Rec(ch.topic, ch.message_encoding, sc.name if sc else "", rec.log_time, rec.publish_time,
+                                rec.sequence, rec.data, dict(ch.metadata)))
+            elif isinstance(rec, Metadata):
+                meta.append((rec.name, dict(rec.metadata)))
+            elif isinstance(rec, Attachment):
+                atts.append((rec.name, rec.media_type, rec.data))
+    if not msgs and not meta:
+        raise RecordingError(path, "no readable records (empty, corrupted or truncated before the first chunk)")
+    msgs.sort(key=lambda m: m.log_time)
+    return Recording(path, msgs, meta, atts, complete)
+
+
+def recover(src: str | Path, dst: str | Path) -> tuple[int, bool]:
+    """Rewrite every readable message of `src` into a valid, finished MCAP file `dst`."""
+    from mcap.writer import CompressionType, Writer
+    rec = load(src)
+    with open(dst, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="anesthesia-mcps recover")
+        schema_ids: dict[str, int] = {}
+        chan_ids: dict[tuple, int] = {}
+        schema_data: dict[str, bytes] = {}
+        for s in _schemas(Path(src)):
+            schema_data[s.name] = s.data
+        for name, data in rec.metadata:
+            w.add_metadata(name, data)
+        for name, media, data in rec.attachments:
+            w.add_attachment(create_time=0, log_time=0, name=name, media_type=media, data=data)
+        for m in rec.messages:
+            ck = (m.topic, m.encoding, m.schema_name)
+            cid = chan_ids.get(ck)
+            if cid is None:
+                sid = 0
+                if m.schema_name:
+                    sid = schema_ids.get(m.schema_name)
+                    if sid is None:
+                        sid = schema_ids[m.schema_name] = w.register_schema(m.schema_name, "jsonschema",
+                                                                              schema_data.get(m.schema_name, b"{}"))
+                cid = chan_ids[ck] = w.register_channel(m.topic, m.encoding, sid, m.channel_metadata)
+            w.add_message(cid, m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    return len(rec.messages), rec.complete
+
+
+def _schemas(path: Path) -> list[Schema]:
+    return [r for r in stream_records(path) if isinstance(r, Schema)]

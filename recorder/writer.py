@@ -1,0 +1,251 @@
+"""The session recorder: every key of a room into one MCAP file, nothing lost.
+
+Modelled on mcap's own high-level writers: schema and channel registered lazily per key (JSON
+Schema of the key's message type, `json` message encoding), payload bytes exactly as they
+travelled, integer-ns `log_time` (received) beside `publish_time` (the sender's stamp), `sequence`
+= the publisher's own counter. Gaps in a publisher's sequence, devices joining and leaving, and
+messages that fail validation (raw bytes kept on an `application/octet-stream` channel marked
+invalid) are recorded as RecorderEvents. Chunks are flushed at least every `flush_s`, so a
+recorder killed with SIGKILL leaves a file whose older messages `mcps recover` reads back.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+from mcap.writer import CompressionType, Writer
+
+from mcps import __version__, keys
+from mcps.messages import (MESSAGE_TYPES, DeviceInfo, MessageError, RecorderEvent, decode, encode, json_schema,
+                           schema_name)
+from mcps.net import Node, ZenohOptions, install_stop_handlers
+
+log = logging.getLogger("mcps.recorder")
+
+TYPES = {t.__name__: t for t in MESSAGE_TYPES}
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    out: Path
+    room: str = "or1"           # "*" records every room
+    dev_id: str = "recorder1"
+    flush_s: float = 0.5
+    chunk_size: int = 1 << 20
+    compression: str = "zstd"
+    split_s: float | None = None
+    split_bytes: int | None = None
+    case_config: str = "{}"
+    net: ZenohOptions = field(default_factory=ZenohOptions)
+
+
+class McapSession:
+    """One MCAP file (or a split series), written from one thread."""
+
+    def __init__(self, cfg: RecorderConfig) -> None:
+        self.cfg = cfg
+        self.part = 0
+        self.paths: list[Path] = []
+        self.session_id = f"{cfg.room.replace('*', 'all')}-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}"
+        self.meta: list[tuple[str, dict[str, str]]] = []
+        self._finished = True
+        self._open()
+
+    def _path(self) -> Path:
+        p = Path(self.cfg.out)
+        return p if self.part == 0 else p.with_name(f"{p.stem}-{self.part:03d}{p.suffix}")
+
+    def _open(self) -> None:
+        path = self._path()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = open(path, "wb")
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[self.cfg.compression]
+        self.w = Writer(self.f, chunk_size=self.cfg.chunk_size, compression=comp)
+        self.w.start(profile="", library=f"anesthesia-mcps {__version__}")
+        self.schemas: dict[str, int] = {}
+        self.channels: dict[tuple[str, bool], int] = {}
+        self.opened_ns = time.time_ns()
+        self.paths.append(path)
+        self._finished = False
+        self.w.add_metadata("session", {"session_id": self.session_id, "room": self.cfg.room, "part": str(self.part),
+                                        "software_version": __version__, "started_ns": str(self.opened_ns)})
+        self.w.add_attachment(create_time=self.opened_ns, log_time=self.opened_ns, name="case-config.json",
+                              media_type="application/json", data=self.cfg.case_config.encode())
+        try:
+            case = json.loads(self.cfg.case_config)
+            self.w.add_metadata("case", {k: str(v) for k, v in case.items()})
+        except (json.JSONDecodeError, AttributeError):
+            log.warning("case configuration is not a JSON object; kept as attachment only")
+        for name, data in self.meta:  # device information seen so far goes into every part
+            self.w.add_metadata(name, data)
+
+    def channel(self, key: str, type_name: str | None, valid: bool) -> int:
+        ck = (key, valid)
+        cid = self.channels.get(ck)
+        if cid is None:
+            if valid and type_name:
+                sid = self.schemas.get(type_name)
+                if sid is None:
+                    t = TYPES[type_name]
+                    sid = self.schemas[type_name] = self.w.register_schema(
+                        name=schema_name(t), encoding="jsonschema", data=json.dumps(json_schema(t)).encode())
+                cid = self.w.register_channel(topic=key, message_encoding="json", schema_id=sid,
+                                              metadata={"type": type_name})
+            else:
+                cid = self.w.register_channel(topic=key, message_encoding="application/octet-stream", schema_id=0,
+                                              metadata={"valid": "false", "type": type_name or ""})
+            self.channels[ck] = cid
+        return cid
+
+    def write(self, key: str, type_name: str | None, valid: bool, data: bytes, log_ns: int, pub_ns: int, seq: int) -> None:
+        self.w.add_message(channel_id=self.channel(key, type_name, valid), log_time=log_ns, data=data,
+                           publish_time=pub_ns, sequence=seq & 0xFFFFFFFF)
+        self._maybe_split(log_ns)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self.meta.append((name, data))
+        self.w.add_metadata(name, data)
+
+    def _maybe_split(self, now_ns: int) -> None:
+        c = self.cfg
+        if (c.split_s and now_ns - self.opened_ns >= c.split_s * 1e9) or (c.split_bytes and self.f.tell() >= c.split_bytes):
+            self.finish()
+            self.part += 1
+            self._open()
+
+    def flush(self) -> None:
+        if not self._finished:
+            self.w.flush()
+
+    def finish(self) -> None:
+        """Idempotent: write the summary and close the file."""
+        if self._finished:
+            return
+        self._finished = True
+        self.w.finish()
+        self.f.close()
+
+
+class Recorder:
+    def __init__(self, cfg: RecorderConfig) -> None:
+        self.cfg = cfg
+        self.q: collections.deque = collections.deque()
+        self.mcap = McapSession(cfg)
+        self.node = Node("recorder", cfg.dev_id, cfg.room if cfg.room != "*" else "all", cfg.net)
+        self.next_seq: dict[str, int] = {}
+        self.counts = collections.Counter()
+        self.pending_info: list[tuple[str, str, str]] = []
+        self.event_key = keys.recorder_event(self.node.room, cfg.dev_id)
+        self.event_seq = 0
+        s = self.node.session
+        q = self.q
+        self._subs = [
+            s.declare_subscriber(keys.room_all(cfg.room),
+                                 lambda smp: q.append(("msg", str(smp.key_expr), smp.payload.to_bytes(), time.time_ns()))),
+            s.liveliness().declare_subscriber(
+                keys.any_alive(cfg.room),
+                lambda smp: q.append(("alive", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT, time.time_ns())),
+                history=True),
+        ]
+        self.event("recorder-started", keys.room_all(cfg.room), f"session {self.mcap.session_id}")
+        self.node.announce()
+
+    def event(self, kind: str, key: str, detail: str = "", missing_from: int = -1, missing: int = 0) -> None:
+        now = time.time_ns()
+        ev = RecorderEvent(source=self.cfg.dev_id, seq=self.event_seq, stamp_ns=now, kind=kind, key=key[:512],
+                           detail=detail[:2000], missing_from_seq=missing_from, missing_count=missing)
+        self.event_seq += 1
+        self.mcap.write(self.event_key, "RecorderEvent", True, encode(ev), now, now, ev.seq)
+        self.counts["events"] += 1
+
+    def _handle_msg(self, key: str, data: bytes, recv_ns: int) -> None:
+        type_name = keys.message_type_name(key)
+        if type_name is None:
+            if not key.endswith("/info"):
+                self.mcap.write(key, None, False, data, recv_ns, recv_ns, 0)
+                self.event("invalid-message", key, "not a data key of this system")
+            return
+        try:
+            msg = decode(data, TYPES[type_name], key)
+        except MessageError as e:
+            self.mcap.write(key, type_name, False, data, recv_ns, recv_ns, 0)
+            self.counts["invalid"] += 1
+            self.event("invalid-message", key, e.reason)
+            return
+        exp = self.next_seq.get(key)
+        if exp is not None and msg.seq > exp:
+            self.event("gap", key, f"missing {msg.seq - exp} message(s) from seq {exp}", exp, msg.seq - exp)
+            self.counts["gaps"] += 1
+        elif exp is not None and msg.seq < exp:
+            self.event("gap", key, f"publisher restarted: seq {msg.seq} after {exp - 1}", -1, 0)
+        self.next_seq[key] = msg.seq + 1
+        self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, msg.seq)
+        self.counts["messages"] += 1
+
+    def _handle_alive(self, key: str, alive: bool) -> None:
+        self.event("device-joined" if alive else "device-left", key)
+        if alive:
+            try:
+                room, kind, dev, _ = keys.parse(key)
+                self.pending_info.append((room, kind, dev))
+            except keys.InvalidKey:
+                pass
+
+    def drain(self) -> int:
+        n = 0
+        q = self.q
+        while q:
+            item = q.popleft()
+            if item[0] == "msg":
+                self._handle_msg(item[1], item[2], item[3])
+            else:
+                self._handle_alive(item[1], item[2])
+            n += 1
+        return n
+
+    def _fetch_info(self) -> None:
+        while self.pending_info:
+            room, kind, dev = self.pending_info.pop(0)
+            info = self.node.query_info(room, kind, dev, timeout_s=0.5)
+            if info is not None:
+                self.mcap.add_metadata(f"device/{room}/{kind}/{dev}", device_metadata(info))
+
+    def run(self) -> None:
+        stop = self.node.stop
+        install_stop_handlers(stop)
+        last_flush = time.monotonic()
+        try:
+            while not stop.is_set():
+                if not self.drain():
+                    time.sleep(0.002)
+                if self.pending_info:
+                    self._fetch_info()
+                now = time.monotonic()
+                if now - last_flush >= self.cfg.flush_s:
+                    self.mcap.flush()
+                    last_flush = now
+        finally:
+            for s in self._subs:
+                s.undeclare()
+            self.drain()
+            self.mcap.finish()
+            self.node.close()
+            log.info("recorded %s into %s", dict(self.counts), ", ".join(map(str, self.mcap.paths)))
+
+
+def device_metadata(info: DeviceInfo) -> dict[str, str]:
+    out = {k: str(getattr(info, k)) for k in ("kind", "source", "room", "software_version", "clock", "dt_s", "drug",
+                                               "concentration_mg_per_ml", "max_rate_ml_per_h", "max_bolus_ml")}
+    out["schema_versions"] = json.dumps(info.schema_versions, sort_keys=True)
+    out.update({f"detail.{k}": v for k, v in info.detail.items()})
+    return out
+
+
+def main(cfg: RecorderConfig) -> None:
+    Recorder(cfg).run()

@@ -119,7 +119,8 @@ class ModelBasedController:
         self._last_target = target
         rate = self.law.rate_for(target)
         mode = "closed-loop" if all_valid else "open-loop-fallback"
-        return Command(rate, target, self.law.ce_ug_per_ml.copy(), self.innovation, mode)
+        # law.x is replaced, never written in place, so its Ce column can be handed out as is
+        return Command(rate, target, self.law.ce_ug_per_ml, self.innovation, mode)
 
     def _hold(self, obs: Observation, mode: str) -> Command:
         z = np.zeros(len(obs.bis))

@@ -8,8 +8,9 @@ lease, tracking the case passively, and takes over when the active one disappear
 """
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -155,6 +156,18 @@ class ControllerNode:
         self.max_rate = ml_per_h_to_mg_per_s(pump.max_rate_ml_per_h, self.conc)
         self.traits = traits_from_record(self.selected["patient"])
         self.ctrl = create(self.algorithm, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate), **self.params)
+        self._publish_parameters()
+
+    def _publish_parameters(self) -> None:
+        """What the recorder stores as metadata: algorithm, parameters and the loop's setup."""
+        self.node.info_fields["detail"] = {
+            "algorithm": self.algorithm, "parameters": json.dumps(self.ctrl.parameters(), sort_keys=True),
+            "patient": json.dumps(dataclasses.asdict(self.traits)), "dt_s": repr(self.cfg.dt_s),
+            "max_rate_mg_per_s": repr(self.max_rate), "concentration_mg_per_ml": repr(self.conc),
+            "pump": self.selected["pump"].source, "monitor": self.selected["monitor"].source}
+        info = self.node.info()
+        self.node.publish(keys.device_config(self.cfg.room, "controller", self.cfg.dev_id), DeviceInfo,
+                          **{f: getattr(info, f) for f in info.__struct_fields__ if f not in ("source", "seq", "stamp_ns")})
 
     def _set_mode(self, mode: str, why: str) -> None:
         if mode != self.mode:
@@ -215,7 +228,8 @@ class ControllerNode:
         self.node.publish(self.state_key, ControllerState, t_s=m.t_s, step=m.step, algorithm=self.algorithm,
                           mode=mode, target_bis=float(getattr(self.ctrl, "target_bis", 50.0)),
                           requested_rate_mg_per_s=rate, target_ce_ug_per_ml=num(cmd.target_ce_ug_per_ml),
-                          model_ce_ug_per_ml=num(cmd.model_ce_ug_per_ml), innovation_ug_per_ml=num(cmd.innovation_ug_per_ml))
+                          model_ce_ug_per_ml=num(cmd.model_ce_ug_per_ml), innovation_ug_per_ml=num(cmd.innovation_ug_per_ml),
+                          input_bis=m.bis, input_bis_valid=m.valid, input_bis_seq=m.seq, input_delivered_mg_per_s=delivered)
 
     def _send(self, fields: dict) -> None:
         self.node.publish(keys.pump_command(self.cfg.room, self.selected["pump"].source), PumpCommand, **fields)
@@ -226,10 +240,12 @@ class ControllerNode:
             try:
                 self.ctrl.set_target_bis(op.value)
                 self.params["target_bis"] = op.value
+                self._publish_parameters()
             except ValueError as e:
                 log.error("operator command refused: %s", e)
         elif op.action == "set-target-ce" and self.ctrl is not None and hasattr(self.ctrl, "set_target_ce"):
             self.ctrl.set_target_ce(op.value)
+            self._publish_parameters()
         elif op.action == "pause" and self.ctrl is not None:
             self.paused_rate = float(ml_per_h_to_mg_per_s((self.last_cmd or {}).get("rate_ml_per_h", 0.0), self.conc))
         elif op.action == "resume":
@@ -246,14 +262,12 @@ class ControllerNode:
             self.algorithm = name
             return
         try:
-            new = create(name, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate))
+            new = switch_algorithm(self.ctrl, name, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate))
         except ValueError as e:
             log.error("algorithm switch refused: %s", e)
             return
-        handover = getattr(new, "take_over_from", None)
-        if handover is not None:
-            handover(self.ctrl)
         self.ctrl, self.algorithm, self.params = new, name, {}
+        self._publish_parameters()
         log.info("switched algorithm to %s", name)
 
     def tick(self) -> float:
@@ -267,6 +281,15 @@ class ControllerNode:
             self.node.run_until_stopped(self.tick)
         finally:
             self.node.close()
+
+
+def switch_algorithm(old, name: str, setup: ControllerSetup):
+    """A new controller of another algorithm, handed the old one's state (bumpless) if it can take it."""
+    new = create(name, setup)
+    handover = getattr(new, "take_over_from", None)
+    if handover is not None and old is not None:
+        handover(old)
+    return new
 
 
 def traits_from_record_default() -> PatientTraits:

@@ -1,38 +1,59 @@
-"""PID baseline on BIS with a filtered derivative and back-calculation anti-windup
-(Astrom & Hagglund 2006, Advanced PID Control, ch. 3).
+"""PID baseline on BIS with a filtered derivative, back-calculation anti-windup
+(Astrom & Hagglund 2006, Advanced PID Control, ch. 3) and a first-order reference prefilter.
 
-Gains were tuned on the 13 Table 1 patients by a grid search (tools/tune_pid.py) minimising the
-mean IAE (Eq. 7) of a noise-free 20 min induction + maintenance with the nadir kept >= 45.
+u = Kp e + I + D, e = BIS - r (BIS above the reference asks for more drug), D on the measurement
+only, filtered Td/(1 + Td s/N); the integral is frozen while the BIS is invalid. The reference r
+starts at the first valid BIS (the patient's E0) and relaxes to the target with time constant
+`ref_tau_s` (a setpoint prefilter, Astrom & Hagglund 2006 sec. 3.4): a PID fed the full 50-BIS
+step at once overdoses and undershoots at induction, whatever its gains.
+
+Defaults tuned by a grid search (tools/tune_pid.py, `mcps.tuning.pid_grid_search`) on the 13
+Table 1 patients. Objective: the mean over the patients of the IAE (seed Eq. 7, BIS min) of a
+noise-free 20 min induction + maintenance at the default pump limit (1200 mL/h of 10 mg/mL), plus
+100 per BIS of nadir below 45, per minute of TT (first BIS < 55) beyond 4 min and per BIS of
+steady-state error (last minute) beyond 0.5. Grid: Kp {0.01, 0.02, 0.03, 0.045, 0.07, 0.1, 0.15}
+mg/s per BIS x Ti {60, 120, 240, 480} s x Td {0, 10, 30} s x ref_tau {15, 30, 60, 90} s. Best
+feasible set: Kp 0.07, Ti 120 s, Td 30 s, ref_tau 90 s (mean IAE 91.5 BIS min, worst nadir 45.7,
+worst TT 3.0 min, worst steady-state error 0.17).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from controller.base import Command, ControllerSetup, Observation, register
+from controller.base import Command, ControllerError, ControllerSetup, Observation, register
 
 
 @register("pid")
 class PIDController:
-    def __init__(self, setup: ControllerSetup, target_bis: float = 50.0, kp_mg_per_s_per_bis: float = 0.04,
-                 ti_s: float = 300.0, td_s: float = 10.0, derivative_filter_n: float = 8.0,
-                 tt_s: float | None = None) -> None:
+    def __init__(self, setup: ControllerSetup, target_bis: float = 50.0, kp_mg_per_s_per_bis: float = 0.07,
+                 ti_s: float = 120.0, td_s: float = 30.0, derivative_filter_n: float = 8.0,
+                 tt_s: float | None = None, ref_tau_s: float = 90.0) -> None:
+        if not (0 < target_bis < 100):
+            raise ControllerError(f"target BIS must be in (0, 100), got {target_bis!r}")
+        if not (kp_mg_per_s_per_bis >= 0 and ti_s > 0 and td_s >= 0 and derivative_filter_n > 0 and ref_tau_s >= 0):
+            raise ControllerError("PID needs kp >= 0, ti > 0, td >= 0, N > 0 and ref_tau >= 0")
         self.setup = setup
         n = len(setup.patients)
         self.target_bis = float(target_bis)
         self.kp, self.ti, self.td, self.nf = float(kp_mg_per_s_per_bis), float(ti_s), float(td_s), float(derivative_filter_n)
-        self.tt = float(tt_s) if tt_s is not None else float(np.sqrt(ti_s * max(td_s, 1e-9)))
+        # tracking time constant: sqrt(Ti Td) for a PID, Ti for a PI (Astrom & Hagglund), at least dt
+        tt = float(tt_s) if tt_s is not None else (float(np.sqrt(ti_s * td_s)) if td_s > 0 else float(ti_s))
+        self.tt = max(tt, float(setup.dt_s))
+        self.ref_tau = float(ref_tau_s)
+        self._ref_a = float(np.exp(-setup.dt_s / self.ref_tau)) if self.ref_tau > 0 else 0.0
         self.i = np.zeros(n)
         self.d = np.zeros(n)
         self.y_prev: np.ndarray | None = None
-        self.model_ce = np.zeros(n)
+        self.ref: np.ndarray | None = None
 
     def parameters(self) -> dict[str, float | str]:
         return {"algorithm": self.name, "target_bis": self.target_bis, "kp_mg_per_s_per_bis": self.kp,
-                "ti_s": self.ti, "td_s": self.td, "derivative_filter_n": self.nf, "tt_s": self.tt}
+                "ti_s": self.ti, "td_s": self.td, "derivative_filter_n": self.nf, "tt_s": self.tt,
+                "ref_tau_s": self.ref_tau}
 
     def set_target_bis(self, bis: float) -> None:
         if not (0 < bis < 100):
-            raise ValueError(f"target BIS must be in (0, 100), got {bis!r}")
+            raise ControllerError(f"target BIS must be in (0, 100), got {bis!r}")
         self.target_bis = float(bis)
 
     def step(self, obs: Observation) -> Command:
@@ -41,13 +62,16 @@ class PIDController:
         y = np.asarray(obs.bis, dtype=float)
         if self.y_prev is None:
             self.y_prev = y.copy()
-        e = y - self.target_bis  # BIS above target asks for more drug
+            self.ref = np.where(valid, np.maximum(y, self.target_bis), self.target_bis)
+        else:
+            self.ref = self.target_bis + (self.ref - self.target_bis) * self._ref_a
+        e = y - self.ref
         # derivative on measurement, first-order filtered: Td/(1 + Td s / N)
         a = self.td / (self.td + self.nf * dt)
         self.d = np.where(valid, a * self.d + self.kp * self.td * self.nf / (self.td + self.nf * dt) * (y - self.y_prev), self.d)
         self.y_prev = np.where(valid, y, self.y_prev)
         v = self.kp * e + self.i + self.d
-        u = np.clip(v, 0.0, self.setup.max_rate_mg_per_s)
+        u = np.minimum(np.maximum(v, 0.0), self.setup.max_rate_mg_per_s)
         # integrate with back-calculation; freeze while BIS is invalid
         self.i = np.where(valid, self.i + self.kp * dt / self.ti * e + dt / self.tt * (u - v), self.i)
         u = np.where(valid, u, obs.delivered_mg_per_s)

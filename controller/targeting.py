@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from devices.patient.model import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply
+from devices.patient.model import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply, zoh_columns
 
 
 @dataclass
@@ -40,12 +40,15 @@ class EffectSiteTargeting:
                 self.g_unit[i, j] = (p @ bd)[3]
                 p = phi @ p
         self.x = np.zeros((n, 4))
-        self._cols = tuple(np.ascontiguousarray(self.ad[:, :, j]) for j in range(4))
-        self._g = tuple(np.ascontiguousarray(self.g_free[:, :, j]) for j in range(4))
+        self._cols = zoh_columns(self.ad)
+        self._bdt = np.ascontiguousarray(self.bd.T)
+        # rate_for evaluates min_j (target / u_j - (G_j / u_j) x): multiplications instead of divisions
+        self._w = 1.0 / self.g_unit
+        self._s = tuple(np.ascontiguousarray(self.g_free[:, :, j] / self.g_unit) for j in range(4))
 
     def advance(self, delivered_mg_per_s: np.ndarray) -> None:
         """Drive the internal model with what the pump delivered over the last period."""
-        self.x = zoh_apply(self._cols, self.bd, self.x, np.asarray(delivered_mg_per_s, dtype=float))
+        self.x = zoh_apply(self._cols, self._bdt, self.x, np.asarray(delivered_mg_per_s, dtype=float))
 
     @property
     def ce_ug_per_ml(self) -> np.ndarray:
@@ -57,7 +60,6 @@ class EffectSiteTargeting:
         Element-wise per patient (see `zoh_apply`); the minimum over the horizon is exact.
         """
         x = self.x
-        g0, g1, g2, g3 = self._g
-        free = g0 * x[:, 0:1] + g1 * x[:, 1:2] + g2 * x[:, 2:3] + g3 * x[:, 3:4]
-        room = (target_ce_ug_per_ml[:, None] - free) / self.g_unit
+        s0, s1, s2, s3 = self._s
+        room = target_ce_ug_per_ml[:, None] * self._w - (s0 * x[:, 0:1] + s1 * x[:, 1:2] + s2 * x[:, 2:3] + s3 * x[:, 3:4])
         return np.minimum(np.maximum(room.min(axis=1), 0.0), self.max_rate_mg_per_s)

@@ -80,3 +80,60 @@ def recover(file: Path = typer.Argument(...), out: Optional[Path] = typer.Option
     except RecordingError as e:
         fail(str(e))
     typer.echo(f"{n} messages written to {dst}" + ("" if not complete else " (source was already complete)"))
+
+
+@app.command()
+def replay(
+    file: Path = typer.Argument(...),
+    speed: float = typer.Option(1.0, "--speed"),
+    start: float = typer.Option(0.0, "--start", help="Offset in seconds from the first message."),
+    end: Optional[float] = typer.Option(None, "--end"),
+    key: Optional[str] = typer.Option(None, "--key", help="Only keys intersecting this key expression."),
+    room: Optional[str] = typer.Option(None, "--room", help="Replay into another room."),
+    loop: bool = typer.Option(False, "--loop"),
+    announce: bool = typer.Option(True, "--announce/--no-announce", help="Announce the recorded devices."),
+    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    config: Optional[str] = ConfigOpt,
+) -> None:
+    """Republish a recording on Zenoh with its original timing."""
+    import threading
+
+    from mcps.net import install_stop_handlers
+    from recorder.reading import load
+    from recorder.replay import ReplayOptions, replay as do_replay
+    if not speed > 0:
+        fail("--speed must be positive")
+    if room is not None:
+        from mcps import keys
+        try:
+            keys.info(room, "pump", "x")
+        except keys.InvalidKey as e:
+            fail(str(e))
+    try:
+        rec = load(file)
+    except RecordingError as e:
+        fail(str(e))
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    try:
+        n = do_replay(rec, ReplayOptions(speed, start, end, key, room, loop, announce),
+                      net_options(mode, connect, listen, config), stop=stop)
+    except ValueError as e:
+        fail(str(e))
+    typer.echo(f"replayed {n} messages")
+
+
+@app.command()
+def audit(file: Path = typer.Argument(...), controller_id: Optional[str] = typer.Option(None, "--controller")) -> None:
+    """Re-run the recorded controller on the recorded inputs; 'verified' or the first divergence."""
+    from recorder.audit import audit as do_audit
+    from recorder.reading import load
+    try:
+        res = do_audit(load(file), controller_id)
+    except RecordingError as e:
+        fail(str(e))
+    if res.verified:
+        typer.echo(f"verified: {res.samples} controller samples re-computed bit for bit")
+    else:
+        typer.echo(f"NOT verified after {res.samples} samples: {res.first_divergence}")
+        raise typer.Exit(1)

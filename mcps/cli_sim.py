@@ -1,1 +1,174 @@
-from mcps.cli import app  # placeholder until the simulation commands land
+"""`mcps simulate` and `mcps figures`: the in-process system from the command line.
+
+Argument parsing only; the work is in `simulate_main(SimulateConfig)` and `mcps.figures`, which
+tests call directly.
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from controller.base import available
+from devices.monitor.model import disturbance_by_name
+from devices.patient.model import PatientBatch, PatientError, draw_population, patient_by_id
+from mcps.cli import app
+from mcps.metrics import CaseMetrics
+from mcps.sim import CaseConfig, CaseResult, run_case
+
+SIM_DISTURBANCES = ("none", "step", "struys")
+TIMESERIES_COLUMNS = ("t_s", "bis_true", "bis_measured", "bis_observed", "rate_mg_per_s", "cp_ug_per_ml",
+                      "ce_ug_per_ml", "target_ce_ug_per_ml", "model_ce_ug_per_ml", "innovation_ug_per_ml")
+
+
+@dataclass(frozen=True)
+class SimulateConfig:
+    """What `mcps simulate` runs; checked when built."""
+
+    patient: str = "13"            # Table 1 id 1-13 or "all"
+    population: int = 0            # > 0: draw this many patients around the chosen one
+    population_seed: int = 0
+    controller: str = "model-based"
+    noise_seed: int | None = None
+    disturbance: str = "none"
+    duration_min: float = 20.0
+    max_rate_ml_per_h: float = 1200.0
+    target_bis: float = 50.0
+    csv_dir: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.patient != "all":
+            try:
+                patient_by_id(int(self.patient))
+            except (ValueError, PatientError):
+                raise typer.BadParameter(f"expected a Table 1 id 1-13 or 'all', got {self.patient!r}",
+                                         param_hint="--patient") from None
+        if self.population < 0:
+            raise typer.BadParameter("must be >= 0", param_hint="--population")
+        if self.population and self.patient == "all":
+            raise typer.BadParameter("a population is drawn around one patient; give --patient ID",
+                                     param_hint="--population")
+        if self.controller not in available():
+            raise typer.BadParameter(f"unknown controller {self.controller!r}; choose one of {available()}",
+                                     param_hint="--controller")
+        if self.disturbance not in SIM_DISTURBANCES:
+            raise typer.BadParameter(f"choose one of {list(SIM_DISTURBANCES)}", param_hint="--disturbance")
+        if not (0 < self.duration_min <= 24 * 60):
+            raise typer.BadParameter("must be in (0, 1440] minutes", param_hint="--duration-min")
+        if not (0 < self.max_rate_ml_per_h <= 5000):
+            raise typer.BadParameter("must be in (0, 5000] mL/h", param_hint="--max-rate-ml-per-h")
+        if not (0 < self.target_bis < 100):
+            raise typer.BadParameter("must be in (0, 100)", param_hint="--target-bis")
+        if self.controller == "tci" and self.target_bis != 50.0:
+            raise typer.BadParameter("TCI has no BIS target", param_hint="--target-bis")
+
+
+def simulate_main(cfg: SimulateConfig) -> tuple[CaseResult, list[CaseMetrics]]:
+    """Run the case of `cfg`, write CSVs if asked, return the result and per-patient metrics."""
+    disturbance_by_name(cfg.disturbance)
+    ids = tuple(range(1, 14)) if cfg.patient == "all" else (int(cfg.patient),)
+    params = {} if cfg.controller == "tci" else {"target_bis": cfg.target_bis}
+    case = CaseConfig(patient_ids=ids, controller=cfg.controller, controller_params=params,
+                      duration_s=cfg.duration_min * 60.0, noise_seed=cfg.noise_seed,
+                      disturbance=cfg.disturbance, max_rate_ml_per_h=cfg.max_rate_ml_per_h)
+    batch = None
+    if cfg.population:
+        pop = draw_population(patient_by_id(ids[0]), cfg.population, np.random.default_rng(cfg.population_seed))
+        batch = PatientBatch.from_population(pop, case.dt_s)
+    result = run_case(case, batch)
+    metrics = result.metrics(cfg.target_bis)
+    if cfg.csv_dir is not None:
+        write_csv(result, metrics, cfg.csv_dir)
+    return result, metrics
+
+
+def write_csv(result: CaseResult, metrics: list[CaseMetrics], out: Path) -> None:
+    """metrics.csv (one row per patient) and timeseries_<patient>.csv (one row per sample)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "metrics.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        names = list(metrics[0].as_dict())
+        w.writerow(["patient", *names])
+        for tr, m in zip(result.patients, metrics):
+            d = m.as_dict()
+            w.writerow([tr.id, *(repr(d[k]) for k in names)])
+    series = (result.t_s, result.bis_true, result.bis_measured, result.bis_observed, result.rate_mg_per_s,
+              result.cp_ug_per_ml, result.ce_ug_per_ml, result.target_ce_ug_per_ml,
+              result.model_ce_ug_per_ml, result.innovation_ug_per_ml)
+    for i, tr in enumerate(result.patients):
+        cols = [series[0]] + [s[:, i] for s in series[1:]]
+        with (out / f"timeseries_{tr.id}.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(TIMESERIES_COLUMNS)
+            w.writerows(np.column_stack(cols).tolist())
+
+
+def _console() -> Console:
+    con = Console()
+    return con if con.is_terminal else Console(width=160)  # files and pipes: do not squeeze the table
+
+
+def metrics_table(result: CaseResult, metrics: list[CaseMetrics], title: str) -> Table:
+    table = Table(title=title)
+    for col in ("patient", "TT min", "nadir", "US", "ST10 min", "ST20 min", "IAE BIS·min", "MDPE %",
+                "MDAPE %", "wobble %", "ss err", "dose mg"):
+        table.add_column(col, justify="right")
+
+    def f(v: float, p: int = 2) -> str:
+        return "-" if not np.isfinite(v) else f"{v:.{p}f}"
+
+    for tr, m in zip(result.patients, metrics):
+        table.add_row(tr.id, f(m.tt_min), f(m.nadir_bis), f(m.undershoot_bis), f(m.st10_min), f(m.st20_min),
+                      f(m.iae_bis_min, 1), f(m.mdpe_pct), f(m.mdape_pct), f(m.wobble_pct), f(m.ss_error_bis, 3),
+                      f(m.total_dose_mg, 0))
+    return table
+
+
+@app.command("simulate")
+def simulate(
+    patient: str = typer.Option("13", help="Table 1 patient id (1-13) or 'all'."),
+    population: int = typer.Option(0, min=0, help="Draw N patients around --patient (log-normal PK/PD)."),
+    population_seed: int = typer.Option(0, help="Seed of the population draw."),
+    controller: str = typer.Option("model-based", help="model-based | pid | tci"),
+    noise_seed: int | None = typer.Option(None, help="BIS noise seed (std 3 BIS); none: noise-free."),
+    disturbance: str = typer.Option("none", help="none | step | struys"),
+    duration_min: float = typer.Option(20.0, help="Case length in minutes."),
+    max_rate_ml_per_h: float = typer.Option(1200.0, help="Pump limit in mL/h of 10 mg/mL propofol."),
+    target_bis: float = typer.Option(50.0, help="Target BIS."),
+    csv: Path | None = typer.Option(None, "--csv", help="Directory for metrics.csv and timeseries CSVs."),
+) -> None:
+    """Simulate closed-loop propofol anaesthesia in-process and print per-patient metrics."""
+    cfg = SimulateConfig(patient, population, population_seed, controller, noise_seed, disturbance,
+                         duration_min, max_rate_ml_per_h, target_bis, csv)
+    result, metrics = simulate_main(cfg)
+    title = (f"{controller}, patient {patient}" + (f" (population of {population})" if population else "")
+             + f", {duration_min:g} min, noise {noise_seed if noise_seed is not None else 'off'}, "
+             + f"disturbance {disturbance}, pump max {max_rate_ml_per_h:g} mL/h")
+    con = _console()
+    con.print(metrics_table(result, metrics, title))
+    if csv is not None:
+        con.print(f"wrote {csv / 'metrics.csv'} and {len(result.patients)} timeseries CSVs")
+
+
+@app.command("figures")
+def figures(
+    out: Path = typer.Option(..., "--out", help="Directory for the PNG files."),
+    noise_seed: int = typer.Option(1, help="Noise seed of the noisy runs (Fig. 6, Fig. 10)."),
+) -> None:
+    """Reproduce the seed paper's Fig. 4 and 6-10 as PNGs (and print the Fig. 6 30 % crossing)."""
+    from mcps.figures import FigureConfig, figures_main
+
+    written, curves = figures_main(FigureConfig(out=out, noise_seed=noise_seed))
+    con = _console()
+    for c in curves:
+        tf, dmin = c.minimum
+        con.print(f"Fig. 6 ({'noise seed ' + str(c.noise_seed) if c.noise_seed is not None else 'noise-free'}, "
+                  f"Tf2 in {c.unit}): 30 % crossing at Tf2 = {c.crossing:.3g} {c.unit}; "
+                  f"minimum d = {dmin:.3g} at {tf:.3g} {c.unit}")
+    for p in written:
+        con.print(f"wrote {p}")

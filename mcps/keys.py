@@ -71,6 +71,11 @@ def fault(room: str, kind: str, dev: str) -> str:
     return _key(room, kind, dev, "fault")
 
 
+def device_config(room: str, kind: str, dev: str) -> str:
+    """DeviceInfo re-published whenever a device's configuration changes (controller parameters)."""
+    return _key(room, kind, dev, "config")
+
+
 def info(room: str, kind: str, dev: str) -> str:
     """Queryable that answers with the device's DeviceInfo."""
     return _key(room, kind, dev, "info")
@@ -116,6 +121,8 @@ def message_type_name(key: str) -> str | None:
         return "Alarm"
     if signal == "fault":
         return "FaultInjection"
+    if signal == "config":
+        return "DeviceInfo"
     return SIGNAL_TYPES.get((kind, signal))
 
 

@@ -118,7 +118,8 @@ class PumpStatus(Message, tag=_tag("PumpStatus")):
 
 
 class ControllerState(Message, tag=_tag("ControllerState")):
-    """The controller's internal signals at one sample (seed Fig. 8)."""
+    """The controller's internal signals at one sample (seed Fig. 8) and the inputs it acted on
+    (the BIS sample and the delivered infusion), so `mcps audit` can re-run it exactly."""
 
     t_s: TimeS
     step: Step
@@ -129,6 +130,10 @@ class ControllerState(Message, tag=_tag("ControllerState")):
     target_ce_ug_per_ml: Annotated[float | None, Meta(description="model target Ce, ug/mL")] = None
     model_ce_ug_per_ml: Annotated[float | None, Meta(description="internal-model Ce, ug/mL")] = None
     innovation_ug_per_ml: Annotated[float | None, Meta(description="filtered innovation i(t), ug/mL")] = None
+    input_bis: Bis = 0.0
+    input_bis_valid: bool = True
+    input_bis_seq: int = -1
+    input_delivered_mg_per_s: RateMgS = 0.0
 
 
 class Alarm(Message, tag=_tag("Alarm")):

@@ -108,11 +108,13 @@ def run_case(config: CaseConfig, patients: PatientBatch | None = None, progress=
     delivered = np.zeros(n)
     valid = np.ones(n, dtype=bool)
     every = max(1, steps // 100)
+    t_list = t.tolist()
+    dist_list = dist.tolist()
     for k in range(steps):
         x = batch.x
         bis_true = batch.bis()
-        y = measured_bis(bis_true, dist[k], noise[k])
-        cmd = ctrl.step(Observation(float(t[k]), y, valid, delivered))
+        y = measured_bis(bis_true, dist_list[k], noise[k])
+        cmd = ctrl.step(Observation(t_list[k], y, valid, delivered))
         pump.set_rate(mg_per_s_to_ml_per_h(cmd.rate_mg_per_s, conc))
         delivered = pump.step(dt) / dt
         bis_true_s[k] = bis_true

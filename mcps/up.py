@@ -59,11 +59,12 @@ class Child:
 class CaseRunner:
     """Starts, watches and stops the processes of one case."""
 
-    def __init__(self, spec: CaseSpec, net_args: list[str] | None = None) -> None:
+    def __init__(self, spec: CaseSpec, join: tuple[str, ...] = ()) -> None:
+        """`join`: endpoints of an existing network to join (several rooms on one network)."""
         self.spec = spec
         self.port = free_port()
-        self.hub = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{self.port}",)))
-        self.net_args = net_args or ["--connect", f"tcp/127.0.0.1:{self.port}", "--listen", "tcp/127.0.0.1:0"]
+        self.hub = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{self.port}",), connect=tuple(join)))
+        self.net_args = ["--connect", f"tcp/127.0.0.1:{self.port}", "--listen", "tcp/127.0.0.1:0"]
         self.children: list[Child] = []
         self.alive: set[str] = set()
         self.cv = threading.Condition()
@@ -111,7 +112,7 @@ class CaseRunner:
             return
         self.rate[m.step if m.step >= 0 else int(round(m.t_s))] = m.delivered_mg_per_s
 
-    def wait_alive(self, kind: str, dev: str, timeout_s: float = 20.0) -> None:
+    def wait_alive(self, kind: str, dev: str, timeout_s: float = 60.0) -> None:
         key = keys.alive(self.spec.room, kind, dev)
         deadline = time.monotonic() + timeout_s
         with self.cv:

@@ -187,6 +187,8 @@ class Recorder:
         self.next_seq[key] = msg.seq + 1
         self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, msg.seq)
         self.counts["messages"] += 1
+        if type_name == "DeviceInfo":  # a configuration change (controller algorithm and parameters)
+            self.mcap.add_metadata(f"config/{key}/{msg.seq}", device_metadata(msg))
 
     def _handle_alive(self, key: str, alive: bool) -> None:
         self.event("device-joined" if alive else "device-left", key)

@@ -147,23 +147,31 @@ class DiscretePK:
         return cls(dt_s, np.stack([m[0] for m in mats]), np.stack([m[1] for m in mats]))
 
     def __post_init__(self) -> None:
-        # Columns of Ad as contiguous (N, 4) arrays for `step`.
-        object.__setattr__(self, "_cols", tuple(np.ascontiguousarray(self.ad[:, :, j]) for j in range(4)))
+        object.__setattr__(self, "_cols", zoh_columns(self.ad))
+        object.__setattr__(self, "_bdt", np.ascontiguousarray(self.bd.T))
 
     def step(self, x: np.ndarray, rate_mg_per_s: np.ndarray) -> np.ndarray:
         """One exact step with the infusion held constant over dt; x (N, 4), rate (N,)."""
-        return zoh_apply(self._cols, self.bd, x, rate_mg_per_s)
+        return zoh_apply(self._cols, self._bdt, x, rate_mg_per_s)
 
 
-def zoh_apply(cols: tuple[np.ndarray, ...], bd: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """x' = Ad x + Bd u for N systems, written element-wise: ((Ad[:,0] x0 + Ad[:,1] x1) + ...) + Bd u.
+def zoh_columns(ad: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The columns Ad[:, :, j] of N matrices, each transposed to a contiguous (4, N) array."""
+    return tuple(np.ascontiguousarray(ad[:, :, j].T) for j in range(ad.shape[2]))
 
+
+def zoh_apply(cols: tuple[np.ndarray, ...], bd_t: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """x' = Ad x + Bd u for N systems, element-wise: (((Ad_0 x_0 + Ad_1 x_1) + Ad_2 x_2) + Ad_3 x_3) + Bd u.
+
+    `cols` from `zoh_columns`, `bd_t` = Bd transposed (4, N); x is (N, 4) and so is the result (a
+    transposed view of a contiguous (4, N) array, which makes the next step's x[:, j] contiguous).
     A batched matrix product would hand each patient to BLAS, whose kernels may sum in an order
     that depends on memory layout; element-wise ufuncs round every patient exactly alike, so a
     patient's numbers do not depend on the batch size N.
     """
     c0, c1, c2, c3 = cols
-    return c0 * x[:, 0:1] + c1 * x[:, 1:2] + c2 * x[:, 2:3] + c3 * x[:, 3:4] + bd * u[:, None]
+    xt = x.T
+    return (c0 * xt[0] + c1 * xt[1] + c2 * xt[2] + c3 * xt[3] + bd_t * u).T
 
 
 def hill_bis(ce_ug_per_ml: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.ndarray, emax: np.ndarray) -> np.ndarray:

@@ -1,0 +1,186 @@
+"""System tests of the device network: real processes, real Zenoh sessions on loopback, real MCAP."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import wait_for
+from mcps import keys
+from mcps.messages import BisMeasurement, PumpCommand, encode
+from mcps.sim import CaseConfig, run_case
+from mcps.up import CaseRunner, CaseSpec
+from recorder.reading import load
+
+
+def series(rec, type_name: str, field: str, source: str | None = None) -> np.ndarray:
+    """One value per step (first occurrence; lockstep re-sends repeat a step)."""
+    by_step: dict[int, float] = {}
+    for m in rec.of_type(type_name):
+        d = json.loads(m.data)
+        if source is None or d["source"] == source:
+            by_step.setdefault(d["step"], d[field])
+    steps = sorted(by_step)
+    assert steps == list(range(len(steps))), f"{type_name} steps are not contiguous"
+    return np.array([by_step[k] for k in steps])
+
+
+def run_networked(tmp_path: Path, **kw) -> tuple[CaseRunner, object]:
+    spec = CaseSpec(out_dir=tmp_path, **kw)
+    r = CaseRunner(spec)
+    try:
+        r.start()
+        r.wait_end(timeout_s=120)
+    finally:
+        codes = r.stop()
+    assert all(c == 0 for c in codes), f"exit codes {codes}"
+    return r, load(r.mcap_path)
+
+
+@pytest.mark.parametrize("noise_seed", [None, 7])
+def test_sim_clock_case_equals_in_process_bit_for_bit(tmp_path, noise_seed):
+    minutes = 5.0
+    r, rec = run_networked(tmp_path, patient=13, duration_min=minutes, noise_seed=noise_seed)
+    ref = run_case(CaseConfig(patient_ids=(13,), duration_s=minutes * 60, noise_seed=noise_seed))
+    n = len(ref.t_s)
+    cp = series(rec, "PatientState", "cp_ug_per_ml")[:n]
+    ce = series(rec, "PatientState", "ce_ug_per_ml")[:n]
+    bis_true = series(rec, "PatientState", "bis_true")[:n]
+    bis = series(rec, "BisMeasurement", "bis")[:n]
+    rate = series(rec, "PumpStatus", "delivered_mg_per_s")[:n]
+    assert len(cp) == n
+    np.testing.assert_array_equal(cp, np.maximum(ref.cp_ug_per_ml[:, 0], 0.0))
+    np.testing.assert_array_equal(ce, np.maximum(ref.ce_ug_per_ml[:, 0], 0.0))
+    np.testing.assert_array_equal(bis_true, ref.bis_true[:, 0])
+    np.testing.assert_array_equal(bis, ref.bis_measured[:, 0])
+    np.testing.assert_array_equal(rate, ref.rate_mg_per_s[:, 0])
+    assert rate.max() > 0 and bis.min() < 60  # the loop really closed
+
+
+def test_two_rooms_on_one_network_do_not_cross(tmp_path):
+    """Two cases on one Zenoh network: each equals its own in-process run, so nothing crossed."""
+    a = CaseRunner(CaseSpec(room="or1", patient=3, duration_min=3.0, out_dir=tmp_path / "a"))
+    b = CaseRunner(CaseSpec(room="or2", patient=11, duration_min=3.0, out_dir=tmp_path / "b"),
+                   join=(f"tcp/127.0.0.1:{a.port}",))
+    try:
+        a.start()
+        b.start()
+        a.wait_end(timeout_s=120)
+        b.wait_end(timeout_s=120)
+    finally:
+        b.stop()
+        a.stop()
+    for runner, pid in ((a, 3), (b, 11)):
+        rec = load(runner.mcap_path)
+        assert {keys.parse(m.topic)[0] for m in rec.messages} == {runner.spec.room}
+        ref = run_case(CaseConfig(patient_ids=(pid,), duration_s=180.0))
+        rate = series(rec, "PumpStatus", "delivered_mg_per_s")[:180]
+        np.testing.assert_array_equal(rate, ref.rate_mg_per_s[:, 0])
+        cmds = [json.loads(m.data) for m in rec.of_type("PumpAnswer")]
+        assert cmds and all(c["accepted"] for c in cmds)
+
+
+def _commands(session, room: str):
+    got = []
+    sub = session.declare_subscriber(keys.pump_command(room, "*"), lambda s: got.append(s.payload.to_bytes()))
+    return got, sub
+
+
+@pytest.mark.parametrize("order", [("controller", "patient", "monitor", "pump"), ("pump", "controller", "monitor", "patient")])
+def test_controller_refuses_closed_loop_until_devices_present(procs, hub, order):
+    _, session = hub
+    got, sub = _commands(session, "or1")
+    wall = ["--clock", "wall"]
+    args = {"controller": ["controller", *wall], "patient": ["patient", *wall, "--speed", "5", "--duration-min", "30"],
+            "monitor": ["monitor", *wall], "pump": ["pump", *wall, "--speed", "5"]}
+    started = []
+    for name in order[:-1]:
+        procs.start(name, *args[name])
+        started.append(name)
+    # wait until the controller has seen the present devices and reported what is missing
+    missing = order[-1]
+    wait_for(lambda: f"missing {missing}" in procs.log("controller") if "controller" in started else True,
+             what="the controller's refusal", timeout_s=20)
+    if "controller" in started:
+        assert "closed loop refused" in procs.log("controller")
+    time.sleep(1.0)  # a second with samples flowing and no pump command
+    assert got == []
+    procs.start(missing, *args[missing])
+    wait_for(lambda: len(got) >= 3, what="pump commands once every device is present", timeout_s=20)
+    sub.undeclare()
+
+
+def test_malformed_messages_are_refused_and_change_nothing(tmp_path):
+    """Garbage on every key of a running lockstep case: logged, never acted on, same result."""
+    spec = CaseSpec(out_dir=tmp_path, patient=13, duration_min=4.0)
+    r = CaseRunner(spec)
+    bad_payloads = [b"not json", b'{"schema":"mcps.BisMeasurement/1","bis":"x"}', b"{}", b"\xff" * 100,
+                    encode(BisMeasurement(source="m", seq=0, stamp_ns=0, t_s=0, step=0, bis=50, signal_quality_pct=90,
+                                          valid=True)).replace(b"/1", b"/9"),
+                    b'{"schema":"mcps.PumpCommand/1","source":"x","seq":0,"stamp_ns":0,"controller_id":"x","t_s":0,'
+                    b'"step":0,"action":"rate","rate_ml_per_h":1e999}']
+    try:
+        r.start()
+        wait_for(lambda: r.step > 20, what="the case to start")
+        for key in (keys.bis("or1", "monitor1"), keys.pump_command("or1", "pump1"), keys.pump_status("or1", "pump1"),
+                    keys.patient_state("or1", "patient1"), keys.operator_command("or1", "op")):
+            for p in bad_payloads:
+                r.hub.put(key, p)
+        r.wait_end(timeout_s=120)
+    finally:
+        r.stop()
+    rec = load(r.mcap_path)
+    ref = run_case(CaseConfig(patient_ids=(13,), duration_s=240.0))
+    np.testing.assert_array_equal(series(rec, "PumpStatus", "delivered_mg_per_s", "pump1")[:240], ref.rate_mg_per_s[:, 0])
+    for name in ("controller", "pump", "patient", "monitor"):
+        log = (r.run_dir / f"{name}.log").read_text()
+        assert "refused message on mcps/or1/" in log, name
+    invalid = [m for m in rec.messages if m.encoding != "json"]
+    assert len(invalid) >= 5 * 5  # the recorder kept the raw bytes, marked invalid
+    assert any(m.data == b"not json" for m in invalid)
+
+
+def _procs_with(marker: str) -> list[int]:
+    out = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if marker in cmd and int(pid) != os.getpid():
+            out.append(int(pid))
+    return out
+
+
+def test_mcps_up_leaves_no_orphans_on_normal_end(tmp_path):
+    out, room = tmp_path / "runs-normal", f"orn{os.getpid()}"
+    p = subprocess.run([sys.executable, "-m", "mcps", "up", "--duration-min", "2", "--out", str(out), "--room", room],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "recording:" in p.stdout and "TT<55" in p.stdout
+    assert _procs_with(f"--room {room}") == []
+
+
+def test_mcps_up_stops_every_process_on_sigint(tmp_path):
+    out, room = tmp_path / "runs-int", f"ori{os.getpid()}"
+    p = subprocess.Popen([sys.executable, "-m", "mcps", "up", "--duration-min", "600", "--out", str(out), "--room", room],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    wait_for(lambda: len(_procs_with(f"--room {room}")) >= 6, what="the case's processes", timeout_s=90)
+    wait_for(lambda: list(out.glob("*/session.mcap")), what="the recording", timeout_s=60)
+    time.sleep(1.0)
+    os.killpg(p.pid, signal.SIGINT)
+    text = p.communicate(timeout=60)[0].decode()
+    assert p.returncode == 130, text
+    wait_for(lambda: _procs_with(f"--room {room}") == [], what="every child to exit", timeout_s=15)
+    rec = load(next(out.glob("*/session.mcap")))
+    assert rec.complete  # the recorder finished its file on the way out

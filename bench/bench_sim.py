@@ -24,35 +24,35 @@ REPO = Path(__file__).resolve().parents[1]
 PAS_PY = REPO / ".venv-pas" / "bin" / "python"
 
 
-def ours(repeat: int) -> float:
-    cfg = CaseConfig(patient_ids=tuple(range(1, 14)), controller="model-based", duration_s=7200.0, dt_s=1.0,
-                     noise_seed=1, disturbance="struys")
-    run_case(CaseConfig(patient_ids=(13,), duration_s=60.0))  # warm imports and caches
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        r = run_case(cfg)
-        best = min(best, time.perf_counter() - t0)
-        assert r.bis_true.shape == (7200, 13)
-    return best
+CASE = CaseConfig(patient_ids=tuple(range(1, 14)), controller="model-based", duration_s=7200.0, dt_s=1.0,
+                  noise_seed=1, disturbance="struys")
 
 
-def pas(repeat: int) -> float:
-    if not PAS_PY.exists():
-        subprocess.run(["bash", str(REPO / "tools" / "pas_env.sh")], check=True)
-    best = float("inf")
-    for _ in range(repeat):
-        out = subprocess.run([str(PAS_PY), str(REPO / "bench" / "pas_peer_stepping.py")], check=True,
-                             capture_output=True, text=True).stdout
-        best = min(best, json.loads(out.strip().splitlines()[-1])["wall_s"])
-    return best
+def ours_once() -> float:
+    t0 = time.perf_counter()
+    r = run_case(CASE)
+    wall = time.perf_counter() - t0
+    assert r.bis_true.shape == (7200, 13)
+    return wall
+
+
+def pas_once() -> float:
+    out = subprocess.run([str(PAS_PY), str(REPO / "bench" / "pas_peer_stepping.py")], check=True,
+                         capture_output=True, text=True).stdout
+    return float(json.loads(out.strip().splitlines()[-1])["wall_s"])
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    t_ours, t_pas = ours(args.repeat), pas(args.repeat)
+    if not PAS_PY.exists():
+        subprocess.run(["bash", str(REPO / "tools" / "pas_env.sh")], check=True)
+    run_case(CaseConfig(patient_ids=(13,), duration_s=60.0))  # warm imports and caches
+    t_ours = t_pas = float("inf")
+    for _ in range(args.repeat):  # interleaved, so both see the same machine load
+        t_ours = min(t_ours, ours_once())
+        t_pas = min(t_pas, pas_once())
     ratio = t_pas / t_ours
     print(f"ours  (13 x 2 h closed loop, noise + Struys): {t_ours:.3f} s")
     print(f"PAS   (13 x 2 h open loop, one_step):         {t_pas:.3f} s")

@@ -9,13 +9,16 @@ deviation d = (target - i) - model Ce becomes an infusion by effect-site targeti
 **Time unit of Tf1 and Tf2: seconds.** The paper prints Tf1 = 0.1 and Tf2 = 9.7871 without a
 unit. `mcps.tuning.degradation_curve` repeats its Fig. 6 procedure (Eq. 8 worst case over the 13
 Table 1 patients; IAE of Eq. 7 over the whole 40 min case with a +10 BIS step from minute 10 to
-20; IAE_n without F1/F2 and without noise; IAE_n,filter with F1 = 0.1 and F2 = Tf2). Noise-free,
-the worst-case degradation crosses 30 % at Tf2 = 9.9 s (with Tf in minutes the same crossing is at
-Tf2 = 0.17 min, and at Tf2 = 9.79 min the degradation is > 1000 %). With BIS noise (std 3,
-seeded) in IAE_n,filter the curve is U-shaped with its minimum also at Tf2 ~ 10 s (the noise/
-regulation balance the paper describes). Both readings put the paper's 9.7871 in seconds. Tf1 =
-0.1 s is then far below the 1 s sample time, i.e. F1 is nearly a pass-through, as the paper says
-("eliminating the potential disturbance with no free of affecting the system").
+20; IAE_n without F1/F2 and without noise; IAE_n,filter with F1 = 0.1 and F2 = Tf2; the induction
+refinement below switched off). Noise-free IAE_n,filter: the worst-case degradation rises with Tf2
+and crosses 30 % at Tf2 = 10.2 s (28 % at 9.7871 s, worst patient 10); read in minutes the same
+curve is already 94 % at 0.5 min and ~1370 % at 9.7871 min, so the crossing would sit at ~0.17 min.
+With BIS noise (std 3, seed 1) in IAE_n,filter the curve is U-shaped, 260 % at 0.5 s (noise
+passed to the innovation) and 63 % at its minimum, Tf2 = 12.7 s, the noise/regulation balance the
+paper describes; it never reaches 30 % (in minutes it is > 100 % everywhere). Both readings put
+the paper's 9.7871 in seconds. Tf1 = 0.1 s is then far below the 1 s sample time, i.e. F1 is
+nearly a pass-through, as the paper says ("eliminating the potential disturbance with no free of
+affecting the system").
 
 **Induction refinement (gain-scheduled F2).** The paper tunes F2 "by gain scheduling" and only
 for the maintenance stage (Fig. 6). During induction the innovation is not an estimate of the
@@ -26,7 +29,8 @@ value, and effect-site targeting loads the effect site to that transient peak: n
 therefore use a slower F2 (`tf2_induction_s`, 20 s) until the F1-filtered BIS first reaches
 target + `induction_band_bis`, then switch each patient to the maintenance Tf2 (the filter states
 carry over, so the switch is bumpless). With this every Table 1 patient keeps its nadir >= 45 (see
-tests/test_controllers.py); TT stays < 4 min and the steady-state error is zero.
+tests/test_controllers.py): worst nadir 47.4 (patient 9, was 44.3), worst TT 2.9 min (patient
+6, was 2.2), steady-state error 0.0 by minute 20.
 """
 from __future__ import annotations
 

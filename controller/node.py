@@ -43,6 +43,7 @@ class ControllerNodeConfig:
     drug: str = "propofol"
     ttl_s: float = 5.0
     net: ZenohOptions = field(default_factory=ZenohOptions)
+    await_recorder: bool = False
 
 
 def check_compatible(info: DeviceInfo, cfg: ControllerNodeConfig) -> None:
@@ -101,6 +102,7 @@ class ControllerNode:
         self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_status)
         self.node.subscribe(keys.any_of(cfg.room, "pump", "answer"), PumpAnswer, self._on_answer)
         self.node.subscribe(keys.operator_command(cfg.room, "*"), OperatorCommand, self._on_operator)
+        self.node.await_recorder = cfg.await_recorder
         self.node.announce()
 
     # -- discovery ------------------------------------------------------------------------------

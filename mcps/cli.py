@@ -9,7 +9,7 @@ app = typer.Typer(no_args_is_help=True, add_completion=False,
 
 def _register() -> None:
     # Each module adds its subcommands to `app`.
-    from mcps import cli_net, cli_rec, cli_sim  # noqa: F401
+    from mcps import cli_net, cli_rec, cli_sim, cli_view  # noqa: F401
 
 
 _register()

@@ -21,6 +21,7 @@ ClockOpt = typer.Option("wall", "--clock", help="wall (real time, paced by --spe
 SpeedOpt = typer.Option(1.0, "--speed", help="Wall-clock pacing factor (10 = ten times real time).")
 DtOpt = typer.Option(1.0, "--dt", help="Sample period in seconds.")
 VerboseOpt = typer.Option(False, "--verbose", "-v", help="Log at INFO level.")
+AwaitRecOpt = typer.Option(False, "--await-recorder", help="Start publishing only once the room's recorder is visible.")
 
 
 def setup_logging(verbose: bool) -> None:
@@ -53,7 +54,7 @@ def patient(
     dev_id: str = typer.Option("patient1", "--id"), room: str = RoomOpt, clock: str = ClockOpt, speed: float = SpeedOpt,
     dt: float = DtOpt, duration_min: float = typer.Option(20.0, "--duration-min"),
     mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
-    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
+    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt,
 ) -> None:
     """Run the virtual patient device (Schnider PK + Hill PD)."""
     from devices.patient.model import PatientError, patient_by_id
@@ -63,7 +64,7 @@ def patient(
     try:
         traits = patient_by_id(patient_id)
         main(PatientNodeConfig(traits, room, dev_id, dt, clock, speed, duration_min * 60.0,
-                               net_options(mode, connect, listen, config)))
+                               net_options(mode, connect, listen, config), await_recorder=await_recorder))
     except (PatientError, NetError, ValueError) as e:
         fail(str(e))
 
@@ -76,7 +77,7 @@ def monitor(
     noise_std: float = typer.Option(3.0, "--noise-std"),
     disturbance: str = typer.Option("none", "--disturbance", help="none, step or struys."),
     mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
-    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
+    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt,
 ) -> None:
     """Run the BIS monitor device."""
     from devices.monitor.model import MonitorError, disturbance_by_name
@@ -86,7 +87,7 @@ def monitor(
     try:
         disturbance_by_name(disturbance)
         main(MonitorNodeConfig(room, dev_id, dt, 1, clock, noise_seed, noise_stream, noise_std, disturbance,
-                               net_options(mode, connect, listen, config)))
+                               net_options(mode, connect, listen, config), await_recorder))
     except (MonitorError, NetError, ValueError) as e:
         fail(str(e))
 
@@ -103,7 +104,7 @@ def pump(
     lease_s: float = typer.Option(5.0, "--lease-s"), watchdog_s: float = typer.Option(3.0, "--watchdog-s"),
     hold_s: float = typer.Option(10.0, "--hold-s"), fallback: float = typer.Option(0.0, "--fallback-ml-per-h"),
     mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
-    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
+    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt,
 ) -> None:
     """Run the infusion pump device (propofol 10 mg/mL by default)."""
     from devices.pump.model import DrugLibraryEntry, PumpError
@@ -114,7 +115,8 @@ def pump(
     try:
         drug = DrugLibraryEntry("propofol", concentration, max_rate, max_bolus, max_dose)
         safety = SafetyConfig(lease_s, watchdog_s, hold_s, fallback)
-        main(PumpNodeConfig(room, dev_id, drug, safety, syringe, dt, clock, speed, net_options(mode, connect, listen, config)))
+        main(PumpNodeConfig(room, dev_id, drug, safety, syringe, dt, clock, speed, net_options(mode, connect, listen, config),
+                            await_recorder))
     except (PumpError, NetError, ValueError) as e:
         fail(str(e))
 
@@ -126,7 +128,7 @@ def controller(
     target_bis: Optional[float] = typer.Option(None, "--target-bis"),
     target_ce: Optional[float] = typer.Option(None, "--target-ce", help="TCI effect-site target, ug/mL."),
     mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
-    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
+    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt,
 ) -> None:
     """Run the plug-and-play controller: finds its room's devices and closes the loop."""
     from controller.base import ControllerError, available
@@ -141,7 +143,8 @@ def controller(
     if target_ce is not None:
         params["target_ce_ug_per_ml"] = target_ce
     try:
-        main(ControllerNodeConfig(algorithm, params, room, dev_id, clock, dt, net=net_options(mode, connect, listen, config)))
+        main(ControllerNodeConfig(algorithm, params, room, dev_id, clock, dt, net=net_options(mode, connect, listen, config),
+                                  await_recorder=await_recorder))
     except (ControllerError, NetError, ValueError, TypeError) as e:
         fail(str(e))
 

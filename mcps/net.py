@@ -121,6 +121,7 @@ class Node:
     clock: str = "wall"
     dt_s: float = 1.0
     info_fields: dict = field(default_factory=dict)
+    await_recorder: bool = False
 
     def __post_init__(self) -> None:
         keys.info(self.room, self.kind, self.dev_id)  # validates room and id
@@ -136,7 +137,18 @@ class Node:
 
     # -- presence -------------------------------------------------------------------------------
     def announce(self) -> None:
-        """Declare the liveliness token (after the subscribers, so peers see a ready device)."""
+        """Declare the liveliness token (after the subscribers, so peers see a ready device).
+
+        With `await_recorder`, first wait until the room's recorder is visible: its subscription was
+        declared before its token, so from then on nothing this node publishes misses the recording.
+        """
+        if self.await_recorder:
+            key = keys.alive(self.room, "recorder", "*")
+            deadline = time.monotonic() + 60.0
+            while not any(r.ok is not None for r in self.session.liveliness().get(key, timeout=1.0)):
+                if time.monotonic() > deadline or self.stop.is_set():
+                    raise NetError(f"no recorder visible in room {self.room}")
+                time.sleep(0.05)
         self._token = self.session.liveliness().declare_token(keys.alive(self.room, self.kind, self.dev_id))
 
     def info(self) -> DeviceInfo:

@@ -115,6 +115,7 @@ class PidScore:
     td_s: float
     ref_tau_s: float
     mean_iae_bis_min: float
+    mean_iae_noisy_bis_min: float   # 30 min, BIS noise (seed 1) + step disturbance
     min_nadir_bis: float
     max_tt_min: float
     max_ss_error_bis: float
@@ -125,20 +126,25 @@ class PidScore:
 
     @property
     def objective(self) -> float:
-        """Mean IAE, plus a large penalty per BIS of undershoot below 45 / of TT beyond 4 min."""
+        """Mean IAE nominal + mean IAE noisy, plus 100 per BIS of nadir below 45, per minute of TT
+        beyond 4 min and per BIS of steady-state error beyond 0.5 (nominal case)."""
         tt = self.max_tt_min if np.isfinite(self.max_tt_min) else 20.0  # never below 55
         pen = 100.0 * (max(0.0, 45.0 - self.min_nadir_bis) + max(0.0, tt - 4.0)
                        + max(0.0, self.max_ss_error_bis - 0.5))
-        return self.mean_iae_bis_min + pen
+        return self.mean_iae_bis_min + self.mean_iae_noisy_bis_min + pen
 
 
 def score_pid(kp: float, ti_s: float, td_s: float, ref_tau_s: float, duration_s: float = 1200.0) -> PidScore:
-    """Noise-free 20 min induction + maintenance of the 13 patients with these gains."""
+    """The 13 patients with these gains: noise-free 20 min induction + maintenance (IAE, nadir,
+    TT, steady-state error) and 30 min with BIS noise (std 3, seed 1) + the +10 BIS step (IAE)."""
     r = run_case(CaseConfig(patient_ids=TABLE1_IDS, controller="pid", duration_s=duration_s,
                             controller_params={"kp_mg_per_s_per_bis": kp, "ti_s": ti_s, "td_s": td_s,
                                                "ref_tau_s": ref_tau_s}))
     m = r.metrics()
-    return PidScore(kp, ti_s, td_s, ref_tau_s, float(np.mean(iae_bis_min(r))), min(x.nadir_bis for x in m),
+    noisy = run_case(CaseConfig(patient_ids=TABLE1_IDS, controller="pid", duration_s=1800.0, noise_seed=1,
+                                disturbance="step", controller_params=r.config.controller_params))
+    return PidScore(kp, ti_s, td_s, ref_tau_s, float(np.mean(iae_bis_min(r))), float(np.mean(iae_bis_min(noisy))),
+                    min(x.nadir_bis for x in m),
                     max(x.tt_min if np.isfinite(x.tt_min) else np.inf for x in m),
                     max(x.ss_error_bis for x in m))
 

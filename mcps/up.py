@@ -134,6 +134,8 @@ class CaseRunner:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         logf = open(self.run_dir / f"{name}.log", "wb")
         cmd = [sys.executable, "-m", "mcps", *args, "--room", self.spec.room, *self.net_args]
+        if self.spec.record and name in ("patient", "monitor", "pump", "controller"):
+            cmd.append("--await-recorder")
         p = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                              start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         c = Child(name, p)

@@ -116,16 +116,19 @@ def load(path: str | Path) -> Recording:
 
 def recover(src: str | Path, dst: str | Path) -> tuple[int, bool]:
     """Rewrite every readable message of `src` into a valid, finished MCAP file `dst`."""
-    from mcap.writer import CompressionType, Writer
     rec = load(src)
+    return rewrite(rec, dst, schema_data={s.name: s.data for s in _schemas(Path(src))}), rec.complete
+
+
+def rewrite(rec: Recording, dst: str | Path, transform=None, schema_data: dict[str, bytes] | None = None) -> int:
+    """Write `rec` as a finished MCAP file; `transform(Rec) -> bytes` may change payloads (tests, redaction)."""
+    from mcap.writer import CompressionType, Writer
+    schema_data = schema_data if schema_data is not None else _schema_data_from_code()
     with open(dst, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
-        w.start(profile="", library="anesthesia-mcps recover")
+        w.start(profile="", library="anesthesia-mcps")
         schema_ids: dict[str, int] = {}
         chan_ids: dict[tuple, int] = {}
-        schema_data: dict[str, bytes] = {}
-        for s in _schemas(Path(src)):
-            schema_data[s.name] = s.data
         for name, data in rec.metadata:
             w.add_metadata(name, data)
         for name, media, data in rec.attachments:
@@ -141,9 +144,16 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, bool]:
                         sid = schema_ids[m.schema_name] = w.register_schema(m.schema_name, "jsonschema",
                                                                               schema_data.get(m.schema_name, b"{}"))
                 cid = chan_ids[ck] = w.register_channel(m.topic, m.encoding, sid, m.channel_metadata)
-            w.add_message(cid, m.log_time, m.data, m.publish_time, m.sequence)
+            w.add_message(cid, m.log_time, transform(m) if transform else m.data, m.publish_time, m.sequence)
         w.finish()
-    return len(rec.messages), rec.complete
+    return len(rec.messages)
+
+
+def _schema_data_from_code() -> dict[str, bytes]:
+    import json
+
+    from mcps.messages import MESSAGE_TYPES, json_schema, schema_name
+    return {schema_name(t): json.dumps(json_schema(t)).encode() for t in MESSAGE_TYPES}
 
 
 def _schemas(path: Path) -> list[Schema]:

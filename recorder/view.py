@@ -69,14 +69,15 @@ class Series:
     label: str           # legend, template with {dev}
     color: tuple[int, int, int]
     step: bool = False   # piecewise-constant signal: draw as a staircase
+    width: float = 1.5   # wider lines underneath: a thin line drawn over an equal one leaves both visible
 
 
 SERIES: dict[str, tuple[Series, ...]] = {
     "BisMeasurement": (
-        Series("bis/measured/{dev}", "bis", "BIS measured ({dev})", (31, 119, 180)),
+        Series("bis/measured/{dev}", "bis", "BIS measured ({dev})", (31, 119, 180), width=3.0),
     ),
     "PatientState": (
-        Series("bis/true/{dev}", "bis_true", "BIS true ({dev}, simulation)", (150, 150, 150)),
+        Series("bis/true/{dev}", "bis_true", "BIS true ({dev}, simulation)", (210, 210, 210), width=1.0),
         Series("concentration/cp/{dev}", "cp_ug_per_ml", "Cp plasma ({dev})", (214, 39, 40)),
         Series("concentration/ce/{dev}", "ce_ug_per_ml", "Ce effect site ({dev})", (255, 127, 14)),
     ),
@@ -91,7 +92,7 @@ SERIES: dict[str, tuple[Series, ...]] = {
     "PumpStatus": (
         Series("infusion/rate_ml_per_h/{dev}", "rate_ml_per_h", "rate ({dev})", (31, 119, 180), step=True),
         Series("infusion/mg_per_s/delivered/{dev}", "delivered_mg_per_s", "delivered ({dev})", (31, 119, 180),
-               step=True),
+               step=True, width=3.0),
         Series("dose/infused_mg/{dev}", "infused_mg", "infused ({dev})", (23, 190, 207)),
     ),
 }
@@ -196,7 +197,7 @@ class _Batch:
 
 
 def _line(s: Series, dev: str) -> object:
-    return rr.SeriesLines(colors=[s.color], names=[s.label.format(dev=dev)], widths=[1.5],
+    return rr.SeriesLines(colors=[s.color], names=[s.label.format(dev=dev)], widths=[s.width],
                           interpolation_mode="StepAfter" if s.step else "Linear")
 
 
@@ -388,7 +389,7 @@ def build(rec: Recording) -> _Batch:
     if t_hi > t_lo:
         for ent, level in zip(BAND, BIS_BAND):
             batch.add_scalars(ent, np.array([t_lo, t_hi]), np.array([w_lo, w_hi]), np.array([level, level]))
-            batch.styles[ent] = rr.SeriesLines(colors=[(120, 120, 120)], widths=[1.0],
+            batch.styles[ent] = rr.SeriesLines(colors=[(110, 110, 110)], widths=[1.0],
                                                names=[f"band {'lower' if level == BIS_BAND[0] else 'upper'} {level:g}"])
     _text_channels(batch, groups, devs, clock, w_hi)
     return batch
@@ -519,6 +520,7 @@ class LiveView:
         self.stop = threading.Event()
         self.received = 0
         self.refused = 0
+        self.presence_changes = 0
         self._styles: set[str] = set()
         self._devs = _Devices(())
         self._last_patient: tuple[int, float] | None = None  # (receive ns, t_s)
@@ -612,6 +614,7 @@ class LiveView:
         return b
 
     def _presence(self, b: _Batch, acc: dict, key: str, alive: bool, recv: int) -> None:
+        self.presence_changes += 1
         ent, name = _presence_entity(key, self._devs)
         lane = self._presence_lanes.setdefault(ent, len(self._presence_lanes))
         c = self.case_time(recv)
@@ -619,6 +622,9 @@ class LiveView:
         b.styles[ent] = rr.SeriesLines(colors=[_device_color(lane)], names=[name], widths=[2.0],
                                        interpolation_mode="StepAfter")
         b.texts[f"{EVENTS}/recorder"].add(c, recv, f"{'device-joined' if alive else 'device-left'} {key}", "INFO")
+
+    def counts(self) -> str:
+        return f"{self.received} messages received, {self.refused} refused, {self.presence_changes} presence changes"
 
     def drain(self) -> int:
         items = []
@@ -634,14 +640,15 @@ class LiveView:
     def run(self) -> None:
         """Until SIGINT/SIGTERM (or `self.stop`): drain, send, and report the count now and then."""
         install_stop_handlers(self.stop)
-        reported, last_report = -1, time.monotonic()
+        reported, last_report = None, time.monotonic()
         try:
             while not self.stop.is_set():
                 self.drain()
                 now = time.monotonic()
-                if now - last_report >= self.cfg.report_s and self.received != reported:
-                    log.info("view-live: %d messages received, %d refused", self.received, self.refused)
-                    reported, last_report = self.received, now
+                counts = (self.received, self.refused, self.presence_changes)
+                if now - last_report >= self.cfg.report_s and counts != reported:
+                    log.info("view-live: %s", self.counts())
+                    reported, last_report = counts, now
                 self.stop.wait(self.cfg.drain_s)
         finally:
             self.close()
@@ -654,7 +661,7 @@ class LiveView:
                 pass
         self._subs = []
         self.drain()
-        log.info("view-live: %d messages received, %d refused (closing)", self.received, self.refused)
+        log.info("view-live: %s (closing)", self.counts())
         try:
             self.session.close()
         except Exception:  # noqa: BLE001 - closed twice

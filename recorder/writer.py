@@ -178,11 +178,11 @@ class Recorder:
             self.counts["invalid"] += 1
             self.event("invalid-message", key, e.reason)
             return
-        exp = self.next_seq.get(key)
-        if exp is not None and msg.seq > exp:
+        exp = self.next_seq.get(key, 0)  # publishers count from 0: a first message > 0 is a gap too
+        if msg.seq > exp:
             self.event("gap", key, f"missing {msg.seq - exp} message(s) from seq {exp}", exp, msg.seq - exp)
             self.counts["gaps"] += 1
-        elif exp is not None and msg.seq < exp:
+        elif msg.seq < exp:
             self.event("gap", key, f"publisher restarted: seq {msg.seq} after {exp - 1}", -1, 0)
         self.next_seq[key] = msg.seq + 1
         self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, msg.seq)

@@ -27,6 +27,7 @@ class MonitorNodeConfig:
     noise_std_bis: float = 3.0
     disturbance: str = "none"
     net: ZenohOptions = ZenohOptions()
+    await_recorder: bool = False
 
 
 class MonitorNode:
@@ -40,6 +41,7 @@ class MonitorNode:
         self.key = keys.bis(cfg.room, cfg.dev_id)
         self.node.subscribe(keys.any_of(cfg.room, "patient", "state"), PatientState, self._on_state)
         self.node.subscribe(keys.fault(cfg.room, "monitor", cfg.dev_id), FaultInjection, self._on_fault)
+        self.node.await_recorder = cfg.await_recorder
         self.node.announce()
 
     def _on_fault(self, key: str, f: FaultInjection) -> None:

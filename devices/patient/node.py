@@ -31,6 +31,7 @@ class PatientNodeConfig:
     speed: float = 1.0
     duration_s: float = 1200.0
     net: ZenohOptions = ZenohOptions()
+    await_recorder: bool = False
     resend_s: float = 0.2
 
 
@@ -55,6 +56,7 @@ class PatientNode:
         self.last_sent = 0.0
         self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_pump)
         self.node.watch_presence(keys.alive(cfg.room, "pump", "*"), self._on_presence)
+        self.node.await_recorder = cfg.await_recorder
         self.node.announce()
 
     def _on_presence(self, key: str, alive: bool) -> None:

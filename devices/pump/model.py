@@ -72,7 +72,7 @@ class PumpCore:
         self.occluded = np.zeros(self.n, dtype=bool)
 
     def set_rate(self, rate_ml_per_h: np.ndarray) -> None:
-        self.rate_ml_per_h = np.asarray(rate_ml_per_h, dtype=float).copy()
+        self.rate_ml_per_h = np.array(rate_ml_per_h, dtype=float)  # a copy: callers may reuse theirs
 
     def bolus(self, volume_ml: np.ndarray) -> None:
         self.bolus_remaining_ml = self.bolus_remaining_ml + np.asarray(volume_ml, dtype=float)

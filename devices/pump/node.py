@@ -37,6 +37,7 @@ class PumpNodeConfig:
     clock: str = "wall"
     speed: float = 1.0
     net: ZenohOptions = field(default_factory=ZenohOptions)
+    await_recorder: bool = False
 
 
 class PumpNode:
@@ -66,6 +67,7 @@ class PumpNode:
         self.node.subscribe(keys.pump_command(cfg.room, cfg.dev_id), PumpCommand, self._on_command)
         self.node.subscribe(keys.fault(cfg.room, "pump", cfg.dev_id), FaultInjection, self._on_fault)
         self.node.watch_presence(keys.alive(cfg.room, "controller", "*"), self._on_controller)
+        self.node.await_recorder = cfg.await_recorder
         self.node.announce()
 
     # -- time -----------------------------------------------------------------------------------

@@ -1,0 +1,54 @@
+"""Viewing commands of `mcps`: a recording in Rerun (`view`), or a room as it happens (`view-live`)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from mcps.cli import app
+from mcps.cli_net import ConfigOpt, ConnectOpt, ListenOpt, ModeOpt, VerboseOpt, fail, net_options, setup_logging
+from mcps.net import NetError
+from recorder.reading import RecordingError
+
+
+@app.command()
+def view(
+    file: Path = typer.Argument(..., help="MCAP recording."),
+    save: Optional[Path] = typer.Option(None, "--save", "-o", help="Write a Rerun .rrd file instead of showing it."),
+    verbose: bool = VerboseOpt,
+) -> None:
+    """Show a recording in the Rerun viewer (BIS, infusion, concentrations, alarms, presence)."""
+    from recorder.view import convert
+    setup_logging(verbose)
+    if save is not None and save.suffix != ".rrd":
+        fail(f"--save must name an .rrd file, got {save}")
+    try:
+        rows = convert(file, rrd_path=save, spawn=save is None)
+    except RecordingError as e:
+        fail(str(e))
+    if save is not None:
+        typer.echo(f"{sum(rows.values())} rows in {len(rows)} entities written to {save}\n  open it:  rerun {save}")
+
+
+@app.command("view-live")
+def view_live(
+    room: str = typer.Option("or1", "--room", help="Room to show."),
+    connect_viewer: Optional[str] = typer.Option(
+        None, "--connect-viewer", help="URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy."),
+    save: Optional[Path] = typer.Option(None, "--save", help="Write the stream to an .rrd file instead of a viewer."),
+    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
+) -> None:
+    """Stream a room to a Rerun viewer as it happens (a subscriber: never part of the loop)."""
+    from mcps.keys import InvalidKey
+    from recorder.view import LiveViewConfig, main_live
+    setup_logging(verbose)
+    if connect_viewer and save:
+        fail("give --connect-viewer or --save, not both")
+    if save is not None and save.suffix != ".rrd":
+        fail(f"--save must name an .rrd file, got {save}")
+    try:
+        main_live(LiveViewConfig(room, net_options(mode, connect, listen, config), connect_viewer, save))
+    except (InvalidKey, NetError) as e:
+        fail(str(e))

@@ -1,0 +1,187 @@
+"""Recorder, replay, audit and recovery on real processes and real MCAP files."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import threading
+import time
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from conftest import wait_for
+from mcps import keys
+from mcps.net import ZenohOptions
+from mcps.up import CaseRunner, CaseSpec
+from recorder.audit import audit
+from recorder.reading import RecordingError, load, recover, rewrite
+from recorder.replay import ReplayOptions, replay
+
+
+@pytest.fixture(scope="module")
+def lockstep_recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("case")
+    r = CaseRunner(CaseSpec(out_dir=out, patient=13, duration_min=5.0, noise_seed=3, disturbance="step"))
+    try:
+        r.start()
+        r.wait_end(timeout_s=120)
+    finally:
+        r.stop()
+    return r.mcap_path
+
+
+def test_whole_case_recorded_without_gaps_and_every_message_valid(lockstep_recording):
+    with open(lockstep_recording, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        validators, seqs = {}, {}
+        for schema, channel, msg in reader.iter_messages():
+            if channel.message_encoding != "json":
+                continue
+            assert schema.encoding == "jsonschema"
+            v = validators.get(schema.id)
+            if v is None:
+                v = validators[schema.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
+            payload = json.loads(msg.data)
+            v.validate(payload)  # raises on any message that does not match its channel's schema
+            assert msg.publish_time == payload["stamp_ns"] and msg.sequence == payload["seq"] & 0xFFFFFFFF
+            seqs.setdefault(channel.topic, []).append(payload["seq"])
+    assert summary.statistics.message_count > 6 * 300
+    for topic, s in seqs.items():
+        assert sorted(s) == list(range(len(s))), f"{topic}: sequence numbers not complete"
+    rec = load(lockstep_recording)
+    events = [json.loads(m.data) for m in rec.of_type("RecorderEvent")]
+    assert not [e for e in events if e["kind"] == "gap"]
+    joined = {keys.parse(e["key"])[1] for e in events if e["kind"] == "device-joined"}
+    assert {"patient", "monitor", "pump", "controller", "recorder"} <= joined
+    assert rec.meta("session")["room"] == "or1" and rec.meta("case")["patient"] == "13"
+    assert any(n.startswith("config/") and d.get("detail.algorithm") == "model-based" for n, d in rec.metadata)
+    assert any(name == "case-config.json" for name, _, _ in rec.attachments)
+
+
+def test_audit_verifies_genuine_session_and_finds_an_altered_command(lockstep_recording, tmp_path):
+    rec = load(lockstep_recording)
+    ok = audit(rec)
+    assert ok.verified and ok.samples >= 300, ok.first_divergence
+    target_step = 123
+
+    def alter(m):
+        if m.channel_metadata.get("type") == "PumpCommand":
+            d = json.loads(m.data)
+            if d["step"] == target_step:
+                d["rate_ml_per_h"] = d["rate_ml_per_h"] + 1.0
+                return json.dumps(d).encode()
+        return m.data
+    bad = tmp_path / "altered.mcap"
+    rewrite(rec, bad, alter)
+    res = audit(load(bad))
+    assert not res.verified
+    assert f"step {target_step}" in res.first_divergence and "recorded command" in res.first_divergence
+    p = subprocess.run([sys.executable, "-m", "mcps", "audit", str(bad)], capture_output=True, text=True)
+    assert p.returncode == 1 and "NOT verified" in p.stdout
+
+
+def test_info_reports_channels_gaps_devices_and_metrics(lockstep_recording):
+    p = subprocess.run([sys.executable, "-m", "mcps", "info", str(lockstep_recording)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    for text in ("mcps/or1/monitor/monitor1/bis", "gaps: 0", "TT<55", "device-joined", "or1/pump/pump1"):
+        assert text in p.stdout
+
+
+def recorders_visible(session, room: str = "or1") -> int:
+    return sum(r.ok is not None for r in session.liveliness().get(keys.alive(room, "recorder", "*"), timeout=1.0))
+
+
+def test_recorder_killed_keeps_everything_older_than_one_second(procs, hub, tmp_path):
+    ref, victim = tmp_path / "ref.mcap", tmp_path / "victim.mcap"
+    procs.start("ref", "record", "--out", str(ref), "--id", "ref")
+    procs.start("victim", "record", "--out", str(victim), "--id", "victim")
+    wait_for(lambda: recorders_visible(hub[1]) == 2, what="both recorders", timeout_s=60)
+    wall = ["--clock", "wall", "--await-recorder"]
+    for name, args in (("monitor", ["monitor", *wall]), ("pump", ["pump", *wall, "--speed", "10"]),
+                       ("controller", ["controller", *wall]),
+                       ("patient", ["patient", *wall, "--speed", "10", "--duration-min", "60"])):
+        procs.start(name, *args)
+    wait_for(lambda: "commanding" in procs.log("controller") or victim.exists() and victim.stat().st_size > 20000,
+             what="the case to run", timeout_s=60)
+    time.sleep(2.0)
+    kill_ns = time.time_ns()
+    procs.kill9("victim")
+    time.sleep(1.0)
+    for name in ("patient", "controller", "monitor", "pump", "ref"):
+        procs.stop(name)
+    with pytest.raises(Exception):
+        with open(victim, "rb") as f:
+            make_reader(f).get_summary().statistics  # no summary: the writer never finished
+    got = load(victim)
+    assert not got.complete
+    have = {(m.topic, m.sequence) for m in got.messages}
+    old = [(m.topic, m.sequence) for m in load(ref).messages
+           if m.encoding == "json" and m.publish_time < kill_ns - 1_000_000_000 and "/recorder/" not in m.topic]
+    assert len(old) > 100
+    missing = [k for k in old if k not in have]
+    assert missing == []
+    fixed = tmp_path / "fixed.mcap"
+    p = subprocess.run([sys.executable, "-m", "mcps", "recover", str(victim), "-o", str(fixed)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    with open(fixed, "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count == len(got.messages)
+
+
+def test_replay_into_another_room_keeps_payloads_order_and_timing(procs, hub, tmp_path):
+    src = tmp_path / "wall.mcap"
+    procs.start("rec", "record", "--out", str(src))
+    wall = ["--clock", "wall", "--await-recorder"]
+    for name, args in (("monitor", ["monitor", *wall]), ("pump", ["pump", *wall, "--speed", "4"]),
+                       ("controller", ["controller", *wall]),
+                       ("patient", ["patient", *wall, "--speed", "4", "--duration-min", "60"])):
+        procs.start(name, *args)
+    wait_for(lambda: src.exists() and src.stat().st_size > 5000, what="recording", timeout_s=60)
+    time.sleep(6.0)
+    for name in ("patient", "controller", "monitor", "pump", "rec"):
+        procs.stop(name)
+    rec = load(src)
+    bis_key = keys.bis("or1", "monitor1")
+    recorded = [m for m in rec.messages if m.topic == bis_key]
+    assert len(recorded) >= 15
+    _, session = hub
+    got = []
+    sub = session.declare_subscriber(keys.bis("replay1", "monitor1"),
+                                     lambda s: got.append((time.perf_counter(), s.payload.to_bytes())))
+    speed = 10.0
+    t = threading.Thread(target=replay, args=(rec, ReplayOptions(speed=speed, room="replay1", key_filter=bis_key),
+                                              ZenohOptions(connect=(f"tcp/127.0.0.1:{procs.hub_port}",))))
+    t.start()
+    t.join(60)
+    wait_for(lambda: len(got) == len(recorded), what="every replayed sample", timeout_s=10)
+    sub.undeclare()
+    assert [p for _, p in got] == [m.data for m in recorded]  # same payloads, same order
+    want = np.diff([m.log_time for m in recorded]) / 1e9 / speed
+    have = np.diff([t for t, _ in got])
+    err = np.abs(have - want) / want
+    assert np.median(err) < 0.10 and np.mean(err < 0.10) >= 0.9, (want, have)
+
+
+@pytest.mark.parametrize("content", [b"", b"hello, not an mcap", b"\x89MCAP0\r\n" + b"\x00" * 50])
+def test_bad_recordings_give_a_clear_error(tmp_path, content):
+    f = tmp_path / "bad.mcap"
+    f.write_bytes(content)
+    with pytest.raises(RecordingError):
+        load(f)
+    for cmd in (["info", str(f)], ["replay", str(f)], ["audit", str(f)]):
+        p = subprocess.run([sys.executable, "-m", "mcps", *cmd], capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2 and "error:" in p.stderr and "Traceback" not in p.stderr, (cmd, p.stderr)
+
+
+def test_truncated_recording_is_read_up_to_its_last_complete_chunk(lockstep_recording, tmp_path):
+    full = load(lockstep_recording)
+    cut = tmp_path / "cut.mcap"
+    data = lockstep_recording.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    part = load(cut)
+    assert not part.complete and 0 < len(part.messages) < len(full.messages)
+    assert {(m.topic, m.sequence) for m in part.messages} <= {(m.topic, m.sequence) for m in full.messages}

@@ -1,0 +1,221 @@
+"""Rerun views: a real case recorded by `mcps up`, converted by `mcps view --save`, read back with
+Rerun's own RrdReader; and `mcps view-live` fed over a real Zenoh session."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from mcap.reader import make_reader
+from rerun.chunk import RrdReader
+
+from mcps import keys
+from mcps.messages import Alarm, BisMeasurement, encode
+from mcps.net import ZenohOptions, open_session
+from mcps.up import free_port
+from recorder.view import APP_ID, CASE, WALL, CaseClock
+
+MCPS = [sys.executable, "-m", "mcps"]
+
+
+def wait_for(cond, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def session_mcap(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("case")
+    r = subprocess.run([*MCPS, "up", "--duration-min", "3", "--out", str(out)], capture_output=True, text=True,
+                       timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr
+    (path,) = out.glob("*/session.mcap")
+    return path
+
+
+@pytest.fixture(scope="module")
+def converted(session_mcap, tmp_path_factory) -> Path:
+    rrd = tmp_path_factory.mktemp("rrd") / "out.rrd"
+    r = subprocess.run([*MCPS, "view", str(session_mcap), "--save", str(rrd)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert str(rrd) in r.stdout
+    return rrd
+
+
+def mcap_messages(path: Path) -> dict[str, list[tuple[str, int, dict]]]:
+    """type -> [(topic, log_time, payload)], read with mcap's own reader (independent of the converter)."""
+    out: dict[str, list] = defaultdict(list)
+    with open(path, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages():
+            if ch.message_encoding == "json":
+                out[ch.metadata["type"]].append((ch.topic, m.log_time, json.loads(m.data)))
+    return out
+
+
+def temporal(rrd: Path) -> dict[str, list]:
+    """entity -> temporal chunks of the recording store."""
+    out: dict[str, list] = defaultdict(list)
+    for ch in RrdReader(rrd).stream():
+        if not ch.is_static:
+            out[ch.entity_path].append(ch)
+    return out
+
+
+def rows(chunks) -> int:
+    return sum(c.num_rows for c in chunks)
+
+
+def column(chunks, name: str) -> list:
+    vals = []
+    for c in chunks:
+        vals += c.to_record_batch().column(name).to_pylist()
+    return vals
+
+
+def scalars_by_case_time(chunks) -> tuple[np.ndarray, np.ndarray]:
+    t = np.concatenate([c.to_record_batch().column(CASE).cast(pa.int64()).to_numpy() for c in chunks]) / 1e9
+    v = np.array([x[0] for x in column(chunks, "Scalars:scalars")])
+    order = np.argsort(t, kind="stable")
+    return t[order], v[order]
+
+
+def test_every_sample_of_the_case_becomes_one_row(session_mcap, converted):
+    msgs = mcap_messages(session_mcap)
+    ents = temporal(converted)
+    n = {k: len(v) for k, v in msgs.items()}
+    assert n["BisMeasurement"] > 100
+    assert rows(ents["/bis/measured/monitor1"]) == n["BisMeasurement"]
+    for e in ("/bis/true/patient1", "/concentration/cp/patient1", "/concentration/ce/patient1"):
+        assert rows(ents[e]) == n["PatientState"], e
+    for e in ("/infusion/rate_ml_per_h/pump1", "/infusion/mg_per_s/delivered/pump1", "/dose/infused_mg/pump1"):
+        assert rows(ents[e]) == n["PumpStatus"], e
+    for e in ("/bis/target/controller1", "/infusion/mg_per_s/requested/controller1",
+              "/concentration/model_ce/controller1", "/concentration/innovation/controller1"):
+        assert rows(ents[e]) == n["ControllerState"], e
+    assert rows(ents["/events/recorder"]) == n["RecorderEvent"]
+    assert rows(ents["/bis/band/lower"]) == rows(ents["/bis/band/upper"]) == 2
+    _, lower = scalars_by_case_time(ents["/bis/band/lower"])
+    _, upper = scalars_by_case_time(ents["/bis/band/upper"])
+    assert list(lower) == [40.0, 40.0] and list(upper) == [60.0, 60.0]
+    for e, chunks in ents.items():
+        for c in chunks:
+            assert {CASE, WALL} <= set(c.timeline_names), e
+
+
+def test_values_and_case_time_come_from_the_messages(session_mcap, converted):
+    msgs = mcap_messages(session_mcap)
+    ents = temporal(converted)
+    t, v = scalars_by_case_time(ents["/bis/measured/monitor1"])
+    src = sorted((d["t_s"], d["bis"]) for _, _, d in msgs["BisMeasurement"])
+    np.testing.assert_allclose(t, [s[0] for s in src], atol=1e-6)
+    np.testing.assert_allclose(v, [s[1] for s in src])
+    _, dose = scalars_by_case_time(ents["/dose/infused_mg/pump1"])
+    assert dose[-1] == pytest.approx(max(d["infused_mg"] for _, _, d in msgs["PumpStatus"]))
+    assert dose[-1] > 10.0  # the controller induced: a real dose was given
+
+
+def test_presence_follows_joins_and_leaves_on_case_time(session_mcap, converted):
+    msgs = mcap_messages(session_mcap)
+    ents = temporal(converted)
+    monitor_alive = keys.alive("or1", "monitor", "monitor1")
+    events = [d["kind"] for _, _, d in msgs["RecorderEvent"]
+              if d["key"] == monitor_alive and d["kind"] in ("device-joined", "device-left")]
+    assert events[0] == "device-joined" and events[-1] == "device-left"
+    t, v = scalars_by_case_time(ents["/presence/monitor1"])
+    assert len(v) == len(events) + 1  # plus the closing row at the end of the recording
+    assert list(v[:-1]) == [1.0 if e == "device-joined" else 0.0 for e in events]
+    case_end = max(d["t_s"] for _, _, d in msgs["PatientState"])
+    assert t[0] < 1.0                  # joined before the case started (lockstep: before the first state)
+    assert t[-2] > 0.95 * case_end     # left at the end of the case, not "3 wall-clock seconds in"
+
+
+def test_blueprint_is_in_the_file(converted):
+    rd = RrdReader(converted)
+    (recording,) = rd.recordings()
+    assert recording.application_id == APP_ID
+    blueprints = rd.blueprints()
+    assert [b.application_id for b in blueprints] == [APP_ID]
+    text = " ".join(str(col.to_pylist()) for c in rd.stream(store=blueprints[0]) for col in c.to_record_batch().columns
+                    if not (pa.types.is_timestamp(col.type) or pa.types.is_duration(col.type)))
+    for name in ("BIS (band 40-60)", "Infusion rate (mL/h)", "Cumulative dose (mg)", "Alarms and events",
+                 "Device presence (1 = alive)"):
+        assert name in text, name
+
+
+@pytest.mark.parametrize("content", [None, b"not an mcap file at all"])
+def test_view_refuses_a_missing_or_non_mcap_file(tmp_path, content):
+    src = tmp_path / "bad.mcap"
+    if content is not None:
+        src.write_bytes(content)
+    out = tmp_path / "out.rrd"
+    r = subprocess.run([*MCPS, "view", str(src), "--save", str(out)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert ("no such file" if content is None else "not an MCAP file") in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_case_clock_interpolates_lockstep_and_extrapolates_at_wall_rate():
+    # a lockstep case: 100 s of case time in 1 s of wall time, starting 2 s after the origin
+    log_ns = np.array([2_000_000_000, 2_500_000_000, 3_000_000_000])
+    clock = CaseClock(log_ns, np.array([0.0, 50.0, 100.0]), 0)
+    np.testing.assert_allclose(clock([1_000_000_000, 2_250_000_000, 3_000_000_000, 4_000_000_000]),
+                               [-1.0, 25.0, 100.0, 101.0])
+
+
+def test_live_view_records_a_room_as_it_happens(tmp_path):
+    port = free_port()
+    room = "tv1"
+    out = tmp_path / "live.rrd"
+    err = tmp_path / "view-live.log"
+    with open(err, "wb") as ef:
+        p = subprocess.Popen([*MCPS, "view-live", "--room", room, "--save", str(out), "--listen",
+                              f"tcp/127.0.0.1:{port}", "-v"], stdout=ef, stderr=subprocess.STDOUT,
+                             start_new_session=True)
+    session = None
+    try:
+        wait_for(lambda: "subscribed" in err.read_text(), 30, "view-live to subscribe")
+        session = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)))
+        bis_pub = session.declare_publisher(keys.bis(room, "m1"))
+        alarm_pub = session.declare_publisher(keys.alarm(room, "monitor", "m1"))
+        wait_for(lambda: bis_pub.matching_status.matching and alarm_pub.matching_status.matching, 20,
+                 "view-live's subscriber to match")
+        token = session.liveliness().declare_token(keys.alive(room, "monitor", "m1"))
+        for i in range(25):
+            bis_pub.put(encode(BisMeasurement(source="m1", seq=i, stamp_ns=time.time_ns(), t_s=float(i), step=i,
+                                              bis=90.0 - i, signal_quality_pct=95.0, valid=i % 5 != 0)))
+        alarm_pub.put(encode(Alarm(source="m1", seq=0, stamp_ns=time.time_ns(), t_s=24.0, alarm_id="a1",
+                                   priority="high", condition="electrode-off", text="check electrodes")))
+        bis_pub.put(b'{"schema": "mcps.BisMeasurement/1", "bis": 300}')  # refused, never plotted
+        token.undeclare()
+        wait_for(lambda: "26 messages received, 1 refused, 2 presence changes" in err.read_text(), 30,
+                 "view-live to receive everything")
+    finally:
+        if session is not None:
+            session.close()
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+        rc = p.wait(30)
+    assert rc == 0, err.read_text()
+    ents = temporal(out)
+    assert rows(ents["/bis/measured/m1"]) == 25
+    assert rows(ents["/bis/invalid/m1"]) == 5
+    _, v = scalars_by_case_time(ents["/bis/measured/m1"])
+    assert list(v) == [90.0 - i for i in range(25)]
+    _, presence = scalars_by_case_time(ents["/presence/m1"])
+    assert list(presence) == [1.0, 0.0]
+    assert column(ents["/events/alarms"], "TextLog:level") == ["ERROR"]
+    assert "electrode-off" in column(ents["/events/alarms"], "TextLog:text")[0]
+    assert Counter(b.application_id for b in RrdReader(out).blueprints()) == {APP_ID: 1}

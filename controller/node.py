@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,8 +20,8 @@ from controller.base import ControllerSetup, Observation, create
 from devices.patient.model import PatientTraits
 from devices.pump.model import mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
 from mcps import keys
-from mcps.messages import (BisMeasurement, ControllerState, DeviceInfo, OperatorCommand, PumpAnswer, PumpCommand,
-                           PumpStatus, schema_versions)
+from mcps.messages import (BisMeasurement, ControllerState, DeliveryHistory, DeviceInfo, OperatorCommand, PumpAnswer,
+                           PumpCommand, PumpStatus, schema_versions)
 from mcps.net import Node, ZenohOptions
 
 log = logging.getLogger("mcps.controller")
@@ -82,9 +83,11 @@ class ControllerNode:
         self.node = Node("controller", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s,
                          {"detail": {"algorithm": cfg.algorithm}})
         self.seen: dict[str, dict[str, str]] = {k: {} for k in NEEDS}   # kind -> id -> key (alive)
+        self.controllers_alive: set[str] = set()
         self.selected: dict[str, DeviceInfo] = {}
         self.rejected: dict[str, str] = {}
         self.ctrl = None
+        self.traits: PatientTraits | None = None
         self.algorithm = cfg.algorithm
         self.params = dict(cfg.params)
         self.mode = "waiting-for-devices"
@@ -94,9 +97,14 @@ class ControllerNode:
         self.bis_wait: dict[int, BisMeasurement] = {}
         self.k_next = 0
         self.last_cmd: dict | None = None
-        self.answers: dict[int, PumpAnswer] = {}
+        self.last_bis: BisMeasurement | None = None
+        self.status_since_bis = 0
+        self.lease_holder = ""
+        self.standby = False
         self.state_key = keys.controller_state(cfg.room, cfg.dev_id)
         self._reported = ""
+        self.pending_ack: dict[int, int] = {}
+        self.loop_latency_us = -1
         self.node.watch_presence(keys.any_alive(cfg.room), self._on_presence)
         self.node.subscribe(keys.any_of(cfg.room, "monitor", "bis"), BisMeasurement, self._on_bis)
         self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_status)
@@ -108,16 +116,32 @@ class ControllerNode:
     # -- discovery ------------------------------------------------------------------------------
     def _on_presence(self, key: str, alive: bool) -> None:
         room, kind, dev, _ = keys.parse(key)
+        if kind == "controller" and dev != self.cfg.dev_id:
+            (self.controllers_alive.add if alive else self.controllers_alive.discard)(dev)
+            if not alive and dev == self.lease_holder:
+                log.warning("active controller %s disappeared: taking over", dev)
+                self.lease_holder = ""
         if kind not in NEEDS:
             return
         if alive:
             self.seen[kind][dev] = key
-        else:
-            self.seen[kind].pop(dev, None)
-            self.rejected.pop(f"{kind}/{dev}", None)
-            if kind in self.selected and self.selected[kind].source == dev:
-                del self.selected[kind]
-                self._set_mode("waiting-for-devices", f"{kind} {dev} left")
+            return
+        self.seen[kind].pop(dev, None)
+        self.rejected.pop(f"{kind}/{dev}", None)
+        if kind in self.selected and self.selected[kind].source == dev:
+            del self.selected[kind]
+            log.warning("%s %s left", kind, dev)
+            if kind == "pump":
+                self.last_delivered = 0.0  # a pump that is gone delivers nothing
+                if self.ctrl is not None:
+                    self.node.raise_alarm(f"{self.cfg.dev_id}.pump-absent", "high", "pump-absent",
+                                          f"pump {dev} disappeared: no infusion control", self._t())
+            elif kind == "monitor" and self.ctrl is not None:
+                self.node.raise_alarm(f"{self.cfg.dev_id}.bis-absent", "medium", "bis-absent",
+                                      f"monitor {dev} disappeared: open-loop on the model", self._t())
+
+    def _t(self) -> float:
+        return float((self.last_cmd or {}).get("t_s", 0.0))
 
     def _discover(self) -> None:
         for kind in NEEDS:
@@ -131,20 +155,26 @@ class ControllerNode:
                     continue
                 try:
                     check_compatible(info, self.cfg)
+                    if kind == "pump" and self.ctrl is not None and info.concentration_mg_per_ml != self.conc:
+                        raise Incompatible(f"pump {dev}: concentration changed mid-case")
                 except Incompatible as e:
                     self.rejected[f"{kind}/{dev}"] = str(e)
                     log.error("refusing closed loop with %s/%s: %s", kind, dev, e)
-                    self.node.raise_alarm(f"{self.cfg.dev_id}.incompatible", "medium", "incompatible-device", str(e), 0.0)
+                    self.node.raise_alarm(f"{self.cfg.dev_id}.incompatible", "medium", "incompatible-device", str(e),
+                                          self._t())
                     continue
                 self.selected[kind] = info
                 log.info("found %s %s", kind, dev)
+                if self.ctrl is not None and kind in ("pump", "monitor"):
+                    self.node.raise_alarm(f"{self.cfg.dev_id}.{kind}-absent", "high" if kind == "pump" else "medium",
+                                          f"{kind}-absent", f"{kind} {dev} back", self._t(), active=False)
                 break
-        if all(k in self.selected for k in NEEDS) and self.ctrl is None:
+        if self.ctrl is None and all(k in self.selected for k in NEEDS):
             self._build()
-        if self.ctrl is not None and all(k in self.selected for k in NEEDS) and self.mode == "waiting-for-devices":
+        if self.ready and self.mode == "waiting-for-devices":
             self._set_mode("closed-loop", "all devices present")
         missing = [k for k in NEEDS if k not in self.selected]
-        if missing:
+        if missing and self.ctrl is None:
             msg = "closed loop refused: missing " + ", ".join(missing)
             if self.rejected:
                 msg += " (incompatible: " + "; ".join(self.rejected.values()) + ")"
@@ -158,6 +188,11 @@ class ControllerNode:
         self.max_rate = ml_per_h_to_mg_per_s(pump.max_rate_ml_per_h, self.conc)
         self.traits = traits_from_record(self.selected["patient"])
         self.ctrl = create(self.algorithm, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate), **self.params)
+        if self.cfg.clock == "wall":
+            hist = self.node.query(keys.pump_history(self.cfg.room, pump.source), DeliveryHistory, timeout_s=2.0)
+            if hist is not None and hist.delivered_mg_per_s and hasattr(self.ctrl, "warm_start"):
+                self.ctrl.warm_start(np.array(hist.delivered_mg_per_s))
+                log.info("rebuilt the internal model from %d steps of pump history", len(hist.delivered_mg_per_s))
         self._publish_parameters()
 
     def _publish_parameters(self) -> None:
@@ -166,7 +201,9 @@ class ControllerNode:
             "algorithm": self.algorithm, "parameters": json.dumps(self.ctrl.parameters(), sort_keys=True),
             "patient": json.dumps(dataclasses.asdict(self.traits)), "dt_s": repr(self.cfg.dt_s),
             "max_rate_mg_per_s": repr(self.max_rate), "concentration_mg_per_ml": repr(self.conc),
-            "pump": self.selected["pump"].source, "monitor": self.selected["monitor"].source}
+            "pump": self.selected["pump"].source, "monitor": self.selected.get("monitor", DeviceInfo(
+                source="-", seq=0, stamp_ns=0, kind="monitor", room=self.cfg.room, software_version="", clock="wall",
+                dt_s=1.0, schema_versions={})).source}
         info = self.node.info()
         self.node.publish(keys.device_config(self.cfg.room, "controller", self.cfg.dev_id), DeviceInfo,
                           **{f: getattr(info, f) for f in info.__struct_fields__ if f not in ("source", "seq", "stamp_ns")})
@@ -178,23 +215,38 @@ class ControllerNode:
 
     @property
     def ready(self) -> bool:
-        return self.ctrl is not None and all(k in self.selected for k in NEEDS)
+        """The loop can run: controller built and a pump to command (the monitor may be absent: fallback)."""
+        return self.ctrl is not None and "pump" in self.selected
 
     # -- inputs ---------------------------------------------------------------------------------
     def _on_status(self, key: str, st: PumpStatus) -> None:
         if "pump" not in self.selected or keys.parse(key)[2] != self.selected["pump"].source:
             return
         self.last_delivered = st.delivered_mg_per_s
+        self.lease_holder = st.lease_holder if st.lease_holder in self.controllers_alive else ""
+        self.standby = bool(self.lease_holder) and self.lease_holder != self.cfg.dev_id
         if self.cfg.clock == "sim":
             self.delivered[st.step] = st.delivered_mg_per_s
             self._run_sim()
+            return
+        # wall clock: the pump's steady status stream is the fallback clock when BIS stops coming
+        self.status_since_bis += 1
+        if self.ready and self.status_since_bis >= 3 and self.last_bis is not None:
+            b = self.last_bis
+            self._control(BisMeasurement(source=b.source, seq=b.seq, stamp_ns=time.time_ns(), t_s=st.t_s, step=-1,
+                                         bis=b.bis, signal_quality_pct=0.0, valid=False), self.last_delivered)
 
     def _on_answer(self, key: str, a: PumpAnswer) -> None:
-        if a.command_source == self.cfg.dev_id and not a.accepted:
+        if a.command_source != self.cfg.dev_id:
+            return
+        sent = self.pending_ack.pop(a.command_seq, None)
+        if sent is not None:
+            self.loop_latency_us = (time.time_ns() - sent) // 1000
+        if not a.accepted:
             log.warning("pump refused command %d: %s", a.command_seq, a.reason)
 
     def _on_bis(self, key: str, m: BisMeasurement) -> None:
-        if not self.ready or keys.parse(key)[2] != self.selected["monitor"].source:
+        if not self.ready or "monitor" not in self.selected or keys.parse(key)[2] != self.selected["monitor"].source:
             return
         if self.cfg.clock == "sim":
             if m.step < self.k_next:
@@ -204,6 +256,8 @@ class ControllerNode:
             self.bis_wait[m.step] = m
             self._run_sim()
         else:
+            self.last_bis = m
+            self.status_since_bis = 0
             self._control(m, self.last_delivered)
 
     def _run_sim(self) -> None:
@@ -219,22 +273,35 @@ class ControllerNode:
     def _control(self, m: BisMeasurement, delivered: float) -> None:
         cmd = self.ctrl.step(Observation(m.t_s, np.array([m.bis]), np.array([m.valid]), np.array([delivered])))
         rate = float(cmd.rate_mg_per_s[0])
-        mode = self.mode if self.mode != "closed-loop" else cmd.mode
+        mode = cmd.mode
+        if mode != "closed-loop" and self.mode == "closed-loop" and not m.valid:
+            self.node.raise_alarm(f"{self.cfg.dev_id}.bis-invalid", "medium", "bis-invalid",
+                                  f"BIS invalid or absent: {mode} ({self.algorithm})", m.t_s)
+            self._set_mode("fallback", "BIS invalid")
+        elif m.valid and self.mode == "fallback":
+            self.node.raise_alarm(f"{self.cfg.dev_id}.bis-invalid", "medium", "bis-invalid", "BIS valid again: closed loop",
+                                  m.t_s, active=False)
+            self._set_mode("closed-loop", "BIS valid")
         if self.paused_rate is not None:
             rate, mode = self.paused_rate, "paused"
+        if self.standby:
+            mode = "standby"
         fields = dict(controller_id=self.cfg.dev_id, t_s=m.t_s, step=m.step, action="rate",
                       rate_ml_per_h=float(mg_per_s_to_ml_per_h(rate, self.conc)), ttl_s=self.cfg.ttl_s)
-        self.last_cmd = fields
-        self._send(fields)
+        if not self.standby:
+            self.last_cmd = fields
+            sent = self._send(fields)
+            self.pending_ack = {sent.seq: m.stamp_ns}  # the answer to this command closes the loop
         num = lambda a: None if not np.isfinite(a[0]) else float(a[0])  # noqa: E731
         self.node.publish(self.state_key, ControllerState, t_s=m.t_s, step=m.step, algorithm=self.algorithm,
                           mode=mode, target_bis=float(getattr(self.ctrl, "target_bis", 50.0)),
                           requested_rate_mg_per_s=rate, target_ce_ug_per_ml=num(cmd.target_ce_ug_per_ml),
                           model_ce_ug_per_ml=num(cmd.model_ce_ug_per_ml), innovation_ug_per_ml=num(cmd.innovation_ug_per_ml),
-                          input_bis=m.bis, input_bis_valid=m.valid, input_bis_seq=m.seq, input_delivered_mg_per_s=delivered)
+                          input_bis=m.bis, input_bis_valid=m.valid, input_bis_seq=m.seq, input_delivered_mg_per_s=delivered,
+                          loop_latency_us=self.loop_latency_us)
 
-    def _send(self, fields: dict) -> None:
-        self.node.publish(keys.pump_command(self.cfg.room, self.selected["pump"].source), PumpCommand, **fields)
+    def _send(self, fields: dict):
+        return self.node.publish(keys.pump_command(self.cfg.room, self.selected["pump"].source), PumpCommand, **fields)
 
     def _on_operator(self, key: str, op: OperatorCommand) -> None:
         log.info("operator: %s %s %s", op.action, op.value, op.algorithm)
@@ -252,10 +319,10 @@ class ControllerNode:
             self.paused_rate = float(ml_per_h_to_mg_per_s((self.last_cmd or {}).get("rate_ml_per_h", 0.0), self.conc))
         elif op.action == "resume":
             self.paused_rate = None
-        elif op.action == "bolus" and self.ready:
+        elif op.action == "bolus" and self.ready and not self.standby:
             ml = op.value / self.conc
-            self._send(dict(controller_id=self.cfg.dev_id, t_s=(self.last_cmd or {}).get("t_s", 0.0),
-                            step=(self.last_cmd or {}).get("step", -1), action="bolus", bolus_ml=ml, ttl_s=self.cfg.ttl_s))
+            self._send(dict(controller_id=self.cfg.dev_id, t_s=self._t(), step=(self.last_cmd or {}).get("step", -1),
+                            action="bolus", bolus_ml=ml, ttl_s=self.cfg.ttl_s))
         elif op.action == "switch-algorithm":
             self._switch(op.algorithm)
 
@@ -273,7 +340,7 @@ class ControllerNode:
         log.info("switched algorithm to %s", name)
 
     def tick(self) -> float:
-        if not self.ready:
+        if any(k not in self.selected for k in NEEDS):
             self._discover()
             return 0.05
         return 0.2

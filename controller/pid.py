@@ -8,13 +8,16 @@ starts at the first valid BIS (the patient's E0) and relaxes to the target with 
 step at once overdoses and undershoots at induction, whatever its gains.
 
 Defaults tuned by a grid search (tools/tune_pid.py, `mcps.tuning.pid_grid_search`) on the 13
-Table 1 patients. Objective: the mean over the patients of the IAE (seed Eq. 7, BIS min) of a
-noise-free 20 min induction + maintenance at the default pump limit (1200 mL/h of 10 mg/mL), plus
-100 per BIS of nadir below 45, per minute of TT (first BIS < 55) beyond 4 min and per BIS of
-steady-state error (last minute) beyond 0.5. Grid: Kp {0.01, 0.02, 0.03, 0.045, 0.07, 0.1, 0.15}
-mg/s per BIS x Ti {60, 120, 240, 480} s x Td {0, 10, 30} s x ref_tau {15, 30, 60, 90} s. Best
-feasible set: Kp 0.07, Ti 120 s, Td 30 s, ref_tau 90 s (mean IAE 91.5 BIS min, worst nadir 45.7,
-worst TT 3.0 min, worst steady-state error 0.17).
+Table 1 patients. Objective (`mcps.tuning.PidScore.objective`): the mean over the patients of the
+IAE (seed Eq. 7, BIS min) of a noise-free 20 min induction + maintenance at the default pump limit
+(1200 mL/h of 10 mg/mL) + the mean IAE of a 30 min case with BIS noise (std 3, seed 1) and the +10
+BIS step, + 100 per BIS of nadir below 45, per minute of TT (first BIS < 55) beyond 4 min and per
+BIS of steady-state error (last minute, nominal) beyond 0.5. Grid: Kp {0.01, 0.02, 0.03, 0.045,
+0.07, 0.1} mg/s per BIS x Ti {60, 120, 240, 480} s x Td {0, 3, 10, 30} s x ref_tau {30, 60, 90} s.
+Best: Kp 0.03, Ti 480 s, Td 0 (a PI: with noise of std 3 any derivative action, clipped at zero
+rate, rectifies the noise into an overdose), ref_tau 60 s; mean IAE 134 nominal / 166 noisy,
+worst nadir 45.2, worst TT 3.9 min, worst steady-state error 0.31. A noise-free-only objective
+picked Kp 0.07, Ti 120 s, Td 30 s, which drove every patient to BIS ~30 under noise + Struys.
 """
 from __future__ import annotations
 
@@ -25,9 +28,9 @@ from controller.base import Command, ControllerError, ControllerSetup, Observati
 
 @register("pid")
 class PIDController:
-    def __init__(self, setup: ControllerSetup, target_bis: float = 50.0, kp_mg_per_s_per_bis: float = 0.07,
-                 ti_s: float = 120.0, td_s: float = 30.0, derivative_filter_n: float = 8.0,
-                 tt_s: float | None = None, ref_tau_s: float = 90.0) -> None:
+    def __init__(self, setup: ControllerSetup, target_bis: float = 50.0, kp_mg_per_s_per_bis: float = 0.03,
+                 ti_s: float = 480.0, td_s: float = 0.0, derivative_filter_n: float = 8.0,
+                 tt_s: float | None = None, ref_tau_s: float = 60.0) -> None:
         if not (0 < target_bis < 100):
             raise ControllerError(f"target BIS must be in (0, 100), got {target_bis!r}")
         if not (kp_mg_per_s_per_bis >= 0 and ti_s > 0 and td_s >= 0 and derivative_filter_n > 0 and ref_tau_s >= 0):

@@ -19,13 +19,13 @@ def view(
     verbose: bool = VerboseOpt,
 ) -> None:
     """Show a recording in the Rerun viewer (BIS, infusion, concentrations, alarms, presence)."""
-    from recorder.view import convert
+    from recorder.view import ViewError, convert
     setup_logging(verbose)
     if save is not None and save.suffix != ".rrd":
         fail(f"--save must name an .rrd file, got {save}")
     try:
         rows = convert(file, rrd_path=save, spawn=save is None)
-    except RecordingError as e:
+    except (RecordingError, ViewError) as e:
         fail(str(e))
     if save is not None:
         typer.echo(f"{sum(rows.values())} rows in {len(rows)} entities written to {save}\n  open it:  rerun {save}")
@@ -42,7 +42,7 @@ def view_live(
 ) -> None:
     """Stream a room to a Rerun viewer as it happens (a subscriber: never part of the loop)."""
     from mcps.keys import InvalidKey
-    from recorder.view import LiveViewConfig, main_live
+    from recorder.view import LiveViewConfig, ViewError, main_live
     setup_logging(verbose)
     if connect_viewer and save:
         fail("give --connect-viewer or --save, not both")
@@ -50,5 +50,5 @@ def view_live(
         fail(f"--save must name an .rrd file, got {save}")
     try:
         main_live(LiveViewConfig(room, net_options(mode, connect, listen, config), connect_viewer, save))
-    except (InvalidKey, NetError) as e:
+    except (InvalidKey, NetError, ViewError) as e:
         fail(str(e))

@@ -134,6 +134,8 @@ class ControllerState(Message, tag=_tag("ControllerState")):
     input_bis_valid: bool = True
     input_bis_seq: int = -1
     input_delivered_mg_per_s: RateMgS = 0.0
+    loop_latency_us: Annotated[int, Meta(ge=-1, description="previous cycle: BIS sent by the monitor to the pump's "
+                                                           "answer received here, microseconds (-1: unknown)")] = -1
 
 
 class Alarm(Message, tag=_tag("Alarm")):
@@ -164,6 +166,17 @@ class FaultInjection(Message, tag=_tag("FaultInjection")):
     active: bool
 
 
+class DeliveryHistory(Message, tag=_tag("DeliveryHistory")):
+    """The pump's delivered infusion, one average rate per step from `first_step` (answers history queries),
+    so a restarted patient or a controller taking over can rebuild its drug state."""
+
+    dt_s: Annotated[float, Meta(gt=0.0, le=3600.0)]
+    first_step: Annotated[int, Meta(ge=0)]
+    delivered_mg_per_s: list[RateMgS]
+    clock: Literal["wall", "sim"] = "wall"
+    t_s: TimeS = 0.0
+
+
 class RecorderEvent(Message, tag=_tag("RecorderEvent")):
     """What the recorder saw that is not a sample: presence changes, gaps, invalid messages."""
 
@@ -176,10 +189,10 @@ class RecorderEvent(Message, tag=_tag("RecorderEvent")):
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     DeviceInfo, PatientState, BisMeasurement, PumpCommand, PumpAnswer, PumpStatus, ControllerState,
-    Alarm, OperatorCommand, FaultInjection, RecorderEvent,
+    Alarm, OperatorCommand, FaultInjection, DeliveryHistory, RecorderEvent,
 )
 AnyMessage = Union[DeviceInfo, PatientState, BisMeasurement, PumpCommand, PumpAnswer, PumpStatus,
-                   ControllerState, Alarm, OperatorCommand, FaultInjection, RecorderEvent]
+                   ControllerState, Alarm, OperatorCommand, FaultInjection, DeliveryHistory, RecorderEvent]
 
 
 class MessageError(ValueError):
@@ -195,6 +208,7 @@ _any = msgspec.json.Decoder(AnyMessage)
 _decoders: dict[type, msgspec.json.Decoder] = {t: msgspec.json.Decoder(t) for t in MESSAGE_TYPES}
 
 MAX_PAYLOAD_BYTES = 64 * 1024
+HISTORY_MAX_BYTES = 16 * 1024 * 1024
 
 
 def schema_name(t: type[Message]) -> str:
@@ -207,8 +221,9 @@ def encode(msg: Message) -> bytes:
 
 def decode(payload: bytes, expected: type[Message] | None = None, key: str = "?") -> Message:
     """Decode and validate; raises MessageError naming the key and the reason."""
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise MessageError(key, f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    limit = HISTORY_MAX_BYTES if expected is DeliveryHistory else MAX_PAYLOAD_BYTES
+    if len(payload) > limit:
+        raise MessageError(key, f"payload of {len(payload)} bytes exceeds {limit}")
     try:
         return (_decoders[expected] if expected else _any).decode(payload)
     except (msgspec.ValidationError, msgspec.DecodeError) as e:

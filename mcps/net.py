@@ -134,6 +134,10 @@ class Node:
         self.refused = 0
         self._info_q = self.session.declare_queryable(keys.info(self.room, self.kind, self.dev_id), self._on_info)
         self._token = None
+        self.alarms: dict[str, dict] = {}
+        if self.kind != "operator":
+            from mcps.messages import OperatorCommand
+            self.subscribe(keys.operator_command(self.room, "*"), OperatorCommand, self._on_ack)
 
     # -- presence -------------------------------------------------------------------------------
     def announce(self) -> None:
@@ -175,9 +179,21 @@ class Node:
 
     def raise_alarm(self, alarm_id: str, priority: str, condition: str, text: str, t_s: float,
                     active: bool = True) -> None:
+        """Publish an alarm (IEC 60601-1-8 priority); it stays listed until cleared, and can be acknowledged."""
         (log.warning if active else log.info)("alarm %s [%s] %s: %s", alarm_id, priority, condition, text)
+        if active:
+            self.alarms[alarm_id] = dict(priority=priority, condition=condition, text=text[:2000])
+        else:
+            self.alarms.pop(alarm_id, None)
         self.publish(keys.alarm(self.room, self.kind, self.dev_id), Alarm, t_s=max(0.0, t_s), alarm_id=alarm_id,
                      priority=priority, condition=condition, text=text[:2000], active=active)
+
+    def _on_ack(self, key: str, op) -> None:
+        if op.action == "ack-alarm" and op.alarm_id in self.alarms:
+            a = self.alarms[op.alarm_id]
+            log.info("alarm %s acknowledged by %s", op.alarm_id, op.source)
+            self.publish(keys.alarm(self.room, self.kind, self.dev_id), Alarm, t_s=0.0, alarm_id=op.alarm_id,
+                         acknowledged=True, **a)
 
     # -- subscribing ----------------------------------------------------------------------------
     def subscribe(self, key_expr: str, msg_type: type[Message], handler: Callable[[str, Message], None]) -> None:
@@ -208,15 +224,26 @@ class Node:
                     handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
         self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
 
-    def query_info(self, room: str, kind: str, dev: str, timeout_s: float = 2.0) -> DeviceInfo | None:
-        key = keys.info(room, kind, dev)
+    def serve(self, key: str, make_reply: Callable[[], Message]) -> None:
+        """A queryable answering with a freshly built message (taken under the node's lock)."""
+        def cb(query: zenoh.Query) -> None:
+            with self.lock:
+                msg = make_reply()
+            query.reply(query.key_expr, encode(msg))
+        self._subs.append(self.session.declare_queryable(key, cb))
+
+    def query(self, key: str, msg_type: type[Message], timeout_s: float = 2.0) -> Message | None:
+        """First valid reply of `msg_type` to a get on `key`, or None."""
         for r in self.session.get(key, timeout=timeout_s):
             if r.ok is not None:
                 try:
-                    return decode(r.ok.payload.to_bytes(), DeviceInfo, key)
+                    return decode(r.ok.payload.to_bytes(), msg_type, key)
                 except MessageError as e:
                     log.warning("%s", e)
         return None
+
+    def query_info(self, room: str, kind: str, dev: str, timeout_s: float = 2.0) -> DeviceInfo | None:
+        return self.query(keys.info(room, kind, dev), DeviceInfo, timeout_s)
 
     # -- life cycle -----------------------------------------------------------------------------
     def run_until_stopped(self, tick: Callable[[], float | None] | None = None) -> None:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import sys
 import threading
 import time
 from collections import defaultdict
@@ -79,7 +80,7 @@ SERIES: dict[str, tuple[Series, ...]] = {
     "PatientState": (
         Series("bis/true/{dev}", "bis_true", "BIS true ({dev}, simulation)", (210, 210, 210), width=1.0),
         Series("concentration/cp/{dev}", "cp_ug_per_ml", "Cp plasma ({dev})", (214, 39, 40)),
-        Series("concentration/ce/{dev}", "ce_ug_per_ml", "Ce effect site ({dev})", (255, 127, 14)),
+        Series("concentration/ce/{dev}", "ce_ug_per_ml", "Ce effect site ({dev})", (255, 127, 14), width=3.0),
     ),
     "ControllerState": (
         Series("bis/target/{dev}", "target_bis", "BIS target ({dev})", (44, 160, 44), step=True),
@@ -467,12 +468,12 @@ def convert(recording_or_path: Recording | str | Path, rrd_path: str | Path | No
     stream = rr.RecordingStream(APP_ID, recording_id=_recording_id(rec))
     bp = blueprint()
     if rrd_path is not None and spawn:
-        rr.spawn(port=VIEWER_PORT, connect=False, memory_limit="75%", recording=stream)
+        spawn_viewer(stream, bp, connect=False)
         stream.set_sinks(rr.FileSink(str(rrd_path)), rr.GrpcSink(_viewer_url(VIEWER_PORT)), default_blueprint=bp)
     elif rrd_path is not None:
         stream.save(rrd_path, default_blueprint=bp)
     else:
-        stream.spawn(port=VIEWER_PORT, connect=True, memory_limit="75%", default_blueprint=bp)
+        spawn_viewer(stream, bp)
     _send_properties(stream, rec)
     _send(stream, batch, set())
     stream.flush()
@@ -487,6 +488,16 @@ def _send_properties(stream: rr.RecordingStream, rec: Recording) -> None:
     values = {f"session.{k}": v for k, v in session.items()} | {f"case.{k}": v for k, v in case.items()}
     if values:
         stream.send_property("mcps", rr.AnyValues(**{k.replace(".", "_"): v for k, v in values.items()}))
+
+
+def spawn_viewer(stream: rr.RecordingStream, bp: rrb.Blueprint, connect: bool = True) -> None:
+    """Start a Rerun viewer (the one installed beside this Python, so an unactivated venv works)."""
+    exe = Path(sys.executable).with_name("rerun")
+    try:
+        rr.spawn(port=VIEWER_PORT, connect=connect, memory_limit="75%", default_blueprint=bp if connect else None,
+                 executable_path=str(exe) if exe.exists() else None, recording=stream)
+    except RuntimeError as e:
+        raise ViewError(f"cannot start the Rerun viewer: {str(e).strip().splitlines()[0]}") from None
 
 
 def _viewer_url(port: int) -> str:
@@ -533,7 +544,7 @@ class LiveView:
         elif cfg.viewer_url:
             self.stream.connect_grpc(cfg.viewer_url, default_blueprint=bp)
         else:
-            self.stream.spawn(port=VIEWER_PORT, connect=True, memory_limit="75%", default_blueprint=bp)
+            spawn_viewer(self.stream, bp)
         self.stream.send_recording_name(f"{cfg.room} live")
         self.session = open_session(cfg.net)
         q = self.q

@@ -216,6 +216,6 @@ def test_live_view_records_a_room_as_it_happens(tmp_path):
     assert list(v) == [90.0 - i for i in range(25)]
     _, presence = scalars_by_case_time(ents["/presence/m1"])
     assert list(presence) == [1.0, 0.0]
-    assert column(ents["/events/alarms"], "TextLog:level") == ["ERROR"]
-    assert "electrode-off" in column(ents["/events/alarms"], "TextLog:text")[0]
+    assert column(ents["/events/alarms"], "TextLog:level") == [["ERROR"]]
+    assert "electrode-off" in column(ents["/events/alarms"], "TextLog:text")[0][0]
     assert Counter(b.application_id for b in RrdReader(out).blueprints()) == {APP_ID: 1}

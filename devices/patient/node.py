@@ -15,7 +15,7 @@ import numpy as np
 
 from devices.patient.model import PatientBatch, PatientTraits
 from mcps import keys
-from mcps.messages import PatientState, PumpStatus
+from mcps.messages import DeliveryHistory, PatientState, PumpStatus
 from mcps.net import Node, ZenohOptions
 
 log = logging.getLogger("mcps.patient")
@@ -48,6 +48,7 @@ class PatientNode:
         self.node = Node("patient", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s,
                          {"detail": demographics(cfg.traits)})
         self.k = 0
+        self.k0 = 0  # first step of this process (a restarted patient resumes mid-case)
         self.steps = int(round(cfg.duration_s / cfg.dt_s))
         self.delivered: dict[int, float] = {}  # sim: step -> mg/s delivered over [k, k+1]
         self.latest_rate = 0.0
@@ -57,7 +58,20 @@ class PatientNode:
         self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_pump)
         self.node.watch_presence(keys.alive(cfg.room, "pump", "*"), self._on_presence)
         self.node.await_recorder = cfg.await_recorder
+        if cfg.clock == "wall":
+            self._rebuild_from_pump()
         self.node.announce()
+
+    def _rebuild_from_pump(self) -> None:
+        """A restarted patient process resumes the case: its drug state follows from what the pump delivered."""
+        hist = self.node.query(keys.pump_history(self.cfg.room, "*"), DeliveryHistory, timeout_s=1.0)
+        if hist is None or not hist.delivered_mg_per_s or abs(hist.dt_s - self.cfg.dt_s) > 1e-9:
+            return
+        for r in hist.delivered_mg_per_s:
+            self.core.step(np.array([r]))
+        self.k = len(hist.delivered_mg_per_s)
+        self.k0 = self.k
+        log.warning("resumed the case at step %d from the pump's delivery history", self.k)
 
     def _on_presence(self, key: str, alive: bool) -> None:
         (self.pumps_alive.add if alive else self.pumps_alive.discard)(key)
@@ -92,24 +106,22 @@ class PatientNode:
                 self._publish(end=self.k >= self.steps)
             return self.cfg.resend_s
         period = self.cfg.dt_s / self.cfg.speed
-        due = self.t0 + self.k * period
+        due = self.t0 + (self.k - self.k0) * period
         if now >= due:
-            if self.k > 0:
+            if self.k > self.k0:
                 self.core.step(np.array([self.latest_rate]))
             self._publish(end=self.k >= self.steps)
             if self.k >= self.steps:
                 self.node.stop.set()
             self.k += 1
-            return max(0.0, self.t0 + self.k * period - time.monotonic())
+            return max(0.0, self.t0 + (self.k - self.k0) * period - time.monotonic())
         return due - now
 
     def run(self) -> None:
         try:
             with self.node.lock:
                 self.t0 = time.monotonic()
-                if self.cfg.clock == "wall":
-                    self.k = 0
-                else:
+                if self.cfg.clock == "sim":
                     self._publish()
             self.node.run_until_stopped(self.tick)
             if self.k >= self.steps:

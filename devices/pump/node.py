@@ -16,7 +16,7 @@ import numpy as np
 from devices.pump.model import DrugLibraryEntry, PumpCore, ml_per_h_to_mg_per_s
 from devices.pump.safety import CommandGate, SafetyConfig, Watchdog
 from mcps import keys
-from mcps.messages import FaultInjection, PumpAnswer, PumpCommand, PumpStatus
+from mcps.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus
 from mcps.net import Node, ZenohOptions
 
 log = logging.getLogger("mcps.pump")
@@ -67,6 +67,7 @@ class PumpNode:
         self.node.subscribe(keys.pump_command(cfg.room, cfg.dev_id), PumpCommand, self._on_command)
         self.node.subscribe(keys.fault(cfg.room, "pump", cfg.dev_id), FaultInjection, self._on_fault)
         self.node.watch_presence(keys.alive(cfg.room, "controller", "*"), self._on_controller)
+        self.node.serve(keys.pump_history(cfg.room, cfg.dev_id), self._history)
         self.node.await_recorder = cfg.await_recorder
         self.node.announce()
 
@@ -77,12 +78,18 @@ class PumpNode:
         return (time.monotonic() - self.t0) * self.cfg.speed
 
     # -- inputs ---------------------------------------------------------------------------------
+    def _history(self) -> DeliveryHistory:
+        return DeliveryHistory(source=self.cfg.dev_id, seq=0, stamp_ns=time.time_ns(), dt_s=self.cfg.dt_s, first_step=0,
+                               delivered_mg_per_s=list(self.history), clock=self.cfg.clock, t_s=self.now_s())
+
     def _on_controller(self, key: str, alive: bool) -> None:
         dev = keys.parse(key)[2]
         (self.alive_controllers.add if alive else self.alive_controllers.discard)(dev)
         self.holder_present = (not self.gate.lease_holder) or self.gate.lease_holder in self.alive_controllers
         if not alive and dev == self.gate.lease_holder and self.cfg.clock == "wall":
+            log.warning("lease holder %s disappeared", dev)
             self._supervise()
+            self.gate.expire()  # its token is gone: a standby may take the lease at once
 
     def _on_fault(self, key: str, f: FaultInjection) -> None:
         if f.fault == "occlusion":

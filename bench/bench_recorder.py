@@ -97,6 +97,17 @@ def run_publisher(port: int, idx: int, express: bool) -> None:
         session.close()
 
 
+def run_alt_recorder(alt: str, port: int, out: str, compression: str) -> None:
+    import importlib.util
+
+    from mcps.net import ZenohOptions
+    spec = importlib.util.spec_from_file_location("writer_alt", alt)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.main(mod.RecorderConfig(Path(out), ROOM, compression=compression,
+                                net=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",))))
+
+
 # -- helpers ---------------------------------------------------------------------------------------
 def cpu_ticks(pid: int) -> int:
     with open(f"/proc/{pid}/stat") as f:
@@ -135,16 +146,19 @@ def wait_idle(pid: int, quiet_s: float = 0.4, poll_s: float = 0.01, timeout_s: f
 class Case:
     """One recorder process and N publisher processes."""
 
-    def __init__(self, tmp: Path, pubs: int, compression: str, express: bool, tag: str) -> None:
+    def __init__(self, tmp: Path, pubs: int, compression: str, express: bool, tag: str, alt: str | None = None) -> None:
         self.port = free_port()
         self.out = tmp / f"{tag}.mcap"
-        self.logs = []
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         log = open(tmp / f"{tag}-recorder.log", "wb")
+        if alt:  # another version of recorder/writer.py, for A/B comparisons while optimising it
+            cmd = [sys.executable, __file__, "--role", "rec-alt", "--alt", alt, "--port", str(self.port), "--out", str(self.out),
+                   "--compression", compression]
+        else:
+            cmd = [sys.executable, "-m", "mcps", "record", "--room", ROOM, "--out", str(self.out), "--compression", compression,
+                   "--listen", f"tcp/127.0.0.1:{self.port}"]
         self.rec = subprocess.Popen(
-            [sys.executable, "-m", "mcps", "record", "--room", ROOM, "--out", str(self.out), "--compression", compression,
-             "--listen", f"tcp/127.0.0.1:{self.port}"],
-            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=env)
+            cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, env=env)
         self.pubs = []
         for i in range(pubs):
             args = [sys.executable, __file__, "--role", "pub", "--port", str(self.port), "--idx", str(i)]
@@ -242,7 +256,9 @@ def raw_writer_rate(payloads: list[bytes], compression: str, tmp: Path) -> float
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--role", default="bench", choices=("bench", "pub"))
+    ap.add_argument("--role", default="bench", choices=("bench", "pub", "rec-alt"))
+    ap.add_argument("--alt", default=None, help="also run each throughput run with this other writer.py (A/B)")
+    ap.add_argument("--out", default="")
     ap.add_argument("--port", type=int, default=0)
     ap.add_argument("--idx", type=int, default=0)
     ap.add_argument("--pubs", type=int, default=2, help="publisher processes")
@@ -255,6 +271,9 @@ def main() -> None:
     if a.role == "pub":
         run_publisher(a.port, a.idx, a.express)
         return
+    if a.role == "rec-alt":
+        run_alt_recorder(a.alt, a.port, a.out, a.compression)
+        return
 
     per_pub = a.count // a.pubs
     n_total = per_pub * a.pubs
@@ -263,9 +282,10 @@ def main() -> None:
     print(f"recorder throughput: {a.pubs} publisher processes x {per_pub} BisMeasurements "
           f"({len(payloads[0])} B), compression {a.compression}, {a.repeat} runs; files in {tmp}")
     raw, rec_rates, rx_rates, tx_rates, all_gaps, all_ok = [], [], [], [], [], True
-    for r in range(a.repeat):
-        raw.append(raw_writer_rate(payloads, a.compression, tmp))
-        case = Case(tmp, a.pubs, a.compression, a.express, f"run{r}")
+    alt_rates = []
+
+    def one_run(r: int, alt: str | None) -> tuple[float, float, float, bool, int]:
+        case = Case(tmp, a.pubs, a.compression, a.express, f"run{r}{'-alt' if alt else ''}", alt)
         try:
             t_go, secs = case.send(per_pub)
             t_drained = wait_idle(case.rec.pid)
@@ -273,18 +293,25 @@ def main() -> None:
             rc = case.stop()
         got = read_back(case.out, a.pubs)
         ok = got["count"] == n_total and got["gaps"] == 0 and got["complete"] and rc == 0
-        all_ok &= ok
-        all_gaps.append(got["gaps"])
         rec_rate = got["count"] / ((t_drained - got["log_min"]) / 1e9)
         rx_rate = got["count"] / ((got["log_max"] - got["log_min"]) / 1e9)
         tx_rate = n_total / max(secs)
+        print(f"  run {r + 1}{' (alt writer)' if alt else ''}: recorded {got['count']}/{n_total} gaps {got['gaps']} "
+              f"seq complete {got['complete']} exit {rc} | recorded {rec_rate:,.0f}/s received {rx_rate:,.0f}/s "
+              f"sent {tx_rate:,.0f}/s | raw writer {raw[-1]:,.0f}/s")
+        os.unlink(case.out)
+        return rec_rate, rx_rate, tx_rate, ok, got["gaps"]
+
+    for r in range(a.repeat):
+        raw.append(raw_writer_rate(payloads, a.compression, tmp))
+        rec_rate, rx_rate, tx_rate, ok, gaps = one_run(r, None)
+        all_ok &= ok
+        all_gaps.append(gaps)
         rec_rates.append(rec_rate)
         rx_rates.append(rx_rate)
         tx_rates.append(tx_rate)
-        print(f"  run {r + 1}: recorded {got['count']}/{n_total} gaps {got['gaps']} seq complete {got['complete']} "
-              f"exit {rc} | recorded {rec_rate:,.0f}/s received {rx_rate:,.0f}/s sent {tx_rate:,.0f}/s | "
-              f"raw writer {raw[-1]:,.0f}/s")
-        os.unlink(case.out)
+        if a.alt:
+            alt_rates.append(one_run(r, a.alt)[0])
     med = statistics.median
     res = dict(recorded_per_s=med(rec_rates), received_per_s=med(rx_rates), sent_per_s=med(tx_rates),
                raw_writer_per_s=med(raw), ratio_recorded_to_raw=med(rec_rates) / med(raw), gaps=sum(all_gaps),
@@ -294,6 +321,10 @@ def main() -> None:
     print(f"{'recorder (received)':24}{res['received_per_s']:>14,.0f}")
     print(f"{'publishers (sent)':24}{res['sent_per_s']:>14,.0f}")
     print(f"{'raw mcap Writer':24}{res['raw_writer_per_s']:>14,.0f}")
+    if alt_rates:
+        res["alt_recorded_per_s"] = statistics.median(alt_rates)
+        print(f"{'alt writer (recorded)':24}{res['alt_recorded_per_s']:>14,.0f}   ({a.alt}); this / alt = "
+              f"{res['recorded_per_s'] / res['alt_recorded_per_s']:.2f}")
     print(f"recorded / raw = {res['ratio_recorded_to_raw']:.2f} (target >= 0.5); "
           f"recorded >= 50,000/s: {res['recorded_per_s'] >= 50_000}")
 

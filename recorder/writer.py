@@ -70,6 +70,9 @@ class McapSession:
         self.w.start(profile="", library=f"anesthesia-mcps {__version__}")
         self.schemas: dict[str, int] = {}
         self.channels: dict[tuple[str, bool], int] = {}
+        self._valid_cids: dict[str, int] = {}  # key -> id of its valid (json) channel
+        self._add_message = self.w.add_message  # positional: (channel_id, log_time, data, publish_time, sequence)
+        self._splits = bool(self.cfg.split_s or self.cfg.split_bytes)
         self.opened_ns = time.time_ns()
         self.paths.append(path)
         self._finished = False
@@ -86,6 +89,7 @@ class McapSession:
             self.w.add_metadata(name, data)
 
     def channel(self, key: str, type_name: str | None, valid: bool) -> int:
+        """Channel id of (key, valid), registered (with its schema) on first use."""
         ck = (key, valid)
         cid = self.channels.get(ck)
         if cid is None:
@@ -97,6 +101,7 @@ class McapSession:
                         name=schema_name(t), encoding="jsonschema", data=json.dumps(json_schema(t)).encode())
                 cid = self.w.register_channel(topic=key, message_encoding="json", schema_id=sid,
                                               metadata={"type": type_name})
+                self._valid_cids[key] = cid
             else:
                 cid = self.w.register_channel(topic=key, message_encoding="application/octet-stream", schema_id=0,
                                               metadata={"valid": "false", "type": type_name or ""})
@@ -104,9 +109,12 @@ class McapSession:
         return cid
 
     def write(self, key: str, type_name: str | None, valid: bool, data: bytes, log_ns: int, pub_ns: int, seq: int) -> None:
-        self.w.add_message(channel_id=self.channel(key, type_name, valid), log_time=log_ns, data=data,
-                           publish_time=pub_ns, sequence=seq & 0xFFFFFFFF)
-        self._maybe_split(log_ns)
+        cid = self._valid_cids.get(key) if valid else None  # hot path: one str-keyed lookup
+        if cid is None:
+            cid = self.channel(key, type_name, valid)
+        self._add_message(cid, log_ns, data, pub_ns, seq & 0xFFFFFFFF)
+        if self._splits:
+            self._maybe_split(log_ns)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self.meta.append((name, data))
@@ -133,8 +141,12 @@ class McapSession:
 
 
 class Recorder:
+    DRAIN_BATCH = 2048  # samples per drain between flush checks
+
     def __init__(self, cfg: RecorderConfig) -> None:
         self.cfg = cfg
+        self._routes: dict[str, tuple[str | None, type | None]] = {}
+        self._n_messages = 0  # messages since the last drain; added to counts["messages"] per batch
         self.q: collections.deque = collections.deque()
         self.mcap = McapSession(cfg)
         self.node = Node("recorder", cfg.dev_id, cfg.room if cfg.room != "*" else "all", cfg.net)
@@ -145,9 +157,13 @@ class Recorder:
         self.event_seq = 0
         s = self.node.session
         q = self.q
+
+        def on_sample(smp: zenoh.Sample, append=q.append, now_ns=time.time_ns) -> None:
+            # zenoh's thread: only stamp and queue (the writer thread decodes and writes)
+            append(("msg", str(smp.key_expr), smp.payload.to_bytes(), now_ns()))
+
         self._subs = [
-            s.declare_subscriber(keys.room_all(cfg.room),
-                                 lambda smp: q.append(("msg", str(smp.key_expr), smp.payload.to_bytes(), time.time_ns()))),
+            s.declare_subscriber(keys.room_all(cfg.room), on_sample),
             s.liveliness().declare_subscriber(
                 keys.any_alive(cfg.room),
                 lambda smp: q.append(("alive", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT, time.time_ns())),
@@ -164,31 +180,43 @@ class Recorder:
         self.mcap.write(self.event_key, "RecorderEvent", True, encode(ev), now, now, ev.seq)
         self.counts["events"] += 1
 
+    def _route(self, key: str) -> tuple[str | None, type | None]:
+        """(type name, message type) of a key, worked out once per key (keys are few, messages many)."""
+        r = self._routes.get(key)
+        if r is None:
+            type_name = keys.message_type_name(key)
+            r = (type_name, TYPES.get(type_name) if type_name else None)
+            if len(self._routes) < 100_000:  # bounded: a flood of made-up keys must not grow memory
+                self._routes[key] = r
+        return r
+
     def _handle_msg(self, key: str, data: bytes, recv_ns: int) -> None:
-        type_name = keys.message_type_name(key)
-        if type_name is None:
+        type_name, msg_type = self._route(key)
+        if msg_type is None:
             if not key.endswith("/info"):
-                self.mcap.write(key, None, False, data, recv_ns, recv_ns, 0)
+                self.mcap.write(key, type_name, False, data, recv_ns, recv_ns, 0)
                 self.event("invalid-message", key, "not a data key of this system")
             return
         try:
-            msg = decode(data, TYPES[type_name], key)
+            msg = decode(data, msg_type, key)
         except MessageError as e:
             self.mcap.write(key, type_name, False, data, recv_ns, recv_ns, 0)
             self.counts["invalid"] += 1
             self.event("invalid-message", key, e.reason)
             return
+        seq = msg.seq
         exp = self.next_seq.get(key, 0)  # publishers count from 0: a first message > 0 is a gap too
-        if msg.seq > exp:
-            self.event("gap", key, f"missing {msg.seq - exp} message(s) from seq {exp}", exp, msg.seq - exp)
-            self.counts["gaps"] += 1
-        elif msg.seq < exp:
-            self.event("gap", key, f"publisher restarted: seq {msg.seq} after {exp - 1}", -1, 0)
-        self.next_seq[key] = msg.seq + 1
-        self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, msg.seq)
-        self.counts["messages"] += 1
+        if seq != exp:
+            if seq > exp:
+                self.event("gap", key, f"missing {seq - exp} message(s) from seq {exp}", exp, seq - exp)
+                self.counts["gaps"] += 1
+            else:
+                self.event("gap", key, f"publisher restarted: seq {seq} after {exp - 1}", -1, 0)
+        self.next_seq[key] = seq + 1
+        self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, seq)
+        self._n_messages += 1
         if type_name == "DeviceInfo":  # a configuration change (controller algorithm and parameters)
-            self.mcap.add_metadata(f"config/{key}/{msg.seq}", device_metadata(msg))
+            self.mcap.add_metadata(f"config/{key}/{seq}", device_metadata(msg))
 
     def _handle_alive(self, key: str, alive: bool) -> None:
         self.event("device-joined" if alive else "device-left", key)
@@ -199,16 +227,25 @@ class Recorder:
             except keys.InvalidKey:
                 pass
 
-    def drain(self) -> int:
+    def drain(self, max_items: int | None = None) -> int:
+        """Handle queued samples (at most max_items, so a sustained flood still lets run() flush on time)."""
         n = 0
         q = self.q
-        while q:
-            item = q.popleft()
-            if item[0] == "msg":
-                self._handle_msg(item[1], item[2], item[3])
-            else:
-                self._handle_alive(item[1], item[2])
-            n += 1
+        popleft = q.popleft
+        handle_msg = self._handle_msg
+        limit = len(q) if max_items is None else min(len(q), max_items)
+        try:
+            while n < limit:
+                item = popleft()
+                n += 1
+                if item[0] == "msg":
+                    handle_msg(item[1], item[2], item[3])
+                else:
+                    self._handle_alive(item[1], item[2])
+        finally:
+            if self._n_messages:
+                self.counts["messages"] += self._n_messages
+                self._n_messages = 0
         return n
 
     def _fetch_info(self) -> None:
@@ -224,7 +261,7 @@ class Recorder:
         last_flush = time.monotonic()
         try:
             while not stop.is_set():
-                if not self.drain():
+                if not self.drain(self.DRAIN_BATCH):
                     time.sleep(0.002)
                 if self.pending_info:
                     self._fetch_info()
@@ -235,7 +272,8 @@ class Recorder:
         finally:
             for s in self._subs:
                 s.undeclare()
-            self.drain()
+            while self.drain():
+                pass
             self.mcap.finish()
             self.node.close()
             log.info("recorded %s into %s", dict(self.counts), ", ".join(map(str, self.mcap.paths)))

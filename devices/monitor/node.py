@@ -36,7 +36,7 @@ class MonitorNode:
         noise = (ZeroNoise() if cfg.noise_seed is None else
                  BandLimitedNoise(noise_rng(cfg.noise_seed, cfg.noise_stream), cfg.dt_s, cfg.noise_std_bis))
         self.core = BisMonitor(noise, disturbance_by_name(cfg.disturbance))
-        self.node = Node("monitor", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s * cfg.decimate)
+        self.node = Node("monitor", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s * cfg.decimate, {"detail": {}})
         self.last: tuple[int, dict] | None = None
         self.key = keys.bis(cfg.room, cfg.dev_id)
         self.node.subscribe(keys.any_of(cfg.room, "patient", "state"), PatientState, self._on_state)
@@ -60,6 +60,9 @@ class MonitorNode:
             return  # an old state re-sent late
         else:
             r = self.core.measure(st.bis_true, st.t_s)
+            if r.valid and "baseline_bis" not in self.node.info_fields["detail"]:
+                # the awake baseline (E0) a controller joining mid-case needs for its inverse Hill
+                self.node.info_fields["detail"]["baseline_bis"] = repr(r.bis)
             fields = dict(t_s=st.t_s, step=st.step, bis=r.bis, signal_quality_pct=r.signal_quality_pct, valid=r.valid)
             self.last = (st.step, fields)
         self.node.publish(self.key, BisMeasurement, **fields)

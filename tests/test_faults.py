@@ -1,0 +1,268 @@
+"""Fault-injection system tests: real processes killed with SIGKILL and restarted, on real Zenoh.
+
+Wall clock at speed 5 (one BIS sample per 0.2 s). The pump's watchdog is 5 s of case time and it
+holds the last rate for 5 s before its fallback (stop). Every case is recorded and checked.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import wait_for
+from mcps import keys
+from mcps.messages import PumpCommand, encode
+from recorder.reading import load
+
+pytestmark = pytest.mark.faults
+
+SPEED = "5"
+WATCHDOG_S, HOLD_S = 5.0, 5.0
+MAX_RATE = 1200.0
+
+
+class Stack:
+    """One room's processes plus a subscriber that keeps the latest messages of interest."""
+
+    def __init__(self, procs, hub, tmp_path) -> None:
+        self.procs, self.session, self.tmp = procs, hub[1], tmp_path
+        self.mcap = tmp_path / "case.mcap"
+        self.status: list[dict] = []
+        self.states: list[dict] = []
+        self.alarms: list[dict] = []
+        self.answers: list[dict] = []
+        self._subs = [
+            self.session.declare_subscriber(keys.pump_status("or1", "pump1"), lambda s: self.status.append(json.loads(s.payload.to_bytes()))),
+            self.session.declare_subscriber(keys.any_of("or1", "controller", "state"), lambda s: self.states.append(json.loads(s.payload.to_bytes()))),
+            self.session.declare_subscriber("mcps/or1/*/*/alarm", lambda s: self.alarms.append(json.loads(s.payload.to_bytes()))),
+            self.session.declare_subscriber(keys.pump_answer("or1", "pump1"), lambda s: self.answers.append(json.loads(s.payload.to_bytes()))),
+        ]
+        self.args = {
+            "recorder": ["record", "--out", str(self.mcap)],
+            "monitor": ["monitor", "--clock", "wall", "--await-recorder"],
+            "pump": ["pump", "--clock", "wall", "--speed", SPEED, "--watchdog-s", str(WATCHDOG_S), "--hold-s", str(HOLD_S),
+                     "--lease-s", "5", "--await-recorder"],
+            "controller": ["controller", "--clock", "wall", "--await-recorder"],
+            "patient": ["patient", "--clock", "wall", "--speed", SPEED, "--duration-min", "600", "--await-recorder"],
+        }
+
+    def start(self, name: str, *extra: str):
+        return self.procs.start(name, *self.args[name], *extra)
+
+    def up(self) -> None:
+        self.start("recorder")
+        for name in ("monitor", "pump", "controller", "patient"):
+            self.start(name)
+        self.wait_closed_loop()
+
+    def wait_closed_loop(self, n: int = 10, who: str = "controller1") -> None:
+        start = len(self.states)
+        wait_for(lambda: sum(1 for s in self.states[start:] if s["mode"] == "closed-loop" and s["source"] == who) >= n,
+                 what=f"{who} in closed loop", timeout_s=90)
+
+    def alarm(self, condition: str, active: bool = True, since: int = 0):
+        return [a for a in self.alarms[since:] if a["condition"] == condition and a["active"] == active]
+
+    def finish(self) -> object:
+        for s in self._subs:
+            s.undeclare()
+        for name in ("patient", "controller", "controller2", "monitor", "pump", "recorder"):
+            if name in self.procs.procs:
+                self.procs.stop(name)
+        return load(self.mcap) if self.mcap.exists() else None
+
+    def check_limits(self) -> None:
+        assert self.status, "no pump status seen"
+        assert max(s["rate_ml_per_h"] for s in self.status) <= MAX_RATE
+        assert max(s["delivered_mg_per_s"] for s in self.status) <= MAX_RATE * 10 / 3600 + 1e-9
+
+
+@pytest.fixture
+def stack(procs, hub, tmp_path):
+    st = Stack(procs, hub, tmp_path)
+    yield st
+
+
+def recorded_alarms(rec, condition: str) -> list[dict]:
+    return [json.loads(m.data) for m in rec.of_type("Alarm") if json.loads(m.data)["condition"] == condition]
+
+
+def test_controller_killed_pump_goes_safe_then_loop_recovers(stack):
+    stack.up()
+    time.sleep(2.0)
+    last_rate = stack.status[-1]["rate_ml_per_h"]
+    n0 = len(stack.status)
+    stack.procs.kill9("controller")
+    kill_case_t = stack.status[-1]["t_s"]
+    wait_for(lambda: any(s["state"] == "safe-hold" for s in stack.status[n0:]), what="pump safe-hold", timeout_s=30)
+    held = next(s for s in stack.status[n0:] if s["state"] == "safe-hold")
+    assert held["t_s"] - kill_case_t <= WATCHDOG_S + 1.0  # unsupervised no longer than the watchdog allows
+    assert held["rate_ml_per_h"] <= last_rate + 1e-9
+    assert stack.alarm("controller-silent") and stack.alarm("controller-silent")[0]["priority"] == "high"
+    wait_for(lambda: any(s["state"] == "fallback" for s in stack.status[n0:]), what="pump fallback", timeout_s=30)
+    fb = next(s for s in stack.status[n0:] if s["state"] == "fallback")
+    assert fb["rate_ml_per_h"] == 0.0 and fb["t_s"] - held["t_s"] <= HOLD_S + 1.0
+    n1 = len(stack.status)
+    stack.start("controller")
+    wait_for(lambda: any(s["state"] == "infusing" and s["lease_holder"] == "controller1" for s in stack.status[n1:]),
+             what="the restarted controller to take the pump again", timeout_s=60)
+    assert "rebuilt the internal model" in stack.procs.log("controller")
+    first = next(s for s in stack.status[n1:] if s["state"] == "infusing")
+    # rebuilt from the pump's history: no fresh induction at the maximum rate
+    assert first["rate_ml_per_h"] < 0.5 * MAX_RATE
+    stack.check_limits()
+    rec = stack.finish()
+    assert recorded_alarms(rec, "controller-silent")
+
+
+def test_pump_killed_and_restarted_is_picked_up(stack):
+    stack.up()
+    stack.procs.kill9("pump")
+    wait_for(lambda: stack.alarm("pump-absent"), what="pump-absent alarm", timeout_s=30)
+    n = len(stack.status)
+    stack.start("pump")
+    wait_for(lambda: sum(1 for s in stack.status[n:] if s["lease_holder"] == "controller1") >= 5,
+             what="commands to the restarted pump", timeout_s=60)
+    stack.check_limits()
+    rec = stack.finish()
+    assert recorded_alarms(rec, "pump-absent")
+
+
+def test_monitor_killed_controller_falls_back_open_loop_and_returns(stack):
+    stack.up()
+    n = len(stack.states)
+    stack.procs.kill9("monitor")
+    wait_for(lambda: any(s["mode"] == "fallback" for s in stack.states[n:]), what="open-loop fallback", timeout_s=30)
+    wait_for(lambda: stack.alarm("bis-invalid") or stack.alarm("bis-absent"), what="BIS alarm", timeout_s=30)
+    time.sleep(2.0 * WATCHDOG_S / float(SPEED))
+    assert not any(s["state"] in ("safe-hold", "fallback") for s in stack.status[-20:])  # still supervised
+    stack.start("monitor")
+    stack.wait_closed_loop(5)
+    stack.check_limits()
+    rec = stack.finish()
+    assert recorded_alarms(rec, "bis-invalid") or recorded_alarms(rec, "bis-absent")
+
+
+def test_patient_killed_and_restarted_resumes_from_pump_history(stack):
+    stack.up()
+    time.sleep(1.0)
+    stack.procs.kill9("patient")
+    n = len(stack.states)
+    wait_for(lambda: any(s["mode"] == "fallback" for s in stack.states[n:]), what="fallback without BIS", timeout_s=30)
+    stack.start("patient")
+    stack.wait_closed_loop(5)
+    assert "resumed the case at step" in stack.procs.log("patient")
+    last = [s for s in stack.states if s["mode"] == "closed-loop"][-1]
+    assert last["input_bis"] < 75  # an anaesthetised patient, not a fresh awake one
+    stack.check_limits()
+    stack.finish()
+
+
+def test_recorder_killed_and_restarted_marks_its_gap(stack, tmp_path):
+    stack.up()
+    time.sleep(1.0)
+    stack.procs.kill9("recorder")
+    time.sleep(1.0)
+    second = tmp_path / "second.mcap"
+    stack.procs.start("recorder2", "record", "--out", str(second))
+    wait_for(lambda: second.exists() and second.stat().st_size > 2000, what="second recording", timeout_s=60)
+    time.sleep(2.0)
+    stack.procs.stop("recorder2")
+    stack.finish()
+    first = load(stack.mcap)
+    assert not first.complete and len(first.messages) > 50
+    rec2 = load(second)
+    gaps = [json.loads(m.data) for m in rec2.of_type("RecorderEvent") if json.loads(m.data)["kind"] == "gap"]
+    gap_keys = {g["key"] for g in gaps}
+    assert keys.bis("or1", "monitor1") in gap_keys and keys.pump_status("or1", "pump1") in gap_keys
+    # the two files together: each key's sequence is complete apart from the marked gap
+    for key in (keys.bis("or1", "monitor1"), keys.pump_status("or1", "pump1")):
+        s1 = sorted(m.sequence for m in first.messages if m.topic == key)
+        s2 = sorted(m.sequence for m in rec2.messages if m.topic == key)
+        g = next(g for g in gaps if g["key"] == key)
+        assert s1 == list(range(len(s1)))
+        assert s2 == list(range(s2[0], s2[0] + len(s2)))
+        assert g["missing_from_seq"] == 0 and g["missing_count"] == s2[0]
+
+
+def _rogue_command(session, **over) -> None:
+    now = time.time_ns()
+    fields = dict(source="rogue", seq=10**9, stamp_ns=now, controller_id="controller1", t_s=0.0, step=-1, action="rate",
+                  rate_ml_per_h=100.0, ttl_s=5.0)
+    fields.update(over)
+    session.put(keys.pump_command("or1", "pump1"), encode(PumpCommand(**fields)))
+
+
+def test_out_of_limit_stale_and_unleased_commands_are_refused(stack):
+    stack.up()
+    n = len(stack.answers)
+    s = stack.session
+    _rogue_command(s, controller_id="intruder", rate_ml_per_h=100.0)                # no lease
+    _rogue_command(s, rate_ml_per_h=5000.0, seq=2 * 10**9)                           # above the drug library
+    _rogue_command(s, stamp_ns=time.time_ns() - 60 * 10**9, seq=3 * 10**9)         # stale
+    wait_for(lambda: sum(1 for a in stack.answers[n:] if not a["accepted"]) >= 3, what="three refusals", timeout_s=20)
+    refused = [a for a in stack.answers[n:] if not a["accepted"]]
+    reasons = " | ".join(a["reason"] for a in refused)
+    assert "lease held by controller1" in reasons and "exceeds the drug library maximum" in reasons and "stale" in reasons
+    for cond in ("command-without-lease", "rate-limit", "stale-command"):
+        wait_for(lambda: stack.alarm(cond), what=f"alarm {cond}", timeout_s=10)
+    time.sleep(0.5)
+    stack.check_limits()
+    rec = stack.finish()
+    assert any(not json.loads(m.data)["accepted"] for m in rec.of_type("PumpAnswer"))
+    assert recorded_alarms(rec, "rate-limit")
+
+
+def test_electrode_off_falls_back_and_returns(stack):
+    stack.up()
+    net = ["--connect", f"tcp/127.0.0.1:{stack.procs.hub_port}"]
+    n = len(stack.states)
+    subprocess.run([sys.executable, "-m", "mcps", "cmd", "fault", "monitor/monitor1", "electrode-off", "on", *net], check=True)
+    wait_for(lambda: any(s["mode"] == "fallback" for s in stack.states[n:]), what="fallback", timeout_s=30)
+    fb = [s for s in stack.states[n:] if s["mode"] == "fallback"]
+    assert all(not s["input_bis_valid"] for s in fb)
+    assert all(s["requested_rate_mg_per_s"] <= MAX_RATE * 10 / 3600 for s in fb)
+    wait_for(lambda: stack.alarm("bis-invalid"), what="BIS alarm", timeout_s=10)
+    subprocess.run([sys.executable, "-m", "mcps", "cmd", "fault", "monitor/monitor1", "electrode-off", "off", *net], check=True)
+    stack.wait_closed_loop(5)
+    wait_for(lambda: stack.alarm("bis-invalid", active=False), what="alarm cleared", timeout_s=10)
+    alarm_id = stack.alarm("bis-invalid")[0]["alarm_id"]
+    subprocess.run([sys.executable, "-m", "mcps", "cmd", "ack-alarm", alarm_id, *net], check=True)
+    stack.finish()
+
+
+def test_standby_controller_takes_over_bumplessly(stack):
+    stack.up()
+    stack.procs.start("controller2", *stack.args["controller"], "--id", "controller2")
+    wait_for(lambda: sum(1 for s in stack.states if s["source"] == "controller2" and s["mode"] == "standby") >= 10,
+             what="controller2 standing by", timeout_s=60)
+    time.sleep(1.0)
+    c1 = [s for s in stack.states if s["source"] == "controller1"]
+    before = np.median([s["requested_rate_mg_per_s"] for s in c1[-10:]])
+    n = len(stack.states)
+    stack.procs.kill9("controller")
+    wait_for(lambda: any(s["source"] == "controller2" and s["mode"] != "standby" for s in stack.states[n:]),
+             what="takeover", timeout_s=30)
+    wait_for(lambda: any(s["lease_holder"] == "controller2" for s in stack.status), what="lease to controller2", timeout_s=30)
+    first = next(s for s in stack.states[n:] if s["source"] == "controller2" and s["mode"] != "standby")
+    assert abs(first["requested_rate_mg_per_s"] - before) <= 0.10 * before
+    stack.check_limits()
+    stack.finish()
+
+
+def test_algorithm_hot_swap_is_bumpless(stack):
+    stack.up()
+    time.sleep(2.0)
+    before = np.median([s["requested_rate_mg_per_s"] for s in stack.states[-10:]])
+    net = ["--connect", f"tcp/127.0.0.1:{stack.procs.hub_port}"]
+    n = len(stack.states)
+    subprocess.run([sys.executable, "-m", "mcps", "cmd", "switch-algorithm", "pid", *net], check=True)
+    wait_for(lambda: any(s["algorithm"] == "pid" for s in stack.states[n:]), what="the switch", timeout_s=30)
+    first = next(s for s in stack.states[n:] if s["algorithm"] == "pid")
+    assert abs(first["requested_rate_mg_per_s"] - before) <= 0.10 * before
+    stack.check_limits()
+    stack.finish()

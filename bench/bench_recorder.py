@@ -103,6 +103,7 @@ def run_alt_recorder(alt: str, port: int, out: str, compression: str) -> None:
     from mcps.net import ZenohOptions
     spec = importlib.util.spec_from_file_location("writer_alt", alt)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["writer_alt"] = mod  # dataclasses look their module up
     spec.loader.exec_module(mod)
     mod.main(mod.RecorderConfig(Path(out), ROOM, compression=compression,
                                 net=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",))))
@@ -287,8 +288,10 @@ def main() -> None:
     def one_run(r: int, alt: str | None) -> tuple[float, float, float, bool, int]:
         case = Case(tmp, a.pubs, a.compression, a.express, f"run{r}{'-alt' if alt else ''}", alt)
         try:
+            cpu0 = cpu_ticks(case.rec.pid)
             t_go, secs = case.send(per_pub)
             t_drained = wait_idle(case.rec.pid)
+            cpu = (cpu_ticks(case.rec.pid) - cpu0) / os.sysconf("SC_CLK_TCK") / ((t_drained - t_go) / 1e9)
         finally:
             rc = case.stop()
         got = read_back(case.out, a.pubs)
@@ -298,7 +301,7 @@ def main() -> None:
         tx_rate = n_total / max(secs)
         print(f"  run {r + 1}{' (alt writer)' if alt else ''}: recorded {got['count']}/{n_total} gaps {got['gaps']} "
               f"seq complete {got['complete']} exit {rc} | recorded {rec_rate:,.0f}/s received {rx_rate:,.0f}/s "
-              f"sent {tx_rate:,.0f}/s | raw writer {raw[-1]:,.0f}/s")
+              f"sent {tx_rate:,.0f}/s | recorder CPU {cpu * 100:.0f} % | raw writer {raw[-1]:,.0f}/s")
         os.unlink(case.out)
         return rec_rate, rx_rate, tx_rate, ok, got["gaps"]
 

@@ -74,6 +74,8 @@ class ModelBasedController:
         if self.tf2_induction_s is not None:
             self.f2.schedule(self.inducing, self.tf2_induction_s)
         self.e0: np.ndarray | None = None  # measured baseline, from the first valid BIS
+        self._prime = False  # after a warm start or takeover: start F1/F2 at the current signals
+        self.last_rate = np.zeros(n)
         self.innovation = np.zeros(n)
         self._ce_target = np.zeros(n)
         self._last_target = np.zeros(n)
@@ -106,6 +108,8 @@ class ModelBasedController:
             self.f1.reset(self.e0)
             self._ce_target = self._inv(np.full(len(self.e0), self.target_bis))
         bis = np.asarray(obs.bis, dtype=float)
+        if self._prime and all_valid:
+            self.f1.reset(bis)
         y = self.f1.step(bis if all_valid else np.where(valid, bis, self.f1.x2))
         if self._inducing_any:
             ended = self.inducing & valid & (y <= self.target_bis + self.induction_band)
@@ -114,6 +118,9 @@ class ModelBasedController:
                 self.inducing = self.inducing & ~ended
                 self._inducing_any = bool(self.inducing.any())
         raw = self._inv(y) - self.law.ce_ug_per_ml
+        if self._prime and all_valid:
+            self.f2.reset(raw)  # bumpless: the current mismatch is already known
+            self._prime = False
         if all_valid:
             self.innovation = self.f2.step(raw)
         else:  # BIS invalid: freeze the innovation and keep targeting on the model (open loop)
@@ -122,9 +129,64 @@ class ModelBasedController:
         target = np.minimum(np.maximum(self._ce_target - self.innovation, 0.0), self.ce_max)
         self._last_target = target
         rate = self.law.rate_for(target)
+        self.last_rate = rate
         mode = "closed-loop" if all_valid else "open-loop-fallback"
         # law.x is replaced, never written in place, so its Ce column can be handed out as is
         return Command(rate, target, self.law.ce_ug_per_ml, self.innovation, mode)
+
+    def warm_start(self, delivered_mg_per_s: np.ndarray, e0_bis: float | None = None) -> None:
+        """Join a case already under way: run the internal model through the pump's delivered history
+        (one average rate per sample period) and take the monitor's awake baseline as E0."""
+        self.law.replay(delivered_mg_per_s)
+        if e0_bis is not None:
+            self._set_e0(np.full(len(self.setup.patients), float(e0_bis)))
+        self._end_induction()
+        self._prime = True
+
+    def take_over_from(self, old) -> None:
+        """Bumpless switch from another controller: its internal model, baseline and last rate."""
+        self.law.x = old.law.x.copy()
+        if getattr(old, "e0", None) is not None:
+            self._set_e0(np.array(old.e0, dtype=float))
+        if isinstance(old, ModelBasedController):
+            self.f1.x1, self.f1.x2 = old.f1.x1.copy(), old.f1.x2.copy()
+            self.f2.x1, self.f2.x2 = old.f2.x1.copy(), old.f2.x2.copy()
+            self.innovation = old.innovation.copy()
+            self.inducing, self._inducing_any = old.inducing.copy(), old._inducing_any
+        else:
+            self._end_induction()
+            self._prime = True
+
+    def export_state(self) -> list[float]:
+        """Single-patient state for a standby (model x, F1, F2, innovation, E0, inducing)."""
+        if self.e0 is None:
+            return []
+        return [*self.law.x[0], self.f1.x1[0], self.f1.x2[0], self.f2.x1[0], self.f2.x2[0], self.innovation[0],
+                self.e0[0], float(self.inducing[0])]
+
+    def import_state(self, st: list[float]) -> None:
+        if len(st) != 11:
+            return
+        self.law.x = np.array([st[:4]])
+        self.f1.x1, self.f1.x2, self.f2.x1, self.f2.x2 = (np.array([v]) for v in st[4:8])
+        self.innovation = np.array([st[8]])
+        if self.e0 is None or self.e0[0] != st[9]:
+            self._set_e0(np.array([st[9]]))
+            self.f1.x1, self.f1.x2 = np.array([st[4]]), np.array([st[5]])
+        if not st[10] and self._inducing_any:
+            self._end_induction()
+        self._prime = False
+
+    def _set_e0(self, e0: np.ndarray) -> None:
+        self.e0 = e0
+        self.f1.reset(e0)
+        self._ce_target = self._inv(np.full(len(e0), self.target_bis))
+
+    def _end_induction(self) -> None:
+        if self._inducing_any:
+            self.f2.schedule(self.inducing, self.tf2_s)
+            self.inducing[:] = False
+            self._inducing_any = False
 
     def _hold(self, obs: Observation, mode: str) -> Command:
         z = np.zeros(len(obs.bis))

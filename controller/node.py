@@ -110,6 +110,7 @@ class ControllerNode:
         self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_status)
         self.node.subscribe(keys.any_of(cfg.room, "pump", "answer"), PumpAnswer, self._on_answer)
         self.node.subscribe(keys.operator_command(cfg.room, "*"), OperatorCommand, self._on_operator)
+        self.node.subscribe(keys.any_of(cfg.room, "controller", "state"), ControllerState, self._on_peer_state)
         self.node.await_recorder = cfg.await_recorder
         self.node.announce()
 
@@ -190,9 +191,13 @@ class ControllerNode:
         self.ctrl = create(self.algorithm, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate), **self.params)
         if self.cfg.clock == "wall":
             hist = self.node.query(keys.pump_history(self.cfg.room, pump.source), DeliveryHistory, timeout_s=2.0)
-            if hist is not None and hist.delivered_mg_per_s and hasattr(self.ctrl, "warm_start"):
-                self.ctrl.warm_start(np.array(hist.delivered_mg_per_s))
-                log.info("rebuilt the internal model from %d steps of pump history", len(hist.delivered_mg_per_s))
+            if hist is not None and hist.delivered_mg_per_s:
+                mon = self.selected.get("monitor")
+                e0 = float(mon.detail["baseline_bis"]) if mon is not None and "baseline_bis" in mon.detail else None
+                # the first observation brings the latest delivery itself: replay all but that one
+                self.ctrl.warm_start(np.array(hist.delivered_mg_per_s[:-1]), e0)
+                log.warning("rebuilt the internal model from %d steps of pump history (E0 %s)",
+                            len(hist.delivered_mg_per_s), e0)
         self._publish_parameters()
 
     def _publish_parameters(self) -> None:
@@ -235,6 +240,12 @@ class ControllerNode:
             b = self.last_bis
             self._control(BisMeasurement(source=b.source, seq=b.seq, stamp_ns=time.time_ns(), t_s=st.t_s, step=-1,
                                          bis=b.bis, signal_quality_pct=0.0, valid=False), self.last_delivered)
+
+    def _on_peer_state(self, key: str, st: ControllerState) -> None:
+        """Standing by: track the active controller's internal state, so a takeover is bumpless."""
+        if (self.standby and st.source == self.lease_holder and st.algorithm == self.algorithm
+                and self.ctrl is not None and st.internal_state):
+            self.ctrl.import_state(list(st.internal_state))
 
     def _on_answer(self, key: str, a: PumpAnswer) -> None:
         if a.command_source != self.cfg.dev_id:
@@ -282,6 +293,8 @@ class ControllerNode:
             self.node.raise_alarm(f"{self.cfg.dev_id}.bis-invalid", "medium", "bis-invalid", "BIS valid again: closed loop",
                                   m.t_s, active=False)
             self._set_mode("closed-loop", "BIS valid")
+        if self.mode == "fallback":
+            mode = "fallback"
         if self.paused_rate is not None:
             rate, mode = self.paused_rate, "paused"
         if self.standby:
@@ -298,7 +311,8 @@ class ControllerNode:
                           requested_rate_mg_per_s=rate, target_ce_ug_per_ml=num(cmd.target_ce_ug_per_ml),
                           model_ce_ug_per_ml=num(cmd.model_ce_ug_per_ml), innovation_ug_per_ml=num(cmd.innovation_ug_per_ml),
                           input_bis=m.bis, input_bis_valid=m.valid, input_bis_seq=m.seq, input_delivered_mg_per_s=delivered,
-                          loop_latency_us=self.loop_latency_us)
+                          loop_latency_us=self.loop_latency_us,
+                          internal_state=[float(v) for v in self.ctrl.export_state()] if self.cfg.clock == "wall" else [])
 
     def _send(self, fields: dict):
         return self.node.publish(keys.pump_command(self.cfg.room, self.selected["pump"].source), PumpCommand, **fields)

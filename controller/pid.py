@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from controller.base import Command, ControllerError, ControllerSetup, Observation, register
+from controller.targeting import EffectSiteTargeting
 
 
 @register("pid")
@@ -48,6 +49,10 @@ class PIDController:
         self.d = np.zeros(n)
         self.y_prev: np.ndarray | None = None
         self.ref: np.ndarray | None = None
+        self.e0: np.ndarray | None = None
+        self.last_rate = np.zeros(n)
+        # an internal Schnider model, tracked only for display and for a bumpless switch to a model-based law
+        self.law = EffectSiteTargeting(setup.patients, setup.dt_s, setup.max_rate_mg_per_s)
 
     def parameters(self) -> dict[str, float | str]:
         return {"algorithm": self.name, "target_bis": self.target_bis, "kp_mg_per_s_per_bis": self.kp,
@@ -61,8 +66,11 @@ class PIDController:
 
     def step(self, obs: Observation) -> Command:
         dt = self.setup.dt_s
+        self.law.advance(obs.delivered_mg_per_s)
         valid = np.asarray(obs.bis_valid, dtype=bool)
         y = np.asarray(obs.bis, dtype=float)
+        if self.e0 is None and valid.all():
+            self.e0 = y.copy()
         if self.y_prev is None:
             self.y_prev = y.copy()
             self.ref = np.where(valid, np.maximum(y, self.target_bis), self.target_bis)
@@ -78,6 +86,34 @@ class PIDController:
         # integrate with back-calculation; freeze while BIS is invalid
         self.i = np.where(valid, self.i + self.kp * dt / self.ti * e + dt / self.tt * (u - v), self.i)
         u = np.where(valid, u, obs.delivered_mg_per_s)
+        self.last_rate = u
         n = len(y)
-        return Command(u, np.full(n, np.nan), np.full(n, np.nan), np.zeros(n),
+        return Command(u, np.full(n, np.nan), self.law.ce_ug_per_ml, np.zeros(n),
                        "closed-loop" if valid.all() else "hold-last-rate")
+
+    def warm_start(self, delivered_mg_per_s: np.ndarray, e0_bis: float | None = None) -> None:
+        """Join a case under way: track the model from the pump's history; integrate from its last rate."""
+        self.law.replay(delivered_mg_per_s)
+        if len(delivered_mg_per_s):
+            self.i = np.full(len(self.setup.patients), float(delivered_mg_per_s[-1]))
+        if e0_bis is not None:
+            self.e0 = np.full(len(self.setup.patients), float(e0_bis))
+
+    def export_state(self) -> list[float]:
+        if self.y_prev is None:
+            return []
+        return [*self.law.x[0], self.i[0], self.d[0], self.y_prev[0], self.ref[0], float(self.last_rate[0])]
+
+    def import_state(self, st: list[float]) -> None:
+        if len(st) != 9:
+            return
+        self.law.x = np.array([st[:4]])
+        self.i, self.d, self.y_prev, self.ref, self.last_rate = (np.array([v]) for v in st[4:9])
+
+    def take_over_from(self, old) -> None:
+        """Bumpless: start the integrator at the old controller's last rate, the setpoint filter at target."""
+        self.law.x = old.law.x.copy()
+        self.e0 = None if getattr(old, "e0", None) is None else np.array(old.e0, dtype=float)
+        self.i = np.array(old.last_rate, dtype=float)
+        self.ref = np.full(len(self.setup.patients), self.target_bis)
+        self.y_prev = None

@@ -1,8 +1,8 @@
 """Effect-site targeting on an internal PK model (Shafer & Gregg 1992, J Pharmacokinet Biopharm 20:147).
 
-The largest infusion over the next sample period that, followed by no infusion, keeps the model's
-predicted effect-site concentration at or below the target over a look-ahead horizon; saturated
-at the pump limit. Predictions are exact (ZOH matrices), precomputed once per patient.
+The largest infusion that, held over a short planning window and followed by no infusion, keeps the
+model's predicted effect-site concentration at or below the target over a look-ahead horizon;
+saturated at the pump limit and re-planned every sample. Predictions are exact (ZOH matrices), precomputed once per patient.
 """
 from __future__ import annotations
 
@@ -20,6 +20,10 @@ class EffectSiteTargeting:
     max_rate_mg_per_s: float
     horizon_s: float = 240.0  # 2.6x the latest binding point seen (92 s) in 13 x 1 h, noise + Struys
     grid_s: float = 4.0
+    # The rate is planned as held for window_s, then stopped, and re-planned every sample (receding
+    # horizon). With one sample (Shafer & Gregg's original) the rate chatters by ~10 % sample to sample
+    # while Ce approaches the target; 10 s removes that and keeps every Table 1 induction under 3.2 min.
+    window_s: float = 10.0
 
     def __post_init__(self) -> None:
         n = len(self.patients)
@@ -34,10 +38,16 @@ class EffectSiteTargeting:
             ad, bd = zoh(a, b, self.dt_s)
             phi = np.linalg.matrix_power(ad, m)
             self.ad[i], self.bd[i] = ad, bd
+            w = max(1, int(round(self.window_s / self.dt_s)))
             p = np.eye(4)
+            xu = np.zeros(4)  # unit-rate response on the fine grid: rate 1 for w steps, then 0
+            k = 0
             for j in range(h + 1):
                 self.g_free[i, j] = (p @ ad)[3]
-                self.g_unit[i, j] = (p @ bd)[3]
+                while k < 1 + j * m:
+                    xu = ad @ xu + (bd if k < w else 0.0)
+                    k += 1
+                self.g_unit[i, j] = xu[3]
                 p = phi @ p
         self.x = np.zeros((n, 4))
         self._cols = zoh_columns(self.ad)
@@ -49,6 +59,12 @@ class EffectSiteTargeting:
     def advance(self, delivered_mg_per_s: np.ndarray) -> None:
         """Drive the internal model with what the pump delivered over the last period."""
         self.x = zoh_apply(self._cols, self._bdt, self.x, np.asarray(delivered_mg_per_s, dtype=float))
+
+    def replay(self, delivered_mg_per_s: np.ndarray) -> None:
+        """Advance the internal model through a delivered-rate history (same rate for every patient)."""
+        n = self.x.shape[0]
+        for r in np.asarray(delivered_mg_per_s, dtype=float):
+            self.advance(np.full(n, r))
 
     @property
     def ce_ug_per_ml(self) -> np.ndarray:

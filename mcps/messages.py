@@ -136,6 +136,8 @@ class ControllerState(Message, tag=_tag("ControllerState")):
     input_delivered_mg_per_s: RateMgS = 0.0
     loop_latency_us: Annotated[int, Meta(ge=-1, description="previous cycle: BIS sent by the monitor to the pump's "
                                                            "answer received here, microseconds (-1: unknown)")] = -1
+    internal_state: Annotated[list[Annotated[float, Meta(ge=-1e6, le=1e6)]], Meta(
+        max_length=64, description="the algorithm's state after this sample (model, filters), for a standby's takeover")] = []
 
 
 class Alarm(Message, tag=_tag("Alarm")):

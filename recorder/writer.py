@@ -11,14 +11,17 @@ recorder killed with SIGKILL leaves a file whose older messages `mcps recover` r
 from __future__ import annotations
 
 import collections
+import io
 import json
 import logging
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from mcps import __version__, keys
@@ -29,6 +32,86 @@ from mcps.net import Node, ZenohOptions, install_stop_handlers
 log = logging.getLogger("mcps.recorder")
 
 TYPES = {t.__name__: t for t in MESSAGE_TYPES}
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode 5, length, channel, sequence, log, publish
+
+
+def _fast_add_message(w: Writer):
+    """`w.add_message` as a positional function that appends the Message record with one struct pack.
+
+    mcap's own add_message builds a Message object and does seven small writes and two seeks per
+    message (about 4 us, most of the recorder's time). This writes the same bytes into the same
+    chunk and updates the same statistics and message indexes through the Writer's internals; it
+    is used only if those internals are there and a self-test gives byte-identical files, otherwise
+    the plain `w.add_message`.
+    """
+    plain = w.add_message
+    cb = getattr(w, "_Writer__chunk_builder", None)
+    st = getattr(w, "_Writer__statistics", None)
+    maybe_finalize = getattr(w, "_Writer__maybe_finalize_chunk", None)
+    chunk_size = getattr(w, "_Writer__chunk_size", None)
+    if cb is None or st is None or maybe_finalize is None or chunk_size is None or not _FAST_OK:
+        return lambda channel_id, log_time, data, publish_time, sequence: plain(
+            channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time, sequence=sequence)
+    pack = _MESSAGE_HEAD.pack
+    counts = st.channel_message_counts
+    indices = cb.message_indices
+    rw = cb.record_writer
+
+    def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        counts[channel_id] += 1
+        st.message_count += 1
+        if cb.num_messages == 0 or log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        buf = rw._buffer  # replaced by a fresh BytesIO at every chunk end
+        pos = buf.tell()
+        idx = indices.get(channel_id)
+        if idx is None:
+            idx = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        idx.records.append((log_time, pos))
+        cb.num_messages += 1
+        buf.write(pack(5, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        if pos + 31 + len(data) > chunk_size:
+            maybe_finalize()
+    return add
+
+
+def _fast_path_self_test() -> bool:
+    """True if _fast_add_message writes exactly the bytes Writer.add_message writes (this mcap version)."""
+    try:
+        outs = []
+        for fast in (False, True):
+            f = io.BytesIO()
+            w = Writer(f, chunk_size=300, compression=CompressionType.NONE)
+            w.start(profile="", library="self-test")
+            sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
+            cids = [w.register_channel(topic=f"t{i}", message_encoding="json", schema_id=sid) for i in range(2)]
+            add = _fast_add_message(w) if fast else None
+            for n, t in enumerate((5, 3, 9, 9, 1, 20, 7, 30, 2, 40)):
+                args = (cids[n % 2], t * 1000, b'{"x":%d}' % n * (n + 1), t * 999, n)
+                if fast:
+                    add(*args)
+                else:
+                    w.add_message(channel_id=args[0], log_time=args[1], data=args[2], publish_time=args[3],
+                                  sequence=args[4])
+                if n == 6:
+                    w.flush()
+            w.finish()
+            outs.append(f.getvalue())
+        return outs[0] == outs[1]
+    except Exception:  # noqa: BLE001 - any surprise in mcap's internals: use the plain path
+        return False
+
+
+_FAST_OK = True
+_FAST_OK = _fast_path_self_test()
 
 
 @dataclass(frozen=True)
@@ -71,7 +154,7 @@ class McapSession:
         self.schemas: dict[str, int] = {}
         self.channels: dict[tuple[str, bool], int] = {}
         self._valid_cids: dict[str, int] = {}  # key -> id of its valid (json) channel
-        self._add_message = self.w.add_message  # positional: (channel_id, log_time, data, publish_time, sequence)
+        self._add_message = _fast_add_message(self.w)  # (channel_id, log_time, data, publish_time, sequence)
         self._splits = bool(self.cfg.split_s or self.cfg.split_bytes)
         self.opened_ns = time.time_ns()
         self.paths.append(path)

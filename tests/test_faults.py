@@ -35,7 +35,9 @@ class Stack:
         self.states: list[dict] = []
         self.alarms: list[dict] = []
         self.answers: list[dict] = []
+        self.patient: list[dict] = []
         self._subs = [
+            self.session.declare_subscriber(keys.patient_state("or1", "patient1"), lambda s: self.patient.append(json.loads(s.payload.to_bytes()))),
             self.session.declare_subscriber(keys.pump_status("or1", "pump1"), lambda s: self.status.append(json.loads(s.payload.to_bytes()))),
             self.session.declare_subscriber(keys.any_of("or1", "controller", "state"), lambda s: self.states.append(json.loads(s.payload.to_bytes()))),
             self.session.declare_subscriber("mcps/or1/*/*/alarm", lambda s: self.alarms.append(json.loads(s.payload.to_bytes()))),
@@ -58,6 +60,11 @@ class Stack:
         for name in ("monitor", "pump", "controller", "patient"):
             self.start(name)
         self.wait_closed_loop()
+
+    def wait_maintenance(self, settle_s: float = 6.0) -> None:
+        """BIS below 55 and a few seconds more, so the infusion rate is in its maintenance regime."""
+        wait_for(lambda: any(s["input_bis"] < 55 for s in self.states[-5:]), what="induction", timeout_s=120)
+        time.sleep(settle_s)
 
     def wait_closed_loop(self, n: int = 10, who: str = "controller1") -> None:
         start = len(self.states)
@@ -95,7 +102,8 @@ def test_controller_killed_pump_goes_safe_then_loop_recovers(stack):
     stack.up()
     time.sleep(2.0)
     last_rate = stack.status[-1]["rate_ml_per_h"]
-    n0 = len(stack.status)
+    model_ce_before = [s for s in stack.states if s["source"] == "controller1"][-1]["model_ce_ug_per_ml"]
+    n0, ns0 = len(stack.status), len(stack.states)
     stack.procs.kill9("controller")
     kill_case_t = stack.status[-1]["t_s"]
     wait_for(lambda: any(s["state"] == "safe-hold" for s in stack.status[n0:]), what="pump safe-hold", timeout_s=30)
@@ -111,9 +119,9 @@ def test_controller_killed_pump_goes_safe_then_loop_recovers(stack):
     wait_for(lambda: any(s["state"] == "infusing" and s["lease_holder"] == "controller1" for s in stack.status[n1:]),
              what="the restarted controller to take the pump again", timeout_s=60)
     assert "rebuilt the internal model" in stack.procs.log("controller")
-    first = next(s for s in stack.status[n1:] if s["state"] == "infusing")
-    # rebuilt from the pump's history: no fresh induction at the maximum rate
-    assert first["rate_ml_per_h"] < 0.5 * MAX_RATE
+    # rebuilt from the pump's history, not a fresh (empty) model that would start a new induction
+    first = next(s for s in stack.states[ns0:] if s["source"] == "controller1")
+    assert first["model_ce_ug_per_ml"] > 0.5 * model_ce_before > 0
     stack.check_limits()
     rec = stack.finish()
     assert recorded_alarms(rec, "controller-silent")
@@ -149,15 +157,17 @@ def test_monitor_killed_controller_falls_back_open_loop_and_returns(stack):
 
 def test_patient_killed_and_restarted_resumes_from_pump_history(stack):
     stack.up()
-    time.sleep(1.0)
+    time.sleep(2.0)
     stack.procs.kill9("patient")
-    n = len(stack.states)
+    before = stack.patient[-1]
+    n, npat = len(stack.states), len(stack.patient)
     wait_for(lambda: any(s["mode"] == "fallback" for s in stack.states[n:]), what="fallback without BIS", timeout_s=30)
     stack.start("patient")
     stack.wait_closed_loop(5)
     assert "resumed the case at step" in stack.procs.log("patient")
-    last = [s for s in stack.states if s["mode"] == "closed-loop"][-1]
-    assert last["input_bis"] < 75  # an anaesthetised patient, not a fresh awake one
+    after = stack.patient[npat]
+    # the same patient, carrying the drug the pump delivered, not a fresh drug-free one
+    assert after["step"] > before["step"] and after["ce_ug_per_ml"] > 0.5 * before["ce_ug_per_ml"] > 0
     stack.check_limits()
     stack.finish()
 
@@ -237,6 +247,7 @@ def test_electrode_off_falls_back_and_returns(stack):
 
 def test_standby_controller_takes_over_bumplessly(stack):
     stack.up()
+    stack.wait_maintenance()
     stack.procs.start("controller2", *stack.args["controller"], "--id", "controller2")
     wait_for(lambda: sum(1 for s in stack.states if s["source"] == "controller2" and s["mode"] == "standby") >= 10,
              what="controller2 standing by", timeout_s=60)
@@ -256,7 +267,7 @@ def test_standby_controller_takes_over_bumplessly(stack):
 
 def test_algorithm_hot_swap_is_bumpless(stack):
     stack.up()
-    time.sleep(2.0)
+    stack.wait_maintenance()
     before = np.median([s["requested_rate_mg_per_s"] for s in stack.states[-10:]])
     net = ["--connect", f"tcp/127.0.0.1:{stack.procs.hub_port}"]
     n = len(stack.states)

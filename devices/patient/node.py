@@ -64,6 +64,11 @@ class PatientNode:
 
     def _rebuild_from_pump(self) -> None:
         """A restarted patient process resumes the case: its drug state follows from what the pump delivered."""
+        # a fresh session knows no routes yet: wait (briefly) until a pump of the room is visible
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and not any(
+                r.ok is not None for r in self.node.session.liveliness().get(keys.alive(self.cfg.room, "pump", "*"), timeout=0.5)):
+            time.sleep(0.05)
         hist = self.node.query(keys.pump_history(self.cfg.room, "*"), DeliveryHistory, timeout_s=1.0)
         if hist is None or not hist.delivered_mg_per_s or abs(hist.dt_s - self.cfg.dt_s) > 1e-9:
             return

@@ -85,6 +85,8 @@ class PumpNode:
     def _on_controller(self, key: str, alive: bool) -> None:
         dev = keys.parse(key)[2]
         (self.alive_controllers.add if alive else self.alive_controllers.discard)(dev)
+        if alive:
+            self.gate.last_seq.pop(dev, None)  # a new incarnation numbers its commands from 0 again
         self.holder_present = (not self.gate.lease_holder) or self.gate.lease_holder in self.alive_controllers
         if not alive and dev == self.gate.lease_holder and self.cfg.clock == "wall":
             log.warning("lease holder %s disappeared", dev)

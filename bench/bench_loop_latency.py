@@ -1,0 +1,240 @@
+"""Benchmark: whole-loop latency beside the raw one-hop Zenoh latency, at the same message rate, in one run.
+
+    .venv/bin/python bench/bench_loop_latency.py [--rate 100] [--samples 10000] [--raw 5000]
+
+Loop: a wall-clock case (`--clock wall`, patient and pump `--speed RATE`, so BIS samples arrive at
+RATE Hz) with monitor, pump, controller and patient each its own process, started like
+tests/conftest.py's Procs (start_new_session, stopped with SIGINT to the group) around a Zenoh
+peer this process listens with. This process subscribes to the controller's ControllerState and
+collects `loop_latency_us`: BIS stamp_ns (monitor send time) -> controller receives it, computes,
+commands the pump -> the pump's PumpAnswer for that command received by the controller, i.e.
+three Zenoh hops plus the work of controller and pump (the value is the previous cycle's).
+
+Raw hop: a second process publishes a ~200-byte JSON message carrying its time_ns at the same rate
+(RELIABLE, BLOCK, express, as Node.publish), this process records receive time - stamp (one way, same
+host clock). Half the raw samples are taken before the loop and half after, so both see the same
+machine. Prints p50/p99 of each and loop/raw ratios (target: loop within 4x raw at p50 and p99).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+ROOM = "benchlat"
+RAW_KEY = "mcps/benchlat/raw/hop"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# -- raw publisher process -------------------------------------------------------------------------
+def run_raw_publisher(port: int, rate: float, count: int) -> None:
+    import msgspec
+    import zenoh
+
+    from mcps.net import ZenohOptions, open_session
+    enc = msgspec.json.Encoder()
+    session = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)))
+    try:
+        pub = session.declare_publisher(RAW_KEY, reliability=zenoh.Reliability.RELIABLE,
+                                        congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        deadline = time.monotonic() + 30
+        while not pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise SystemExit("raw publisher: no subscriber")
+            time.sleep(0.01)
+        time.sleep(0.2)
+        period = 1.0 / rate
+        pad = "x" * 96
+        t0 = time.monotonic()
+        for n in range(count):
+            due = t0 + n * period
+            w = due - time.monotonic()
+            if w > 0:
+                time.sleep(w)
+            pub.put(enc.encode({"schema": "bench.RawHop/1", "source": "rawpub1", "seq": n, "stamp_ns": time.time_ns(),
+                                "t_s": n * period, "step": n, "pad": pad}))
+        time.sleep(0.3)
+    finally:
+        session.close()
+
+
+def raw_hop(session, port: int, rate: float, count: int, tmp: Path) -> np.ndarray:
+    import msgspec
+    lat: list[int] = []
+    done = threading.Event()
+    dec = msgspec.json.Decoder()
+
+    def cb(s) -> None:
+        now = time.time_ns()
+        m = dec.decode(s.payload.to_bytes())
+        lat.append(now - m["stamp_ns"])
+        if len(lat) >= count:
+            done.set()
+    sub = session.declare_subscriber(RAW_KEY, cb)
+    try:
+        p = subprocess.Popen([sys.executable, __file__, "--role", "raw-pub", "--port", str(port), "--rate", str(rate),
+                              "--raw", str(count)], cwd=REPO, stdout=subprocess.DEVNULL,
+                             stderr=open(tmp / "rawpub.log", "ab"), start_new_session=True)
+        done.wait(count / rate + 60)
+        p.wait(30)
+    finally:
+        sub.undeclare()
+    if len(lat) < count:
+        raise RuntimeError(f"raw hop: only {len(lat)}/{count} samples (see {tmp / 'rawpub.log'})")
+    size = len(msgspec.json.encode({"schema": "bench.RawHop/1", "source": "rawpub1", "seq": 1, "stamp_ns": time.time_ns(),
+                                    "t_s": 1.0, "step": 1, "pad": "x" * 96}))
+    print(f"  raw hop: {len(lat)} messages of {size} B at {rate:g} Hz")
+    return np.array(lat[:count], dtype=float) / 1000.0
+
+
+# -- the loop ---------------------------------------------------------------------------------------
+class Procs:
+    """As tests/conftest.py: processes in their own session, stopped with SIGINT to the group."""
+
+    def __init__(self, tmp: Path, hub_port: int) -> None:
+        self.tmp, self.hub_port = tmp, hub_port
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, *args: str) -> None:
+        log = open(self.tmp / f"{name}.log", "ab")
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, "-m", "mcps", *args, "--room", ROOM, "--connect", f"tcp/127.0.0.1:{self.hub_port}",
+             "--listen", "tcp/127.0.0.1:0"], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}, cwd=REPO)
+
+    def check(self) -> None:
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                raise RuntimeError(f"{name} exited with {p.returncode}; see {self.tmp / (name + '.log')}")
+
+    def stop_all(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGINT)
+        for p in self.procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp: Path) -> tuple[np.ndarray, dict]:
+    from mcps import keys
+    from mcps.messages import ControllerState, decode
+    lat: list[int] = []
+    bis_seen = [0]
+    done = threading.Event()
+
+    def on_state(s) -> None:
+        m = decode(s.payload.to_bytes(), ControllerState)
+        if m.loop_latency_us >= 0:
+            lat.append(m.loop_latency_us)
+            if len(lat) >= samples + warmup:
+                done.set()
+
+    def on_bis(s) -> None:
+        bis_seen[0] += 1
+    subs = [session.declare_subscriber(keys.any_of(ROOM, "controller", "state"), on_state),
+            session.declare_subscriber(keys.any_of(ROOM, "monitor", "bis"), on_bis)]
+    procs = Procs(tmp, port)
+    alive = set()
+    lv = session.liveliness().declare_subscriber(keys.any_alive(ROOM), lambda s: alive.add(str(s.key_expr)), history=True)
+    wall = ["--clock", "wall"]
+    speed = ["--speed", f"{rate:g}"]
+    duration_min = ((samples + warmup) * 2 + 600) / 60  # simulated minutes (1 s per sample): plenty
+    t_start = time.monotonic()
+    try:
+        procs.start("monitor", "monitor", *wall)
+        procs.start("pump", "pump", *wall, *speed)
+        procs.start("controller", "controller", *wall)
+        deadline = time.monotonic() + 60
+        while len(alive) < 3:
+            procs.check()
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"devices did not come up: {alive}")
+            time.sleep(0.02)
+        procs.start("patient", "patient", *wall, *speed, "--duration-min", f"{duration_min:.1f}")
+        limit = (samples + warmup) / rate * 2 + 60
+        while not done.wait(0.5):
+            procs.check()
+            if time.monotonic() - t_start > limit:
+                raise RuntimeError(f"loop: only {len(lat)} latencies after {limit:.0f} s")
+        t_run = time.monotonic() - t_start
+    finally:
+        procs.stop_all()
+        for s in subs:
+            s.undeclare()
+        lv.undeclare()
+    info = {"bis_samples": bis_seen[0], "wall_s": t_run,
+            "refusals": sum(procs_log.count("refused") for procs_log in
+                            [(tmp / "pump.log").read_text(errors="replace")]),
+            "alarm_lines": (tmp / "pump.log").read_text(errors="replace").count("alarm")}
+    print(f"  loop: {len(lat)} ControllerStates with loop_latency_us (first {warmup} dropped as warm-up), "
+          f"{bis_seen[0]} BIS samples at {rate:g} Hz in {t_run:.0f} s")
+    return np.array(lat[warmup:warmup + samples], dtype=float), info
+
+
+def pct(a: np.ndarray) -> tuple[float, float]:
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--role", default="bench", choices=("bench", "raw-pub"))
+    ap.add_argument("--port", type=int, default=0)
+    ap.add_argument("--rate", type=float, default=100.0, help="messages (BIS samples) per second, both figures")
+    ap.add_argument("--samples", type=int, default=10_000, help="loop latencies to collect")
+    ap.add_argument("--warmup", type=int, default=200, help="loop latencies dropped at the start")
+    ap.add_argument("--raw", type=int, default=5_000, help="raw one-hop messages (half before, half after the loop)")
+    a = ap.parse_args()
+    if a.role == "raw-pub":
+        run_raw_publisher(a.port, a.rate, a.raw)
+        return
+
+    from mcps.net import ZenohOptions, open_session
+    tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
+    port = free_port()
+    session = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
+    print(f"loop latency vs raw one-hop Zenoh latency at {a.rate:g} Hz; logs in {tmp}")
+    try:
+        half = a.raw // 2
+        raw1 = raw_hop(session, port, a.rate, half, tmp)
+        loop, info = loop_latency(session, port, a.rate, a.samples, a.warmup, tmp)
+        raw2 = raw_hop(session, port, a.rate, a.raw - half, tmp)
+    finally:
+        session.close()
+    raw = np.concatenate([raw1, raw2])
+    (r50, r99), (l50, l99) = pct(raw), pct(loop)
+    (a50, a99), (b50, b99) = pct(raw1), pct(raw2)
+    print(f"\n{'':34}{'p50 us':>10}{'p99 us':>10}{'n':>8}")
+    print(f"{'raw one hop (before the loop)':34}{a50:>10.0f}{a99:>10.0f}{len(raw1):>8}")
+    print(f"{'raw one hop (after the loop)':34}{b50:>10.0f}{b99:>10.0f}{len(raw2):>8}")
+    print(f"{'raw one hop (all)':34}{r50:>10.0f}{r99:>10.0f}{len(raw):>8}")
+    print(f"{'loop BIS -> command -> answer':34}{l50:>10.0f}{l99:>10.0f}{len(loop):>8}")
+    print(f"{'loop / raw':34}{l50 / r50:>10.2f}{l99 / r99:>10.2f}    (target <= 4 at both)")
+    print(f"loop p90 {np.percentile(loop, 90):.0f} us, max {loop.max():.0f} us; raw p90 {np.percentile(raw, 90):.0f} us, "
+          f"max {raw.max():.0f} us; pump log: {info['refusals']} refusal lines, {info['alarm_lines']} alarm lines")
+    print(json.dumps({"rate_hz": a.rate, "raw_p50_us": round(r50, 1), "raw_p99_us": round(r99, 1),
+                      "loop_p50_us": round(l50, 1), "loop_p99_us": round(l99, 1), "ratio_p50": round(l50 / r50, 2),
+                      "ratio_p99": round(l99 / r99, 2), "loop_n": len(loop), "raw_n": len(raw)}))
+
+
+if __name__ == "__main__":
+    main()

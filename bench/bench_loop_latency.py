@@ -135,24 +135,41 @@ class Procs:
                 p.wait()
 
 
-def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp: Path) -> tuple[np.ndarray, dict]:
+def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp: Path,
+                 breakdown: bool) -> tuple[np.ndarray, dict]:
     from mcps import keys
-    from mcps.messages import ControllerState, decode
+    from mcps.messages import BisMeasurement, ControllerState, PumpAnswer, PumpCommand, decode
     lat: list[int] = []
-    bis_seen = [0]
+    states: list[tuple[int, int]] = []  # (step, loop_latency_us of the previous step)
+    stamps: dict[str, dict[int, int]] = {"bis": {}, "cmd": {}, "ans": {}}
+    cmd_step: dict[int, int] = {}
     done = threading.Event()
 
     def on_state(s) -> None:
         m = decode(s.payload.to_bytes(), ControllerState)
         if m.loop_latency_us >= 0:
             lat.append(m.loop_latency_us)
+            states.append((m.step, m.loop_latency_us))
             if len(lat) >= samples + warmup:
                 done.set()
+    subs = [session.declare_subscriber(keys.any_of(ROOM, "controller", "state"), on_state)]
+    if breakdown:  # extra subscribers: the monitor, controller and pump then also send to this process
+        def on_bis(s) -> None:
+            m = decode(s.payload.to_bytes(), BisMeasurement)
+            stamps["bis"][m.step] = m.stamp_ns
 
-    def on_bis(s) -> None:
-        bis_seen[0] += 1
-    subs = [session.declare_subscriber(keys.any_of(ROOM, "controller", "state"), on_state),
-            session.declare_subscriber(keys.any_of(ROOM, "monitor", "bis"), on_bis)]
+        def on_cmd(s) -> None:
+            m = decode(s.payload.to_bytes(), PumpCommand)
+            stamps["cmd"][m.step] = m.stamp_ns
+            cmd_step[m.seq] = m.step
+
+        def on_ans(s) -> None:
+            m = decode(s.payload.to_bytes(), PumpAnswer)
+            if m.command_seq in cmd_step:
+                stamps["ans"][cmd_step[m.command_seq]] = m.stamp_ns
+        subs += [session.declare_subscriber(keys.any_of(ROOM, "monitor", "bis"), on_bis),
+                 session.declare_subscriber(keys.any_of(ROOM, "pump", "command"), on_cmd),
+                 session.declare_subscriber(keys.any_of(ROOM, "pump", "answer"), on_ans)]
     procs = Procs(tmp, port)
     alive = set()
     lv = session.liveliness().declare_subscriber(keys.any_alive(ROOM), lambda s: alive.add(str(s.key_expr)), history=True)
@@ -182,12 +199,27 @@ def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp
         for s in subs:
             s.undeclare()
         lv.undeclare()
-    info = {"bis_samples": bis_seen[0], "wall_s": t_run,
+    if breakdown:
+        parts = {"bis sent -> command sent (hop 1 + controller)": [], "command sent -> answer sent (hop 2 + pump)": [],
+                 "answer sent -> controller has it (hop 3 + lock)": []}
+        for step, loop_us in states[warmup:]:
+            k = step - 1  # the value is the previous cycle's
+            b, c, n = stamps["bis"].get(k), stamps["cmd"].get(k), stamps["ans"].get(k)
+            if b is None or c is None or n is None:
+                continue
+            vals = ((c - b) / 1000, (n - c) / 1000, loop_us - (n - b) / 1000)
+            for name, v in zip(parts, vals):
+                parts[name].append(v)
+        print(f"  breakdown over {len(next(iter(parts.values())))} cycles (stamps of BIS, PumpCommand, PumpAnswer):")
+        for name, v in parts.items():
+            if v:
+                print(f"    {name:50} p50 {np.percentile(v, 50):7.0f} us   p99 {np.percentile(v, 99):7.0f} us")
+    info = {"wall_s": t_run,
             "refusals": sum(procs_log.count("refused") for procs_log in
                             [(tmp / "pump.log").read_text(errors="replace")]),
             "alarm_lines": (tmp / "pump.log").read_text(errors="replace").count("alarm")}
     print(f"  loop: {len(lat)} ControllerStates with loop_latency_us (first {warmup} dropped as warm-up), "
-          f"{bis_seen[0]} BIS samples at {rate:g} Hz in {t_run:.0f} s")
+          f"BIS at {rate:g} Hz, {t_run:.0f} s")
     return np.array(lat[warmup:warmup + samples], dtype=float), info
 
 
@@ -202,6 +234,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=100.0, help="messages (BIS samples) per second, both figures")
     ap.add_argument("--samples", type=int, default=10_000, help="loop latencies to collect")
     ap.add_argument("--warmup", type=int, default=200, help="loop latencies dropped at the start")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also split the loop by the BIS/command/answer stamps (adds subscribers: perturbs it a little)")
     ap.add_argument("--raw", type=int, default=5_000, help="raw one-hop messages (half before, half after the loop)")
     a = ap.parse_args()
     if a.role == "raw-pub":
@@ -216,7 +250,7 @@ def main() -> None:
     try:
         half = a.raw // 2
         raw1 = raw_hop(session, port, a.rate, half, tmp)
-        loop, info = loop_latency(session, port, a.rate, a.samples, a.warmup, tmp)
+        loop, info = loop_latency(session, port, a.rate, a.samples, a.warmup, tmp, a.breakdown)
         raw2 = raw_hop(session, port, a.rate, a.raw - half, tmp)
     finally:
         session.close()

@@ -182,3 +182,30 @@ def schemas(check: bool = typer.Option(False, "--check", help="Only check that s
 
 
 from mcps import up as _up  # noqa: E402,F401  (registers `mcps up`)
+
+
+@app.command()
+def router(
+    listen: Optional[list[str]] = typer.Option(None, "--listen", "-l", help="Endpoint to listen on (default tcp/0.0.0.0:7447)."),
+    connect: Optional[list[str]] = ConnectOpt, config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
+) -> None:
+    """Run a Zenoh router (a router-mode Zenoh session) for deployments across hosts.
+
+    There is no `zenohd` package in the registries this project installs from; a Python session in
+    router mode routes for peers and clients the same way."""
+    import threading
+
+    from mcps.net import install_stop_handlers, open_session
+    setup_logging(verbose)
+    opts = net_options("router", connect, listen or ([] if config else ["tcp/0.0.0.0:7447"]), config)
+    try:
+        s = open_session(opts)
+    except NetError as e:
+        fail(str(e))
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    log.warning("router %s up", s.info.zid())
+    try:
+        stop.wait()
+    finally:
+        s.close()

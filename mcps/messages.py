@@ -24,7 +24,7 @@ TimeS = Annotated[float, Meta(ge=0.0, le=1.0e9, description="case time in second
 Step = Annotated[int, Meta(ge=-1, le=1 << 40, description="simulation step index (sim clock); -1 when not stepped")]
 Seq = Annotated[int, Meta(ge=0, le=1 << 62, description="the publisher's own message counter, from 0")]
 StampNs = Annotated[int, Meta(ge=0, description="sender's wall-clock time, ns since the Unix epoch")]
-Id = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$", description="identifier")]
+Id = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+(?!\n)$", description="identifier")]
 Text = Annotated[str, Meta(max_length=2000)]
 Signed = Annotated[float, Meta(ge=-1000.0, le=1000.0)]
 

@@ -24,6 +24,7 @@ from mcps.messages import Alarm, DeviceInfo, Message, MessageError, decode, enco
 log = logging.getLogger("mcps")
 
 DEFAULT_PORT = 7447
+CONNECT_WAIT_S = 30.0
 
 
 class NetError(RuntimeError):
@@ -89,10 +90,18 @@ def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session; with no endpoints given, the embedded loopback default (see module doc)."""
     if opts.connect or opts.listen or opts.config_file or opts.multicast:
-        try:
-            return zenoh.open(zenoh_config(opts))
-        except zenoh.ZError as e:
-            raise NetError(f"cannot open zenoh session: {e}") from None
+        conf = zenoh_config(opts)
+        deadline = time.monotonic() + CONNECT_WAIT_S
+        while True:
+            try:
+                return zenoh.open(conf)
+            except zenoh.ZError as e:
+                # a client whose router is not up yet: retry for a while, then fail clearly
+                if "Unable to connect" not in str(e) or time.monotonic() > deadline:
+                    raise NetError(f"cannot open zenoh session: {e}") from None
+                log.info("waiting for %s", ", ".join(opts.connect))
+                time.sleep(0.2)
+                conf = zenoh_config(opts)
     hub = f"tcp/127.0.0.1:{DEFAULT_PORT}"
     try:
         return zenoh.open(zenoh_config(opts, [hub]))

@@ -41,9 +41,11 @@ class Procs:
     def net_args(self) -> list[str]:
         return ["--connect", f"tcp/127.0.0.1:{self.hub_port}", "--listen", "tcp/127.0.0.1:0"]
 
-    def start(self, name: str, *args: str) -> subprocess.Popen:
+    def start(self, name: str, *args: str, net: list[str] | None = None) -> subprocess.Popen:
+        """Start `python -m mcps ARGS`; `net` overrides the default (a peer of the test's hub)."""
         log = open(self.tmp / f"{name}.log", "ab")
-        p = subprocess.Popen([sys.executable, "-m", "mcps", *args, *self.net_args()], stdout=log, stderr=subprocess.STDOUT,
+        net_args = self.net_args() if net is None else net
+        p = subprocess.Popen([sys.executable, "-m", "mcps", *args, *net_args], stdout=log, stderr=subprocess.STDOUT,
                              stdin=subprocess.DEVNULL, start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self.procs[name] = p
         return p

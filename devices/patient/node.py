@@ -70,8 +70,8 @@ class PatientNode:
                 r.ok is not None for r in self.node.session.liveliness().get(keys.alive(self.cfg.room, "pump", "*"), timeout=0.5)):
             time.sleep(0.05)
         hist = self.node.query(keys.pump_history(self.cfg.room, "*"), DeliveryHistory, timeout_s=1.0)
-        if hist is None or not hist.delivered_mg_per_s or abs(hist.dt_s - self.cfg.dt_s) > 1e-9:
-            return
+        if hist is None or not any(hist.delivered_mg_per_s) or abs(hist.dt_s - self.cfg.dt_s) > 1e-9:
+            return  # no case under way (nothing delivered yet)
         for r in hist.delivered_mg_per_s:
             self.core.step(np.array([r]))
         self.k = len(hist.delivered_mg_per_s)

@@ -1,0 +1,164 @@
+"""Benchmark: a 2-hour lockstep case across processes beside the in-process runner, in one run.
+
+    .venv/bin/python bench/bench_lockstep.py [--repeat 3] [--duration-min 120] [--record] [--profile DIR]
+
+Networked: `CaseRunner(CaseSpec(duration_min=120, clock="sim", record=False))` (what `mcps up
+--no-record` runs): patient, monitor, pump and controller each their own process. Timed from the
+patient's first PatientState to its last (end_of_case), by the states' own stamp_ns as seen by a
+subscriber on the runner's hub session; also from step 1 (the first step the closed loop advanced,
+i.e. without the controller's device discovery). In-process: `mcps.sim.run_case(CaseConfig(
+patient_ids=(13,), duration_s=7200))`. Prints medians of both, the speed-up over real time
+(target >= 1000x, i.e. < 7.2 s for 2 h) and the Zenoh hops per simulated step.
+
+Hops per step, from the code (devices/*/node.py, controller/node.py), on the critical path:
+  1 patient  PatientState(k)   -> monitor     (MonitorNode._on_state measures, publishes BIS)
+  2 monitor  BisMeasurement(k) -> controller  (ControllerNode._on_bis -> _run_sim -> _control)
+  3 controller PumpCommand(k)  -> pump        (PumpNode._on_command: answer, then _deliver)
+  4 pump     PumpStatus(k)     -> patient     (PatientNode._on_pump -> _advance_sim: step k+1)
+Off the critical path the same step also sends PumpAnswer(k) -> controller, PumpStatus(k) ->
+controller (needed by step k+1's _control, races hop 4), ControllerState(k) (no subscriber without
+a recorder) and, to the runner's hub, PatientState, BIS and PumpStatus: 6 puts and 9 deliveries
+per step (12 with a recorder, which also takes every put).
+
+--profile DIR attaches py-spy (pip install py-spy) to each device process during one extra run
+and prints where each spends its samples (self time by function and by file).
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+HOPS = 4
+
+
+def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path | None = None) -> dict:
+    from mcps import keys
+    from mcps.messages import PatientState, decode
+    from mcps.up import CaseRunner, CaseSpec
+    runner = CaseRunner(CaseSpec(room="lockbench", duration_min=duration_min, clock="sim", record=record, out_dir=tmp))
+    first: dict[str, int] = {}
+    last = [0, 0]
+    ended = threading.Event()
+
+    def on_state(s) -> None:
+        m = decode(s.payload.to_bytes(), PatientState)
+        first.setdefault("t0", m.stamp_ns)
+        if m.step == 1:
+            first.setdefault("t1", m.stamp_ns)
+        last[0], last[1] = m.stamp_ns, m.step
+        if m.end_of_case:
+            ended.set()
+    sub = runner.hub.declare_subscriber(keys.any_of("lockbench", "patient", "state"), on_state)
+    spies = []
+    t_wall = time.monotonic()
+    try:
+        runner.start()
+        if profile is not None:
+            profile.mkdir(parents=True, exist_ok=True)
+            for c in runner.children:
+                out = profile / f"{c.name}.txt"
+                spies.append((c.name, out, subprocess.Popen(
+                    [str(Path(sys.executable).parent / "py-spy"), "record", "--pid", str(c.proc.pid), "-r", "100",
+                     "--format", "raw", "-o", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)))
+        runner.wait_end(timeout_s=duration_min * 60 / 5 + 120)
+        ended.wait(5)
+    finally:
+        runner.stop()
+        sub.undeclare() if not runner.hub.is_closed() else None
+        for _, _, p in spies:
+            p.wait(30)
+    t_wall = time.monotonic() - t_wall
+    steps = int(round(duration_min * 60))
+    if last[1] != steps:
+        raise RuntimeError(f"case ended at step {last[1]}, expected {steps}")
+    res = dict(first_to_last_s=(last[0] - first["t0"]) / 1e9, step1_to_last_s=(last[0] - first["t1"]) / 1e9,
+               total_wall_s=t_wall, steps=steps)
+    if spies:
+        res["profile"] = {name: str(out) for name, out, _ in spies}
+    return res
+
+
+def inprocess_once(duration_s: float) -> float:
+    from mcps.sim import CaseConfig, run_case
+    t0 = time.perf_counter()
+    run_case(CaseConfig(patient_ids=(13,), duration_s=duration_s))
+    return time.perf_counter() - t0
+
+
+def summarise_profile(path: Path, top: int = 8) -> list[str]:
+    """Self time by function and by file from a py-spy raw (collapsed) file; idle waits are dropped."""
+    by_fn, by_file, total = collections.Counter(), collections.Counter(), 0
+    for line in path.read_text().splitlines():
+        stack, _, n = line.rpartition(" ")
+        frames = stack.split(";")
+        leaf = frames[-1]
+        if any(w in leaf for w in ("wait (threading", "_wait_for_tstate_lock", "Thread.run (threading")):
+            continue  # idle: Event.wait in run_until_stopped, or zenoh's native callback threads between calls
+        total += int(n)
+        by_fn[leaf.split(" (")[0] + " (" + leaf.split(" (")[-1].split(":")[0].split("/")[-1] + ")"] += int(n)
+        f = leaf.split("(")[-1].split(":")[0]
+        by_file["/".join(f.split("/")[-2:])] += int(n)
+    out = [f"    {total} busy samples; top functions (self):"]
+    out += [f"      {c / max(total, 1) * 100:5.1f}%  {fn}" for fn, c in by_fn.most_common(top)]
+    out.append("    by file: " + ", ".join(f"{f} {c / max(total, 1) * 100:.0f}%" for f, c in by_file.most_common(6)))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--duration-min", type=float, default=120.0)
+    ap.add_argument("--record", action="store_true", help="also run the recorder (CaseSpec(record=True))")
+    ap.add_argument("--profile", type=Path, default=None, help="one more networked run under py-spy, output here")
+    a = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench-lockstep-"))
+    dur_s = a.duration_min * 60
+    print(f"lockstep {a.duration_min:g}-minute case (patient 13, model-based), {a.repeat} runs each; "
+          f"networked {'with' if a.record else 'without'} recorder; logs in {tmp}")
+    net, inproc = [], []
+    for r in range(a.repeat):
+        inproc.append(inprocess_once(dur_s))
+        n = networked_once(a.duration_min, a.record, tmp)
+        net.append(n)
+        print(f"  run {r + 1}: networked {n['first_to_last_s']:.2f} s first->last state "
+              f"({n['step1_to_last_s']:.2f} s from step 1; {n['total_wall_s']:.1f} s with start-up and stop) | "
+              f"in-process {inproc[-1]:.3f} s")
+    med = statistics.median
+    f2l = med(n["first_to_last_s"] for n in net)
+    s2l = med(n["step1_to_last_s"] for n in net)
+    tot = med(n["total_wall_s"] for n in net)
+    ip = med(inproc)
+    steps = int(round(dur_s))
+    print(f"\n{'':40}{'wall s':>9}{'x real time':>13}{'us/step':>10}")
+    print(f"{'networked, first -> last state':40}{f2l:>9.2f}{dur_s / f2l:>13.0f}{f2l / steps * 1e6:>10.0f}")
+    print(f"{'networked, step 1 -> last state':40}{s2l:>9.2f}{dur_s / s2l:>13.0f}{s2l / steps * 1e6:>10.0f}")
+    print(f"{'networked, whole run incl. start/stop':40}{tot:>9.2f}{dur_s / tot:>13.0f}")
+    print(f"{'in-process run_case':40}{ip:>9.3f}{dur_s / ip:>13.0f}{ip / steps * 1e6:>10.1f}")
+    print(f"networked / in-process = {f2l / ip:.0f}x; target >= 1000x real time (< {dur_s / 1000:.1f} s): "
+          f"{'met' if dur_s / f2l >= 1000 else 'MISSED'}")
+    print(f"Zenoh hops per simulated step on the critical path: {HOPS} (patient->monitor->controller->pump->patient), "
+          f"so {f2l / steps / HOPS * 1e6:.0f} us per hop including each node's work")
+    res = {"networked_first_to_last_s": round(f2l, 3), "networked_step1_to_last_s": round(s2l, 3),
+           "speedup_x_real_time": round(dur_s / f2l), "inprocess_s": round(ip, 4), "hops_per_step": HOPS,
+           "us_per_step": round(f2l / steps * 1e6, 1)}
+    if a.profile is not None:
+        n = networked_once(a.duration_min, a.record, tmp, a.profile)
+        print(f"\nprofiled run (py-spy attached, slower): {n['first_to_last_s']:.2f} s")
+        for name, out in n["profile"].items():
+            print(f"  {name}:")
+            for line in summarise_profile(Path(out)):
+                print(line)
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,809 @@
+"""Property-based hostile-input tests: decoders, every subscriber on real Zenoh, the recorder, and readers.
+
+1. Every message decoder (each type of MESSAGE_TYPES and `decode(expected=None)`) on random bytes,
+   JSON of the wrong shape and mutated valid messages: it never raises anything but MessageError,
+   the refusal names the key and a reason, and what it accepts re-encodes to an equal message whose
+   numbers are finite and within their declared bounds (and whose strings fully match their pattern).
+2. The real device cores (pump, monitor, patient, controller) subscribed through `Node.subscribe` on
+   a real Zenoh session pair: hostile payloads on every key they subscribe to are counted as refused
+   and change nothing.
+3. The recorder keeps every hostile payload byte for byte on a channel marked invalid, with an
+   `invalid-message` event; valid messages at their declared bounds are recorded as they travelled.
+4. Corrupted, truncated and non-MCAP files: `recorder.reading.load` returns a Recording or raises
+   RecordingError, and `mcps info` / `mcps audit` exit with a status, never a traceback.
+
+Reproducible: hypothesis runs derandomized (fixed examples, no example database).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import re
+import subprocess
+import sys
+import threading
+from collections import Counter
+from pathlib import Path
+
+import msgspec
+import msgspec.inspect as mi
+import pytest
+from hypothesis import HealthCheck, assume, given, note, settings
+from hypothesis import strategies as st
+
+from conftest import free_port, wait_for
+from mcps import keys
+from mcps.messages import (HISTORY_MAX_BYTES, MAX_PAYLOAD_BYTES, MESSAGE_TYPES, BisMeasurement, ControllerState,
+                           DeliveryHistory, FaultInjection, Message, MessageError, OperatorCommand, PatientState,
+                           PumpAnswer, PumpCommand, PumpStatus, decode, encode, json_schema, schema_name)
+from mcps.net import ZenohOptions, open_session
+
+pytestmark = pytest.mark.fuzz
+
+_HC = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much,
+       HealthCheck.function_scoped_fixture]
+
+
+def fuzz_settings(n: int) -> settings:
+    return settings(max_examples=n, deadline=None, derandomize=True, database=None, suppress_health_check=_HC,
+                    print_blob=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# Strategies derived from the messages' own type information (msgspec.inspect), so every field of
+# every type is covered and a new field is fuzzed without touching this file.
+# ----------------------------------------------------------------------------------------------
+INFO = {t: mi.type_info(t) for t in MESSAGE_TYPES}
+TAGS = {t: schema_name(t) for t in MESSAGE_TYPES}
+ALL_FIELDS = sorted({f.name for t in MESSAGE_TYPES for f in INFO[t].fields})
+UNBOUNDED_INT = 1 << 66  # beyond uint64 on purpose: unbounded int fields accept big ints
+
+
+def _unwrap(t):
+    while isinstance(t, mi.Metadata):
+        t = t.type
+    return t
+
+
+def _int_bounds(t: mi.IntType) -> tuple[int, int]:
+    lo = t.ge if t.ge is not None else (t.gt + 1 if t.gt is not None else -UNBOUNDED_INT)
+    hi = t.le if t.le is not None else (t.lt - 1 if t.lt is not None else UNBOUNDED_INT)
+    return lo, hi
+
+
+def valid_value(t) -> st.SearchStrategy:
+    """Values a field of type `t` accepts."""
+    t = _unwrap(t)
+    if isinstance(t, mi.FloatType):
+        lo = t.ge if t.ge is not None else t.gt
+        hi = t.le if t.le is not None else t.lt
+        return st.floats(lo, hi, exclude_min=t.gt is not None, exclude_max=t.lt is not None, allow_nan=False,
+                         allow_infinity=False)
+    if isinstance(t, mi.BoolType):
+        return st.booleans()
+    if isinstance(t, mi.IntType):
+        lo, hi = _int_bounds(t)
+        return st.integers(lo, hi)
+    if isinstance(t, mi.StrType):
+        lo, hi = t.min_length or 0, t.max_length if t.max_length is not None else 200
+        if t.pattern:
+            return st.from_regex(t.pattern, fullmatch=True).filter(lambda s: lo <= len(s) <= hi)
+        return st.text(min_size=lo, max_size=min(hi, 200))
+    if isinstance(t, mi.LiteralType):
+        return st.sampled_from(t.values)
+    if isinstance(t, mi.NoneType):
+        return st.none()
+    if isinstance(t, mi.UnionType):
+        return st.one_of([valid_value(x) for x in t.types])
+    if isinstance(t, mi.ListType):
+        return st.lists(valid_value(t.item_type), min_size=t.min_length or 0, max_size=min(t.max_length or 20, 20))
+    if isinstance(t, mi.DictType):
+        return st.dictionaries(valid_value(t.key_type), valid_value(t.value_type), max_size=5)
+    raise NotImplementedError(f"no strategy for {t!r}: extend tests/test_fuzz.py")
+
+
+VALID = {t: st.builds(t, **{f.name: valid_value(f.type) for f in INFO[t].fields}) for t in MESSAGE_TYPES}
+ANY_VALID = st.one_of(list(VALID.values()))
+
+
+def check_value(v, t, path: str) -> None:
+    """`v` is finite and within the bounds, lengths and pattern declared by `t` (JSON Schema semantics)."""
+    t = _unwrap(t)
+    if isinstance(t, mi.FloatType):
+        assert isinstance(v, float) and math.isfinite(v), f"{path} = {v!r} is not a finite float"
+        assert t.ge is None or v >= t.ge, f"{path} = {v!r} < {t.ge}"
+        assert t.gt is None or v > t.gt, f"{path} = {v!r} <= {t.gt}"
+        assert t.le is None or v <= t.le, f"{path} = {v!r} > {t.le}"
+        assert t.lt is None or v < t.lt, f"{path} = {v!r} >= {t.lt}"
+    elif isinstance(t, mi.BoolType):
+        assert isinstance(v, bool), path
+    elif isinstance(t, mi.IntType):
+        assert isinstance(v, int) and not isinstance(v, bool), f"{path} = {v!r} is not an int"
+        lo, hi = _int_bounds(t)
+        assert (t.ge is None and t.gt is None or v >= lo) and (t.le is None and t.lt is None or v <= hi), \
+            f"{path} = {v!r} outside [{lo}, {hi}]"
+    elif isinstance(t, mi.StrType):
+        assert isinstance(v, str), path
+        assert t.min_length is None or len(v) >= t.min_length, path
+        assert t.max_length is None or len(v) <= t.max_length, path
+        # the whole string, as JSON Schema (ECMA 262) means it; Python's `$` also matches before a final "\n"
+        assert t.pattern is None or re.fullmatch(t.pattern, v), f"{path} = {v!r} does not match {t.pattern}"
+    elif isinstance(t, mi.LiteralType):
+        assert v in t.values, f"{path} = {v!r} not one of {t.values}"
+    elif isinstance(t, mi.NoneType):
+        assert v is None, path
+    elif isinstance(t, mi.UnionType):
+        errors = []
+        for alt in t.types:
+            try:
+                check_value(v, alt, path)
+                return
+            except AssertionError as e:
+                errors.append(str(e))
+        raise AssertionError("; ".join(errors))
+    elif isinstance(t, mi.ListType):
+        assert isinstance(v, list), path
+        assert t.min_length is None or len(v) >= t.min_length, path
+        assert t.max_length is None or len(v) <= t.max_length, path
+        for i, x in enumerate(v):
+            check_value(x, t.item_type, f"{path}[{i}]")
+    elif isinstance(t, mi.DictType):
+        assert isinstance(v, dict), path
+        for k, x in v.items():
+            check_value(k, t.key_type, f"{path} key")
+            check_value(x, t.value_type, f"{path}[{k!r}]")
+    else:
+        raise NotImplementedError(repr(t))
+
+
+def check_accepted(msg: Message, expected: type[Message] | None) -> None:
+    t = type(msg)
+    assert t in MESSAGE_TYPES
+    assert expected is None or t is expected
+    for f in INFO[t].fields:
+        check_value(getattr(msg, f.name), f.type, f"{t.__name__}.{f.name}")
+    data = encode(msg)
+    again = decode(data, t, "roundtrip")
+    assert again == msg
+    if len(data) <= MAX_PAYLOAD_BYTES:  # the untyped decoder has the general size limit
+        assert decode(data, None, "roundtrip") == msg
+    assert encode(again) == data
+
+
+def try_decode(payload: bytes, expected: type[Message] | None, key: str) -> Message | None:
+    """decode() under the properties: MessageError naming key and reason, or a sound message. Any other
+    exception propagates and fails the test."""
+    try:
+        msg = decode(payload, expected, key)
+    except MessageError as e:
+        assert e.key == key
+        assert isinstance(e.reason, str) and e.reason.strip(), f"refusal without a reason: {e!r}"
+        assert key in str(e) and e.reason in str(e)
+        return None
+    check_accepted(msg, expected)
+    return msg
+
+
+EXPECTED = st.sampled_from((None,) + MESSAGE_TYPES)
+KEYS = st.sampled_from(["mcps/or1/pump/pump1/command", "mcps/or1/monitor/monitor1/bis", "?", "",
+                        "mcps/or1/patient/patient1/state", "mcps/*/weird key/\u00e9\n"])
+
+json_scalars = (st.none() | st.booleans() | st.integers(-(1 << 70), 1 << 70) | st.text(max_size=20)
+                | st.floats(allow_nan=True, allow_infinity=True))
+json_values = st.recursive(json_scalars, lambda c: st.lists(c, max_size=5)
+                           | st.dictionaries(st.sampled_from(ALL_FIELDS) | st.text(max_size=8), c, max_size=6),
+                           max_leaves=25)
+
+
+@st.composite
+def json_wrong_shape(draw) -> bytes:
+    """Valid JSON (NaN/Infinity tokens included, as Python writes them) of arbitrary shape, often an object
+    with a real schema tag and real field names holding arbitrary values."""
+    v = draw(json_values | st.dictionaries(st.sampled_from(ALL_FIELDS), json_values, max_size=14))
+    if isinstance(v, dict) and draw(st.booleans()):
+        v = {"schema": draw(st.sampled_from(list(TAGS.values()))), **v}
+    return json.dumps(v).encode()
+
+
+TOKENS = ["NaN", "Infinity", "-Infinity", "1e999", "-1e999", "nan", "inf", "+1", "0x10", "1.", ".5", "01",
+          "1e", "--1", "Infinity1"]
+WRONG_VALUES = st.sampled_from([None, "x", "", "1.5", True, False, [], {}, [1, 2], {"a": 1}, 1.5, -1, 0,
+                                1 << 70, -(1 << 70), "NaN", 1e308, -1e308])
+SENTINEL = "@@FUZZ-TOKEN@@"
+
+
+def _numeric(t) -> bool:
+    t = _unwrap(t)
+    if isinstance(t, mi.UnionType):
+        return any(_numeric(x) for x in t.types)
+    return isinstance(t, (mi.FloatType, mi.IntType))
+
+
+def _bounded(t):
+    t = _unwrap(t)
+    if isinstance(t, mi.UnionType):
+        t = next((_unwrap(x) for x in t.types if isinstance(_unwrap(x), (mi.FloatType, mi.IntType))), None)
+    if isinstance(t, (mi.FloatType, mi.IntType)) and any(getattr(t, b) is not None for b in ("ge", "gt", "le", "lt")):
+        return t
+    return None
+
+
+def _beyond(draw, t) -> object:
+    """A number just or far outside the declared range of t."""
+    out = []
+    if isinstance(t, mi.FloatType):
+        if t.ge is not None:
+            out += [math.nextafter(t.ge, -math.inf), t.ge - 1.0, -1e300]
+        if t.gt is not None:
+            out += [t.gt, math.nextafter(t.gt, -math.inf), -1e300]
+        if t.le is not None:
+            out += [math.nextafter(t.le, math.inf), t.le + 1.0, 1e300]
+        if t.lt is not None:
+            out += [t.lt, 1e300]
+    else:
+        lo, hi = _int_bounds(t)
+        if t.ge is not None or t.gt is not None:
+            out += [lo - 1, lo - (1 << 70)]
+        if t.le is not None or t.lt is not None:
+            out += [hi + 1, hi + (1 << 70)]
+    return draw(st.sampled_from(out))
+
+
+MUTATIONS = ["wrong-type", "missing", "extra", "token", "out-of-range", "schema", "other-schema", "huge-pad",
+             "huge-string", "id-newline", "truncate", "trailing", "flip"]
+
+
+@st.composite
+def mutated(draw, types=MESSAGE_TYPES):
+    """(payload, type, must_refuse_when_expected_is_the_type, must_refuse_when_any): a valid message with one
+    hostile change."""
+    t = draw(st.sampled_from(types))
+    msg = draw(VALID[t])
+    d = msgspec.to_builtins(msg)
+    fields = INFO[t].fields
+    kind = draw(st.sampled_from(MUTATIONS))
+    note(f"mutation {kind} of {t.__name__}")
+    typed = anyt = False
+    token = None
+    if kind == "wrong-type":
+        f = draw(st.sampled_from(fields))
+        d[f.name] = draw(WRONG_VALUES)
+    elif kind == "missing":
+        name = draw(st.sampled_from(["schema"] + [f.name for f in fields]))
+        del d[name]
+        anyt = True if name == "schema" else any(f.name == name and f.required for f in fields)
+        typed = name != "schema" and anyt  # (a typed decoder does not require the tag: see the xfail below)
+    elif kind == "extra":
+        name = draw(st.sampled_from(ALL_FIELDS) | st.text(min_size=1, max_size=12))
+        assume(name not in d)
+        d[name] = draw(json_scalars)
+        typed = anyt = True
+    elif kind == "token":
+        f = draw(st.sampled_from([f for f in fields if _numeric(f.type)]))
+        d[f.name], token = SENTINEL, draw(st.sampled_from(TOKENS))
+        typed = anyt = True
+    elif kind == "out-of-range":
+        cand = [f for f in fields if _bounded(f.type) is not None]
+        f = draw(st.sampled_from(cand))
+        d[f.name] = _beyond(draw, _bounded(f.type))
+        typed = anyt = True
+    elif kind == "schema":
+        n = t.__name__
+        d["schema"] = draw(st.sampled_from([f"mcps.{n}/0", f"mcps.{n}/2", f"mcps.{n}/99", f"mcps.{n}/-1",
+                                            f"mcps.{n}/1.0", f"mcps.{n}/01", f"mcps.{n}", f"mcps.{n}/1 ",
+                                            f"MCPS.{n}/1", f"mcps.{n.lower()}/1", "mcps.Unknown/1", "", "/1",
+                                            1, None, [f"mcps.{n}/1"]]))
+        typed = anyt = True
+    elif kind == "other-schema":
+        d["schema"] = draw(st.sampled_from([v for k, v in TAGS.items() if k is not t]))
+        typed = True
+    if kind == "huge-string":
+        f = draw(st.sampled_from([f for f in fields if isinstance(_unwrap(f.type), mi.StrType)] or fields))
+        d[f.name] = "A" * draw(st.sampled_from([2001, MAX_PAYLOAD_BYTES + 1]))
+        typed = anyt = isinstance(_unwrap(f.type), mi.StrType) or t is not DeliveryHistory
+    if kind == "id-newline":
+        ids = [f for f in fields if isinstance(_unwrap(f.type), mi.StrType) and _unwrap(f.type).pattern]
+        f = draw(st.sampled_from(ids))
+        d[f.name] = d[f.name][:63] + "\n"
+        typed = anyt = True
+    payload = json.dumps(d).encode()
+    if token is not None:
+        payload = payload.replace(json.dumps(SENTINEL).encode(), token.encode())
+    if kind == "huge-pad":  # valid JSON, too big (except a DeliveryHistory, which may be up to 16 MiB)
+        payload = payload[:-1] + b" " * (MAX_PAYLOAD_BYTES - len(payload) + draw(st.integers(1, 4096))) + b"}"
+        typed, anyt = t is not DeliveryHistory, True
+    elif kind == "truncate":
+        payload = payload[:draw(st.integers(0, len(payload) - 1))]
+        typed = anyt = True
+    elif kind == "trailing":
+        payload += draw(st.sampled_from([b"x", b"{}", b",", b"\x00", b"]", b" 1"]))
+        typed = anyt = True
+    elif kind == "flip":
+        b = bytearray(payload)
+        for _ in range(draw(st.integers(1, 4))):
+            b[draw(st.integers(0, len(b) - 1))] = draw(st.integers(0, 255))
+        payload = bytes(b)
+    return payload, t, typed, anyt
+
+
+def hostile_random_bytes() -> st.SearchStrategy:
+    prefixes = st.sampled_from([b"", b"{", b'{"schema":"mcps.', b'{"schema":"mcps.PumpCommand/1",', b"\xef\xbb\xbf",
+                                b"[", b'"'])
+    return st.builds(lambda p, b: p + b, prefixes, st.binary(max_size=600))
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. decoders
+# ----------------------------------------------------------------------------------------------
+@fuzz_settings(400)
+@given(payload=hostile_random_bytes(), expected=EXPECTED, key=KEYS)
+def test_decode_random_bytes(payload, expected, key):
+    try_decode(payload, expected, key)
+
+
+@fuzz_settings(30)
+@given(n=st.integers(MAX_PAYLOAD_BYTES + 1, MAX_PAYLOAD_BYTES + 70_000), seed=st.integers(0, 2**32),
+       expected=EXPECTED)
+def test_decode_huge_random_payloads_are_refused(n, seed, expected):
+    payload = random.Random(seed).randbytes(n)
+    assert try_decode(payload, expected, "k") is None
+
+
+def test_decode_history_size_limit():
+    """A DeliveryHistory may be large (up to 16 MiB), nothing else may exceed 64 KiB."""
+    h = DeliveryHistory(source="p", seq=0, stamp_ns=0, dt_s=1.0, first_step=0, delivered_mg_per_s=[0.125] * 20_000)
+    data = encode(h)
+    assert MAX_PAYLOAD_BYTES < len(data) < HISTORY_MAX_BYTES
+    assert try_decode(data, DeliveryHistory, "h") == h
+    assert try_decode(data, None, "h") is None
+    assert try_decode(b" " * (HISTORY_MAX_BYTES + 1), DeliveryHistory, "h") is None
+
+
+@fuzz_settings(400)
+@given(payload=json_wrong_shape(), expected=EXPECTED, key=KEYS)
+def test_decode_json_of_the_wrong_shape(payload, expected, key):
+    try_decode(payload, expected, key)
+
+
+@fuzz_settings(500)
+@given(case=mutated(), expected_is_type=st.booleans(), key=KEYS)
+def test_decode_mutated_valid_messages(case, expected_is_type, key):
+    payload, t, typed, anyt = case
+    expected = t if expected_is_type else None
+    note(f"payload {payload[:300]!r}")
+    got = try_decode(payload, expected, key)
+    if typed if expected_is_type else anyt:
+        assert got is None, f"accepted a hostile {t.__name__}: {got!r}"
+
+
+@pytest.mark.parametrize("t", MESSAGE_TYPES, ids=lambda t: t.__name__)
+def test_valid_messages_round_trip(t):
+    import jsonschema
+    validator = jsonschema.Draft202012Validator(json_schema(t))
+
+    @fuzz_settings(40)
+    @given(msg=VALID[t])
+    def check(msg):
+        data = encode(msg)
+        got = try_decode(data, t, "k")
+        assert got == msg
+        assert len(data) > MAX_PAYLOAD_BYTES or try_decode(data, None, "k") == msg
+        validator.validate(json.loads(data))  # and it is what the published JSON Schema says
+
+    check()
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: a typed decoder accepts a message without its schema tag "
+                                       "(msgspec only checks the tag when decoding a union)")
+def test_typed_decoder_requires_the_schema_tag():
+    d = msgspec.to_builtins(FaultInjection(source="m", seq=0, stamp_ns=0, fault="artefact", active=True))
+    del d["schema"]
+    assert try_decode(json.dumps(d).encode(), FaultInjection, "k") is None
+
+
+# ----------------------------------------------------------------------------------------------
+# Real Zenoh: a listening peer and an attacker's session on loopback, multicast off
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def zenoh_pair():
+    port = free_port()
+    hub = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
+    net = ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), listen=("tcp/127.0.0.1:0",))
+    attacker = open_session(net)
+    yield net, hub, attacker
+    attacker.close()
+    hub.close()
+
+
+def put(session, key: str, payload: bytes) -> None:
+    import zenoh
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. every subscriber of every device core
+# ----------------------------------------------------------------------------------------------
+ROOM2 = "fz2"
+# Each node's validated subscriptions (Node.__post_init__ subscribes every node to operator commands;
+# the controller subscribes to them a second time for its own handler).
+SUBSCRIPTIONS = {
+    "pump": [keys.operator_command(ROOM2, "*"), keys.pump_command(ROOM2, "pump1"), keys.fault(ROOM2, "pump", "pump1")],
+    "monitor": [keys.operator_command(ROOM2, "*"), keys.any_of(ROOM2, "patient", "state"),
+                keys.fault(ROOM2, "monitor", "monitor1")],
+    "patient": [keys.operator_command(ROOM2, "*"), keys.any_of(ROOM2, "pump", "status")],
+    "controller": [keys.operator_command(ROOM2, "*"), keys.any_of(ROOM2, "monitor", "bis"),
+                   keys.any_of(ROOM2, "pump", "status"), keys.any_of(ROOM2, "pump", "answer"),
+                   keys.operator_command(ROOM2, "*"), keys.any_of(ROOM2, "controller", "state")],
+}
+TARGETS = [  # concrete keys covering every subscription above, with the type carried there
+    (keys.pump_command(ROOM2, "pump1"), PumpCommand), (keys.fault(ROOM2, "pump", "pump1"), FaultInjection),
+    (keys.fault(ROOM2, "monitor", "monitor1"), FaultInjection), (keys.patient_state(ROOM2, "patient1"), PatientState),
+    (keys.pump_status(ROOM2, "pump1"), PumpStatus), (keys.bis(ROOM2, "monitor1"), BisMeasurement),
+    (keys.pump_answer(ROOM2, "pump1"), PumpAnswer), (keys.operator_command(ROOM2, "op1"), OperatorCommand),
+    (keys.controller_state(ROOM2, "controller2"), ControllerState),
+]
+
+
+def _matches(sub: str, key: str) -> bool:
+    import zenoh
+    return zenoh.KeyExpr(sub).intersects(zenoh.KeyExpr(key))
+
+
+def test_subscription_table_covers_every_target():
+    for name, subs in SUBSCRIPTIONS.items():
+        for sub in subs:
+            assert any(_matches(sub, k) for k, _ in TARGETS), (name, sub)
+
+
+@pytest.fixture(scope="module")
+def device_cores(zenoh_pair):
+    from controller.node import ControllerNode, ControllerNodeConfig
+    from devices.monitor.node import MonitorNode, MonitorNodeConfig
+    from devices.patient.model import patient_by_id
+    from devices.patient.node import PatientNode, PatientNodeConfig
+    from devices.pump.node import PumpNode, PumpNodeConfig
+    net, _, attacker = zenoh_pair
+    made = {}
+    try:  # clock "sim" and no run(): nothing ticks, the only inputs are ours
+        made["pump"] = PumpNode(PumpNodeConfig(room=ROOM2, clock="sim", net=net))
+        made["monitor"] = MonitorNode(MonitorNodeConfig(room=ROOM2, clock="sim", net=net))
+        made["patient"] = PatientNode(PatientNodeConfig(patient_by_id(13), room=ROOM2, clock="sim", net=net))
+        made["controller"] = ControllerNode(ControllerNodeConfig(room=ROOM2, clock="sim", net=net))
+        # routes: re-send a refused probe on every target until each node counts every subscription
+        expected = {n: 0 for n in made}
+        for key, _ in TARGETS:
+            for n in made:
+                expected[n] += sum(_matches(s, key) for s in SUBSCRIPTIONS[n])
+
+        def routed() -> bool:
+            base = {n: d.node.refused for n, d in made.items()}
+            for key, _ in TARGETS:
+                put(attacker, key, b"probe")
+            try:
+                wait_for(lambda: all(made[n].node.refused - base[n] >= expected[n] for n in made), timeout_s=0.5)
+                return True
+            except AssertionError:
+                return False
+        wait_for(routed, timeout_s=20, what="zenoh routes from the attacker to every device", interval_s=0.0)
+        yield made
+    finally:
+        for d in made.values():
+            d.node.close()
+
+
+def observable(d: dict) -> dict:
+    pump, mon, pat, ctl = d["pump"], d["monitor"], d["patient"], d["controller"]
+    c = pump.core
+    return {
+        "pump": (c.rate_ml_per_h.tolist(), c.infused_ml.tolist(), c.infused_mg.tolist(), c.remaining_ml.tolist(),
+                 c.bolus_remaining_ml.tolist(), c.occluded.tolist(), pump.k, pump.gate.lease_holder,
+                 dict(pump.gate.last_seq), sorted(pump.active_alarms), list(pump.history), pump.last_status),
+        "monitor": (mon.core.electrode_off, mon.core.artefact, mon.last),
+        "patient": (pat.core.x.tolist(), pat.k, dict(pat.delivered), pat.latest_rate),
+        "controller": (ctl.k_next, ctl.last_cmd, sorted(ctl.bis_wait), dict(ctl.delivered), ctl.paused_rate,
+                       ctl.algorithm, dict(ctl.params), ctl.mode, ctl.last_delivered, ctl.lease_holder, ctl.last_bis),
+        "published": {n: dict(x.node._seq) for n, x in d.items()},  # no answer, status or alarm went out
+        "alarms": {n: dict(x.node.alarms) for n, x in d.items()},
+    }
+
+
+@st.composite
+def hostile_for(draw, t: type[Message]) -> bytes:
+    """A payload that `t`'s decoder refuses (checked here, so the expectation is exact)."""
+    p = draw(st.one_of(hostile_random_bytes(), json_wrong_shape(), mutated(types=(t,)).map(lambda c: c[0])))
+    assume(try_decode(p, t, "local") is None)
+    return p
+
+
+@fuzz_settings(60)
+@given(batch=st.lists(st.sampled_from(TARGETS).flatmap(lambda kt: st.tuples(st.just(kt[0]), hostile_for(kt[1]))),
+                      min_size=1, max_size=6))
+def test_every_subscriber_refuses_hostile_payloads_and_changes_nothing(device_cores, zenoh_pair, batch):
+    d = device_cores
+    before = observable(d)
+    base = {n: x.node.refused for n, x in d.items()}
+    want = {n: sum(_matches(s, key) for key, _ in batch for s in SUBSCRIPTIONS[n]) for n in d}
+    for key, payload in batch:
+        put(zenoh_pair[2], key, payload)
+    wait_for(lambda: all(d[n].node.refused - base[n] >= want[n] for n in d), timeout_s=10,
+             what=f"refusals {want} (got { {n: d[n].node.refused - base[n] for n in d} })")
+    for n, x in d.items():
+        assert x.node.refused - base[n] == want[n], n
+        assert not x.node.stop.is_set(), f"{n}: a handler raised"
+    assert observable(d) == before
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. the recorder keeps hostile bytes, marked invalid, and records valid extremes faithfully
+# ----------------------------------------------------------------------------------------------
+ROOM3 = "fz3"
+REC_KEYS = ([(k.replace(f"/{ROOM2}/", f"/{ROOM3}/"), t) for k, t in TARGETS]
+            + [(keys.recorder_event(ROOM3, "recorder9"), None), (keys.alarm(ROOM3, "pump", "pump1"), None),
+               (keys.device_config(ROOM3, "controller", "c1"), None), (keys.pump_history(ROOM3, "pump1"), None),
+               (f"mcps/{ROOM3}/pump/pump1/no-such-signal", None), (f"mcps/{ROOM3}/toaster/t1/state", None),
+               (f"mcps/{ROOM3}/pump/pump1/command/extra", None)])
+_REC_TYPE = {k: t for k, t in REC_KEYS}
+
+
+class RecorderHarness:
+    def __init__(self, path: Path, net: ZenohOptions) -> None:
+        from recorder.writer import TYPES, Recorder, RecorderConfig
+        self.path = path
+        self.rec = Recorder(RecorderConfig(out=path, room=ROOM3, net=net))
+        self.types = TYPES
+        self.lock = threading.Lock()
+        self.invalid_sent: Counter = Counter()
+        self.valid_sent: list[tuple[str, bytes]] = []
+
+    def type_of(self, key: str):
+        from mcps.keys import message_type_name
+        name = message_type_name(key)
+        return self.types.get(name) if name else None
+
+    def deliver(self, attacker, items: list[tuple[str, bytes]]) -> None:
+        """Publish, wait until the recorder's subscriber has queued them all, then drain and flush."""
+        self.rec.drain()
+        n0 = len(self.rec.q)
+        for key, payload in items:
+            put(attacker, key, payload)
+        wait_for(lambda: len(self.rec.q) - n0 >= len(items), timeout_s=10, what="the recorder to receive")
+        self.rec.drain()
+        self.rec.mcap.flush()
+
+    def close(self) -> None:
+        for s in self.rec._subs:
+            s.undeclare()
+        self.rec.drain()
+        self.rec.mcap.finish()
+        self.rec.node.close()
+
+
+@pytest.fixture(scope="module")
+def recorder(zenoh_pair, tmp_path_factory):
+    net, _, _ = zenoh_pair
+    h = RecorderHarness(tmp_path_factory.mktemp("rec") / "f.mcap", net)
+    yield h
+    h.close()
+
+
+def _check_recording(h: RecorderHarness, complete: bool) -> None:
+    from recorder.reading import load
+    rec = load(h.path)
+    assert rec.complete is complete
+    invalid = Counter((m.topic, m.data) for m in rec.messages
+                      if m.encoding == "application/octet-stream" and m.channel_metadata.get("valid") == "false")
+    missing = h.invalid_sent - invalid
+    assert not missing, f"hostile payloads not kept on an invalid channel: {list(missing)[:3]}"
+    events = Counter()
+    for m in rec.of_type("RecorderEvent"):
+        ev = json.loads(m.data)
+        if ev["kind"] == "invalid-message":
+            assert ev["detail"], ev
+            events[ev["key"]] += 1
+    for key, n in Counter(k for k, _ in h.invalid_sent.elements()).items():
+        assert events[key[:512]] >= n, f"{key}: {events[key]} invalid-message events for {n} payloads"
+    valid = Counter((m.topic, m.data) for m in rec.messages if m.encoding == "json")
+    missing_valid = Counter(h.valid_sent) - valid
+    assert not missing_valid, f"valid messages not recorded as sent: {list(missing_valid)[:3]}"
+
+
+@st.composite
+def recorder_hostile(draw):
+    key, t = draw(st.sampled_from(REC_KEYS))
+    if t is None:  # a key that is not a data key of ours, or a data key with no fixed type in TARGETS
+        p = draw(hostile_random_bytes() | json_wrong_shape())
+    else:
+        p = draw(hostile_for(t))
+    return key, p
+
+
+@fuzz_settings(12)
+@given(batch=st.lists(recorder_hostile(), min_size=1, max_size=10))
+def test_recorder_keeps_hostile_bytes_marked_invalid(recorder, zenoh_pair, batch):
+    h = recorder
+    items = []
+    for key, p in batch:
+        if key.endswith("/history") or key.endswith("/info"):
+            continue  # not recorded as data (queryables)
+        t = h.type_of(key)
+        if t is not None and try_decode(p, t, key) is not None:
+            continue  # happened to be valid for this key: not what this test is about
+        items.append((key, p))
+    assume(items)
+    h.deliver(zenoh_pair[2], items)
+    h.invalid_sent.update(items)
+    _check_recording(h, complete=False)
+
+
+@fuzz_settings(12)
+@given(batch=st.lists(ANY_VALID, min_size=1, max_size=8))
+def test_recorder_records_valid_messages_at_their_bounds(recorder, zenoh_pair, batch):
+    """Any message the schema accepts is recorded byte for byte (the recorder must not die on one)."""
+    h = recorder
+    by_name = {t.__name__: t for t in MESSAGE_TYPES}
+    items = []
+    for i, msg in enumerate(batch):
+        name = type(msg).__name__
+        key = next((k for k, t in _REC_TYPE.items() if t is not None and t.__name__ == name), None)
+        key = key or {"Alarm": keys.alarm(ROOM3, "pump", "pump1"), "DeviceInfo": keys.device_config(ROOM3, "pump", "p1"),
+                      "RecorderEvent": keys.recorder_event(ROOM3, "recorder9"),
+                      "FaultInjection": keys.fault(ROOM3, "pump", "pump1")}.get(name)
+        if key is None or h.type_of(key) is not by_name[name]:
+            continue  # DeliveryHistory travels as a query reply only
+        items.append((key, encode(msg)))
+    assume(items)
+    try:
+        h.deliver(zenoh_pair[2], items)
+    except Exception as e:  # noqa: BLE001 - what is under test
+        pytest.fail(f"the recorder failed on valid messages {items}: {e!r}")
+    h.valid_sent.extend(items)
+    _check_recording(h, complete=False)
+
+
+def test_recorder_file_is_complete_after_the_fuzzing(recorder, zenoh_pair):
+    h = recorder
+    h.deliver(zenoh_pair[2], [(keys.bis(ROOM3, "monitor1"), b"last words")])
+    h.invalid_sent.update([(keys.bis(ROOM3, "monitor1"), b"last words")])
+    h.close()
+    _check_recording(h, complete=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. readers of damaged files: load, info, audit, replay's selection
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def real_recording(tmp_path_factory) -> bytes:
+    out = tmp_path_factory.mktemp("up")
+    p = subprocess.run([sys.executable, "-m", "mcps", "up", "--duration-min", "1", "--out", str(out), "--room",
+                        f"fz4x{os.getpid()}"], capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stdout + p.stderr
+    return next(out.glob("*/session.mcap")).read_bytes()
+
+
+@st.composite
+def corrupted(draw, src: bytes) -> bytes:
+    b = bytearray(src)
+    for _ in range(draw(st.integers(1, 3))):
+        op = draw(st.sampled_from(["flip", "set", "insert", "delete", "truncate", "overwrite"]))
+        if not b:
+            break
+        # half the time in the last 4 KiB: summary, footer and the metadata records
+        pos = draw(st.integers(0, len(b) - 1) | st.integers(max(0, len(b) - 4096), len(b) - 1))
+        if op == "flip":
+            b[pos] ^= 1 << draw(st.integers(0, 7))
+        elif op == "set":
+            b[pos] = draw(st.sampled_from([0x00, 0xFF, 0x7F, 0x80]))
+        elif op == "insert":
+            b[pos:pos] = draw(st.binary(min_size=1, max_size=16))
+        elif op == "delete":
+            del b[pos:pos + draw(st.integers(1, 256))]
+        elif op == "truncate":
+            del b[pos:]
+        else:
+            chunk = draw(st.binary(min_size=1, max_size=64))
+            b[pos:pos + len(chunk)] = chunk
+    return bytes(b)
+
+
+def _read_everything(path: Path) -> None:
+    """What `mcps info`, `mcps audit` and `mcps replay` do with a file before any output or network."""
+    from recorder.audit import audit
+    from recorder.info import summarise
+    from recorder.reading import Recording, RecordingError, load
+    from recorder.replay import ReplayOptions, _selected
+    try:
+        rec = load(path)
+    except RecordingError:
+        return
+    assert isinstance(rec, Recording)
+    summarise(rec)
+    audit(rec)
+    if rec.messages:
+        _selected(rec, ReplayOptions(room="fzreplay"))
+
+
+def test_load_survives_corrupted_recordings(real_recording, tmp_path):
+    from recorder.reading import Recording, RecordingError, load
+    f = tmp_path / "c.mcap"
+
+    @fuzz_settings(200)
+    @given(data=corrupted(real_recording))
+    def check(data):
+        f.write_bytes(data)
+        try:
+            assert isinstance(load(f), Recording)
+        except RecordingError:
+            pass
+
+    check()
+
+
+NOT_MCAP = [b"", b"\x89MCAP0\r\n", b"\x89MCAP0\r\n" + b"\x00" * 64, b"\x89MCAP0\r\n" + b"\xff" * 64,
+            b"\x89MCAP", b"not an mcap file\n", b"\x89MCAP0\r\n\x01" + (2**63).to_bytes(8, "little") + b"x"]
+
+
+@fuzz_settings(100)
+@given(data=st.sampled_from(NOT_MCAP) | st.binary(max_size=300)
+       | st.builds(lambda b: b"\x89MCAP0\r\n" + b, st.binary(max_size=300)))
+def test_load_of_non_mcap_files_raises_recording_error(data, tmp_path_factory):
+    from recorder.reading import Recording, RecordingError, load
+    f = tmp_path_factory.mktemp("nm") / "x.mcap"
+    f.write_bytes(data)
+    try:
+        assert isinstance(load(f), Recording)
+    except RecordingError:
+        pass
+
+
+def test_load_of_a_directory_or_missing_file_raises_recording_error(tmp_path):
+    from recorder.reading import RecordingError, load
+    for p in (tmp_path, tmp_path / "missing.mcap"):
+        with pytest.raises(RecordingError):
+            load(p)
+
+
+def test_info_audit_and_replay_selection_survive_corrupted_recordings(real_recording, tmp_path):
+    f = tmp_path / "c.mcap"
+
+    @fuzz_settings(150)
+    @given(data=corrupted(real_recording))
+    def check(data):
+        f.write_bytes(data)
+        _read_everything(f)
+
+    check()
+
+
+def _fixed_corruptions(src: bytes) -> dict[str, bytes]:
+    rng = random.Random(20260101)
+    flipped = bytearray(src)
+    for _ in range(8):
+        flipped[rng.randrange(len(src))] ^= 0xFF
+    mid = len(src) // 2
+    return {"original": src, "truncated-half": src[:mid], "truncated-tail": src[:-37],
+            "flipped": bytes(flipped), "inserted": src[:mid] + rng.randbytes(23) + src[mid:],
+            "summary-garbled": src[:-600] + rng.randbytes(560) + src[-40:],
+            "random": rng.randbytes(5000), "empty": b"", "magic-only": src[:8]}
+
+
+def test_cli_info_and_audit_of_damaged_files_exit_cleanly(real_recording, tmp_path):
+    files = {}
+    for name, data in _fixed_corruptions(real_recording).items():
+        files[name] = tmp_path / f"{name}.mcap"
+        files[name].write_bytes(data)
+    files["directory"], files["missing"] = tmp_path, tmp_path / "missing.mcap"
+    runs = {}
+    for name, path in files.items():  # in parallel: each CLI start takes most of a second
+        for cmd, codes in (("info", (0, 2)), ("audit", (0, 1, 2))):
+            runs[(name, cmd)] = (codes, subprocess.Popen([sys.executable, "-m", "mcps", cmd, str(path)],
+                                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    failures = []
+    for (name, cmd), (codes, p) in runs.items():
+        out, err = p.communicate(timeout=60)
+        if p.returncode not in codes or "Traceback" in err:
+            failures.append(f"mcps {cmd} {name}: exit {p.returncode}\n{err[-1500:]}")
+    assert not failures, "\n\n".join(failures)
+    # the untouched recording is read as complete
+    assert runs[("original", "info")][1].returncode == 0

@@ -1,0 +1,158 @@
+"""Several hosts made with network namespaces and veth pairs, joined by a Zenoh router.
+
+router host <-> pump host, monitor+patient host, controller host, recorder host (one veth pair each,
+private /30 subnets inside this machine's own namespaces). Devices are Zenoh clients of the router.
+Cutting a host's link is `ip link set DEV down` inside its namespace.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import wait_for
+from recorder.reading import load
+
+pytestmark = [pytest.mark.netns,
+              pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
+                                 reason="network namespaces need root and iproute2 (CI runs as root)")]
+
+HOSTS = {"pump": 1, "bedside": 2, "ctl": 3, "rec": 4}  # host -> subnet index
+SPEED, WATCHDOG_S, HOLD_S = "5", 5.0, 5.0
+
+
+def sh(*args: str) -> None:
+    subprocess.run(args, check=True, capture_output=True)
+
+
+class Hosts:
+    def __init__(self, tag: str) -> None:
+        self.tag = tag
+        self.ns = {h: f"mcps{tag}{h}" for h in ["router", *HOSTS]}
+        for ns in self.ns.values():
+            sh("ip", "netns", "add", ns)
+            sh("ip", "-n", ns, "link", "set", "lo", "up")
+        for h, i in HOSTS.items():
+            a, b = f"v{tag}r{i}", f"v{tag}h{i}"
+            sh("ip", "link", "add", a, "type", "veth", "peer", "name", b)
+            sh("ip", "link", "set", a, "netns", self.ns["router"])
+            sh("ip", "link", "set", b, "netns", self.ns[h])
+            sh("ip", "-n", self.ns["router"], "addr", "add", f"10.231.{i}.1/30", "dev", a)
+            sh("ip", "-n", self.ns[h], "addr", "add", f"10.231.{i}.2/30", "dev", b)
+            sh("ip", "-n", self.ns["router"], "link", "set", a, "up")
+            sh("ip", "-n", self.ns[h], "link", "set", b, "up")
+
+    def link(self, host: str, up: bool) -> None:
+        sh("ip", "-n", self.ns[host], "link", "set", f"v{self.tag}h{HOSTS[host]}", "up" if up else "down")
+
+    def router_endpoint(self, host: str) -> str:
+        return f"tcp/10.231.{HOSTS[host]}.1:7447"
+
+    def close(self) -> None:
+        for ns in self.ns.values():
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+class NsProcs:
+    def __init__(self, hosts: Hosts, tmp: Path) -> None:
+        self.hosts, self.tmp, self.procs = hosts, tmp, {}
+
+    def start(self, name: str, host: str, *args: str, client: bool = True) -> None:
+        net = ["--listen", "tcp/0.0.0.0:7447"] if host == "router" else \
+            ["--mode", "client", "--connect", self.hosts.router_endpoint(host)]
+        log = open(self.tmp / f"{name}.log", "ab")
+        self.procs[name] = subprocess.Popen(
+            ["ip", "netns", "exec", self.hosts.ns[host], sys.executable, "-m", "mcps", *args, *net],
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text(errors="replace")
+
+    def stop_all(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGINT)
+        for p in self.procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+
+
+@pytest.fixture
+def net(tmp_path):
+    hosts = Hosts(str(os.getpid() % 10000))
+    procs = NsProcs(hosts, tmp_path)
+    yield hosts, procs
+    procs.stop_all()
+    hosts.close()
+
+
+def statuses(path: Path) -> list[dict]:
+    return [json.loads(m.data) for m in load(path).of_type("PumpStatus")]
+
+
+def test_cut_links_pump_goes_safe_controller_and_recorder_resume(net, tmp_path):
+    hosts, procs = net
+    mcap = tmp_path / "case.mcap"
+    procs.start("router", "router", "router")
+    procs.start("recorder", "rec", "record", "--out", str(mcap), "--flush-s", "0.2")
+    aw = "--await-recorder"
+    procs.start("pump", "pump", "pump", "--clock", "wall", "--speed", SPEED, "--watchdog-s", str(WATCHDOG_S),
+                "--hold-s", str(HOLD_S), "--lease-s", "5", aw)
+    procs.start("monitor", "bedside", "monitor", "--clock", "wall", aw)
+    procs.start("controller", "ctl", "controller", "--clock", "wall", aw)
+    procs.start("patient", "bedside", "patient", "--clock", "wall", "--speed", SPEED, "--duration-min", "600", aw)
+    wait_for(lambda: mcap.exists() and any(s["lease_holder"] == "controller1" and s["state"] == "infusing"
+                                           for s in _try(statuses, mcap)), what="closed loop across hosts", timeout_s=90)
+    # cut the controller's host off: the pump must reach its safe state within the watchdog time
+    hosts.link("ctl", False)
+    cut_wall = time.time()
+    wait_for(lambda: "alarm pump1.controller-silent" in procs.log("pump"), what="controller-silent alarm", timeout_s=30)
+    alarm_wall = time.time()
+    assert alarm_wall - cut_wall <= WATCHDOG_S / float(SPEED) + 2.0
+    wait_for(lambda: "watchdog: fallback rate" in procs.log("pump"), what="fallback", timeout_s=30)
+    hosts.link("ctl", True)
+    t_restore = time.time()
+    wait_for(lambda: any(s["state"] == "infusing" and s["lease_holder"] == "controller1" and
+                         s["t_s"] > 0 for s in _try(statuses, mcap)[-5:]), what="the loop to resume", timeout_s=90)
+    # cut the recorder's host for longer than Zenoh's 10 s transport lease, so the router drops it
+    # (a shorter cut is bridged by TCP retransmission and loses nothing); restore: it resumes, marks the gap
+    hosts.link("rec", False)
+    time.sleep(12.0)
+    hosts.link("rec", True)
+    wait_for(lambda: _gaps(mcap), what="gap events after the recorder's link came back", timeout_s=90)
+    procs.stop_all()
+    rec = load(mcap)
+    st = [json.loads(m.data) for m in rec.of_type("PumpStatus")]
+    assert any(s["state"] == "safe-hold" for s in st) and any(s["state"] == "fallback" for s in st)
+    assert max(s["rate_ml_per_h"] for s in st) <= 1200.0
+    alarms = [json.loads(m.data) for m in rec.of_type("Alarm")]
+    assert any(a["condition"] == "controller-silent" and a["priority"] == "high" for a in alarms)
+    gaps = [json.loads(m.data) for m in rec.of_type("RecorderEvent") if json.loads(m.data)["kind"] == "gap"]
+    assert any("/monitor/monitor1/bis" in g["key"] and g["missing_count"] > 0 for g in gaps)
+    assert not [g for g in gaps if g["missing_from_seq"] == 0]  # nothing lost at start-up
+    assert time.time() - t_restore < 300
+
+
+def _try(f, *a):
+    try:
+        return f(*a)
+    except Exception:  # noqa: BLE001 - the file is being written
+        return []
+
+
+def _gaps(path: Path) -> list[dict]:
+    try:
+        rec = load(path)
+    except Exception:  # noqa: BLE001
+        return []
+    return [e for e in (json.loads(m.data) for m in rec.of_type("RecorderEvent")) if e["kind"] == "gap"]

@@ -272,7 +272,10 @@ def up(
                                                               "(metrics on the measured BIS)"))
     console.print(f"processes stopped (exit codes {codes}); logs in {runner.run_dir}")
     if record:
-        console.print(f"recording: {runner.mcap_path}\n  view it:  mcps view {runner.mcap_path}\n"
-                      f"  inspect:  mcps info {runner.mcap_path}")
+        exe = Path(sys.executable).parent / "mcps"
+        prog = str(exe) if exe.exists() and os.path.relpath(exe).startswith("..") else (
+            os.path.relpath(exe) if exe.exists() else "mcps")
+        console.print(f"recording: {runner.mcap_path}\n  view it:  {prog} view {runner.mcap_path}\n"
+                      f"  inspect:  {prog} info {runner.mcap_path}")
     if interrupted:
         raise typer.Exit(130)

@@ -59,6 +59,7 @@ INFO = {t: mi.type_info(t) for t in MESSAGE_TYPES}
 TAGS = {t: schema_name(t) for t in MESSAGE_TYPES}
 ALL_FIELDS = sorted({f.name for t in MESSAGE_TYPES for f in INFO[t].fields})
 UNBOUNDED_INT = 1 << 66  # beyond uint64 on purpose: unbounded int fields accept big ints
+INT_EDGES = [0, -1, 1, (1 << 31) - 1, 1 << 32, (1 << 53) + 1, (1 << 63) - 1, 1 << 63, (1 << 64) - 1, 1 << 64]
 
 
 def _unwrap(t):
@@ -85,7 +86,8 @@ def valid_value(t) -> st.SearchStrategy:
         return st.booleans()
     if isinstance(t, mi.IntType):
         lo, hi = _int_bounds(t)
-        return st.integers(lo, hi)
+        edges = [v for v in INT_EDGES + [lo, hi] if lo <= v <= hi]
+        return st.integers(lo, hi) | st.sampled_from(edges)
     if isinstance(t, mi.StrType):
         lo, hi = t.min_length or 0, t.max_length if t.max_length is not None else 200
         if t.pattern:
@@ -556,6 +558,7 @@ class RecorderHarness:
         self.lock = threading.Lock()
         self.invalid_sent: Counter = Counter()
         self.valid_sent: list[tuple[str, bytes]] = []
+        self.closed = False
 
     def type_of(self, key: str):
         from mcps.keys import message_type_name
@@ -573,6 +576,9 @@ class RecorderHarness:
         self.rec.mcap.flush()
 
     def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
         for s in self.rec._subs:
             s.undeclare()
         self.rec.drain()
@@ -599,7 +605,7 @@ def _check_recording(h: RecorderHarness, complete: bool) -> None:
     events = Counter()
     for m in rec.of_type("RecorderEvent"):
         ev = json.loads(m.data)
-        if ev["kind"] == "invalid-message":
+        if ev["kind"] == "invalid-message" and ev["source"] == h.rec.cfg.dev_id:
             assert ev["detail"], ev
             events[ev["key"]] += 1
     for key, n in Counter(k for k, _ in h.invalid_sent.elements()).items():

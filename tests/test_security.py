@@ -83,7 +83,13 @@ class Secured:
         edit(conf)
         p = self.tmp / f"forged-{name}-{len(self.sessions)}.json5"
         p.write_text(json.dumps(conf))
-        return self._open(p)
+        # straight zenoh.open: a rogue does not use mcps.net's retry-until-the-router-is-up loop
+        try:
+            s = zenoh.open(zenoh.Config.from_file(str(p)))
+        except zenoh.ZError as e:
+            raise ConnectionRefusedError(str(e)) from None
+        self.sessions.append(s)
+        return s
 
     def close(self) -> None:
         for s in reversed(self.sessions):
@@ -203,14 +209,14 @@ def test_rogue_without_credentials_cannot_connect(net):
         tls = conf["transport"]["link"]["tls"]
         tls.pop("connect_certificate", None)
         tls.pop("connect_private_key", None)
-    with pytest.raises(NetError, match="Unable to connect"):
+    with pytest.raises(ConnectionRefusedError, match="Unable to connect"):
         net.raw("controller1", strip)
     # nor over plain TCP to the TLS port
     def plain(conf):
         strip(conf)
         conf["connect"]["endpoints"] = [f"tcp/127.0.0.1:{net.port}"]
         del conf["transport"]["link"]
-    with pytest.raises(NetError, match="Unable to connect"):
+    with pytest.raises(ConnectionRefusedError, match="Unable to connect"):
         net.raw("controller1", plain)
 
 
@@ -221,11 +227,11 @@ def test_forged_credentials_cannot_connect(net, tmp_path):
         tls = conf["transport"]["link"]["tls"]
         tls["connect_certificate"] = str(rogue_ca / "controller1.pem")
         tls["connect_private_key"] = str(rogue_ca / "controller1.key")
-    with pytest.raises(NetError, match="Unable to connect"):
+    with pytest.raises(ConnectionRefusedError, match="Unable to connect"):
         net.raw("controller1", other_ca)
     def wrong_password(conf):
         conf["transport"]["auth"]["usrpwd"]["password"] = "guess"
-    with pytest.raises(NetError, match="Unable to connect"):
+    with pytest.raises(ConnectionRefusedError, match="Unable to connect"):
         net.raw("controller1", wrong_password)
     assert net.session("controller1")  # the real credentials still work
 

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 from typing import Protocol, Sequence
 
 import numpy as np
+from scipy.signal import lfilter
 
 
 class MonitorError(ValueError):
@@ -52,22 +53,24 @@ class BandLimitedNoise:
         return out
 
     def take(self, n: int) -> np.ndarray:
-        """The next n samples: the same numbers, in the same order, as n calls of `next()`."""
+        """The next n samples: the same numbers, in the same order, as n calls of `next()`.
+
+        The recursion runs in scipy's lfilter (b = [g], a = [1, -a]): per sample it computes
+        g*w + a*v, the very operations of `next()`, so the results are bit-identical (tested)."""
         out = np.empty(n)
-        a, g, v = self._a, self._g, self._n
         i = 0
         while i < n:
             if self._i >= self._buf.size:
                 self._buf = self.rng.standard_normal(self.block)
                 self._i = 0
             k = min(n - i, self._buf.size - self._i)
-            w = self._buf[self._i:self._i + k].tolist()
-            for j in range(k):
-                out[i + j] = v
-                v = a * v + g * w[j]
+            w = self._buf[self._i:self._i + k]
+            out[i] = self._n
+            if k > 1:
+                out[i + 1:i + k] = lfilter([self._g], [1.0, -self._a], w[:k - 1], zi=[self._a * self._n])[0]
+            self._n = self._a * out[i + k - 1] + self._g * w[k - 1]
             self._i += k
             i += k
-        self._n = v
         return out
 
 

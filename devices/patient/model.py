@@ -122,7 +122,21 @@ def state_space(pk: PKParameters) -> tuple[np.ndarray, np.ndarray]:
 
 
 def zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation via the matrix exponential of [[A, B], [0, 0]]."""
+    """Exact zero-order-hold discretisation via the matrix exponential of [[A, B], [0, 0]].
+
+    Cached by value: the patient and the controller's internal model of it share one computation."""
+    ad, bd = _zoh_cached(a.tobytes(), b.tobytes(), a.shape[0], float(dt_s))
+    return ad.copy(), bd.copy()
+
+
+@lru_cache(maxsize=4096)
+def _zoh_cached(a_bytes: bytes, b_bytes: bytes, n: int, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    a = np.frombuffer(a_bytes).reshape(n, n)
+    b = np.frombuffer(b_bytes)
+    return _zoh(a, b, dt_s)
+
+
+def _zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     n = a.shape[0]
     m = np.zeros((n + 1, n + 1))
     m[:n, :n] = a

@@ -12,7 +12,7 @@ from mcps.net import NetError, ZenohOptions
 
 log = logging.getLogger("mcps")
 
-ModeOpt = typer.Option("peer", "--mode", help="Zenoh mode: peer, client or router.")
+ModeOpt = typer.Option(None, "--mode", help="Zenoh mode: peer, client or router (default: the --config file's, else peer).")
 ConnectOpt = typer.Option(None, "--connect", "-e", help="Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.2:7447.")
 ListenOpt = typer.Option(None, "--listen", "-l", help="Zenoh endpoint to listen on (repeatable).")
 ConfigOpt = typer.Option(None, "--config", "-c", help="Zenoh JSON5 configuration file.")
@@ -29,7 +29,7 @@ def setup_logging(verbose: bool) -> None:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
-def net_options(mode: str, connect: Optional[list[str]], listen: Optional[list[str]], config: Optional[str]) -> ZenohOptions:
+def net_options(mode: Optional[str], connect: Optional[list[str]], listen: Optional[list[str]], config: Optional[str]) -> ZenohOptions:
     try:
         return ZenohOptions(mode, tuple(connect or ()), tuple(listen or ()), config)
     except NetError as e:
@@ -53,7 +53,7 @@ def patient(
     patient_id: int = typer.Option(13, "--patient", help="Table 1 patient (1-13)."),
     dev_id: str = typer.Option("patient1", "--id"), room: str = RoomOpt, clock: str = ClockOpt, speed: float = SpeedOpt,
     dt: float = DtOpt, duration_min: float = typer.Option(20.0, "--duration-min"),
-    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    mode: Optional[str] = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
     config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt,
 ) -> None:
     """Run the virtual patient device (Schnider PK + Hill PD)."""
@@ -76,7 +76,7 @@ def monitor(
     noise_stream: int = typer.Option(0, "--noise-stream", help="Noise stream (the in-process runner uses the patient id)."),
     noise_std: float = typer.Option(3.0, "--noise-std"),
     disturbance: str = typer.Option("none", "--disturbance", help="none, step or struys."),
-    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    mode: Optional[str] = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
     config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt,
 ) -> None:
     """Run the BIS monitor device."""
@@ -103,7 +103,7 @@ def pump(
     syringe: float = typer.Option(500.0, "--syringe-ml"),
     lease_s: float = typer.Option(5.0, "--lease-s"), watchdog_s: float = typer.Option(3.0, "--watchdog-s"),
     hold_s: float = typer.Option(10.0, "--hold-s"), fallback: float = typer.Option(0.0, "--fallback-ml-per-h"),
-    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    mode: Optional[str] = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
     config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt,
 ) -> None:
     """Run the infusion pump device (propofol 10 mg/mL by default)."""
@@ -127,7 +127,7 @@ def controller(
     dev_id: str = typer.Option("controller1", "--id"), room: str = RoomOpt, clock: str = ClockOpt, dt: float = DtOpt,
     target_bis: Optional[float] = typer.Option(None, "--target-bis"),
     target_ce: Optional[float] = typer.Option(None, "--target-ce", help="TCI effect-site target, ug/mL."),
-    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    mode: Optional[str] = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
     config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt,
 ) -> None:
     """Run the plug-and-play controller: finds its room's devices and closes the loop."""
@@ -155,7 +155,7 @@ def cmd(
                                            "switch-algorithm NAME | ack-alarm ID | fault KIND/ID FAULT on|off"),
     args: Optional[list[str]] = typer.Argument(None),
     room: str = RoomOpt, dev_id: str = typer.Option("operator1", "--id"),
-    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    mode: Optional[str] = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
     config: Optional[str] = ConfigOpt,
 ) -> None:
     """The anaesthetist's hand: send one operator command to the room's controller."""

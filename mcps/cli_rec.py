@@ -21,7 +21,7 @@ def record(
     split_min: Optional[float] = typer.Option(None, "--split-min", help="Start a new file every N minutes."),
     split_mb: Optional[float] = typer.Option(None, "--split-mb", help="Start a new file every N MB."),
     case_config: str = typer.Option("{}", "--case-config", help="Run configuration (JSON) to store in the file."),
-    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    mode: Optional[str] = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
     config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
 ) -> None:
     """Record every key of a room into one MCAP file per session."""
@@ -92,7 +92,7 @@ def replay(
     room: Optional[str] = typer.Option(None, "--room", help="Replay into another room."),
     loop: bool = typer.Option(False, "--loop"),
     announce: bool = typer.Option(True, "--announce/--no-announce", help="Announce the recorded devices."),
-    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    mode: Optional[str] = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
     config: Optional[str] = ConfigOpt,
 ) -> None:
     """Republish a recording on Zenoh with its original timing."""

@@ -37,7 +37,7 @@ def view_live(
     connect_viewer: Optional[str] = typer.Option(
         None, "--connect-viewer", help="URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy."),
     save: Optional[Path] = typer.Option(None, "--save", help="Write the stream to an .rrd file instead of a viewer."),
-    mode: str = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
+    mode: Optional[str] = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
     config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
 ) -> None:
     """Stream a room to a Rerun viewer as it happens (a subscriber: never part of the loop)."""

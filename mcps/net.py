@@ -35,7 +35,7 @@ class NetError(RuntimeError):
 class ZenohOptions:
     """How a process joins the Zenoh network (zenoh's usual options)."""
 
-    mode: str = "peer"
+    mode: str | None = None  # None: the config file's mode, else peer
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     config_file: str | None = None
@@ -43,12 +43,12 @@ class ZenohOptions:
     lease_ms: int | None = None
 
     def __post_init__(self) -> None:
-        if self.mode not in ("peer", "client", "router"):
+        if self.mode not in (None, "peer", "client", "router"):
             raise NetError(f"unknown zenoh mode {self.mode!r}: use peer, client or router")
 
     def to_args(self) -> list[str]:
         """Command-line form, to hand the same network to a child process."""
-        out = ["--mode", self.mode]
+        out = ["--mode", self.mode] if self.mode else []
         for c in self.connect:
             out += ["--connect", c]
         for lst in self.listen:
@@ -70,7 +70,8 @@ def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -
     else:
         conf = zenoh.Config()
     try:
-        conf.insert_json5("mode", json.dumps(opts.mode))
+        if opts.mode or not opts.config_file:
+            conf.insert_json5("mode", json.dumps(opts.mode or "peer"))
         if not opts.config_file:
             conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast))
             conf.insert_json5("scouting/delay", "0")

@@ -78,9 +78,10 @@ class CaseRunner:
         self._subs = [
             self.hub.liveliness().declare_subscriber(keys.any_alive(spec.room), self._on_alive, history=True),
             self.hub.declare_subscriber(keys.any_of(spec.room, "patient", "state"), self._on_state),
-            self.hub.declare_subscriber(keys.any_of(spec.room, "monitor", "bis"), self._on_bis),
-            self.hub.declare_subscriber(keys.any_of(spec.room, "pump", "status"), self._on_pump),
         ]
+        if not spec.record:  # with a recording the metrics come from the file: no extra copies on the loop's path
+            self._subs += [self.hub.declare_subscriber(keys.any_of(spec.room, "monitor", "bis"), self._on_bis),
+                           self.hub.declare_subscriber(keys.any_of(spec.room, "pump", "status"), self._on_pump)]
 
     # -- observation ----------------------------------------------------------------------------
     def _on_alive(self, s) -> None:
@@ -208,6 +209,15 @@ class CaseRunner:
         return codes
 
     def series(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t_s, measured BIS, delivered mg/s) of the case: from the recording, else from the subscriptions."""
+        if self.spec.record and self.mcap_path.exists():
+            from recorder.info import case_series
+            from recorder.reading import RecordingError, load
+            try:
+                t, bis, rate, _ = case_series(load(self.mcap_path))
+                return t, bis, rate
+            except RecordingError:
+                return np.zeros(0), np.zeros(0), np.zeros(0)
         steps = sorted(k for k in self.bis if k in self.rate)
         return (np.array(steps, dtype=float), np.array([self.bis[k] for k in steps]),
                 np.array([self.rate[k] for k in steps]))

@@ -1,12 +1,10 @@
 """Reading recordings: tolerant of a missing summary (crash), with clear errors for bad files."""
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -52,8 +50,8 @@ class Recording:
 
 
 def check_magic(path: Path) -> None:
-    if not path.exists():
-        raise RecordingError(path, "no such file")
+    if not path.is_file():
+        raise RecordingError(path, "no such file" if not path.exists() else "not a regular file")
     with open(path, "rb") as f:
         head = f.read(8)
     if head != MAGIC:
@@ -64,9 +62,9 @@ def stream_records(path: Path) -> Iterator[object]:
     """Every complete record, in file order; stops quietly at a truncated tail."""
     with open(path, "rb") as f:
         try:
-            for rec in StreamReader(f, skip_magic=False).records:
+            for rec in StreamReader(f, skip_magic=False, validate_crcs=True).records:
                 yield rec
-        except (McapError, struct.error, EOFError, ValueError):
+        except Exception:  # noqa: BLE001 - McapError, struct, zstd/lz4, OSError, Overflow/MemoryError from lengths
             return
 
 
@@ -82,7 +80,7 @@ def load(path: str | Path) -> Recording:
     complete = False
     try:
         with open(path, "rb") as f:
-            r = make_reader(f)
+            r = make_reader(f, validate_crcs=True)
             r.get_summary()
             for schema, channel, m in r.iter_messages(log_time_order=False):
                 msgs.append(Rec(channel.topic, channel.message_encoding, schema.name if schema else "", m.log_time,
@@ -90,7 +88,7 @@ def load(path: str | Path) -> Recording:
             meta = [(x.name, dict(x.metadata)) for x in r.iter_metadata()]
             atts = [(a.name, a.media_type, a.data) for a in r.iter_attachments()]
             complete = True
-    except (McapError, struct.error, EOFError, ValueError, KeyError):
+    except Exception:  # noqa: BLE001 - any failure of the indexed read: fall back to the stream
         msgs, meta, atts = [], [], []
         for rec in stream_records(path):
             if isinstance(rec, Schema):

@@ -30,7 +30,7 @@ from pathlib import Path
 import msgspec
 import msgspec.inspect as mi
 import pytest
-from hypothesis import HealthCheck, assume, given, note, settings
+from hypothesis import HealthCheck, Phase, assume, given, note, settings
 from hypothesis import strategies as st
 
 from conftest import free_port, wait_for
@@ -46,9 +46,12 @@ _HC = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_
        HealthCheck.function_scoped_fixture]
 
 
-def fuzz_settings(n: int) -> settings:
+def fuzz_settings(n: int, shrink: bool = True) -> settings:
+    """Derandomized (the same examples every run, no database). Tests on Zenoh do not shrink: a failing
+    example there may cost a delivery timeout per shrink step."""
+    phases = [p for p in Phase if shrink or p not in (Phase.shrink, Phase.explain)]
     return settings(max_examples=n, deadline=None, derandomize=True, database=None, suppress_health_check=_HC,
-                    print_blob=True)
+                    print_blob=True, phases=phases)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -519,7 +522,7 @@ def hostile_for(draw, t: type[Message]) -> bytes:
     return p
 
 
-@fuzz_settings(60)
+@fuzz_settings(60, shrink=False)
 @given(batch=st.lists(st.sampled_from(TARGETS).flatmap(lambda kt: st.tuples(st.just(kt[0]), hostile_for(kt[1]))),
                       min_size=1, max_size=6))
 def test_every_subscriber_refuses_hostile_payloads_and_changes_nothing(device_cores, zenoh_pair, batch):
@@ -559,6 +562,13 @@ class RecorderHarness:
         self.invalid_sent: Counter = Counter()
         self.valid_sent: list[tuple[str, bytes]] = []
         self.closed = False
+        self.handled: Counter = Counter()
+        handle = self.rec._handle_msg
+
+        def counting(key: str, data: bytes, recv_ns: int) -> None:  # drain() looks _handle_msg up per call
+            handle(key, data, recv_ns)
+            self.handled[(key, data)] += 1
+        self.rec._handle_msg = counting
 
     def type_of(self, key: str):
         from mcps.keys import message_type_name
@@ -566,13 +576,16 @@ class RecorderHarness:
         return self.types.get(name) if name else None
 
     def deliver(self, attacker, items: list[tuple[str, bytes]]) -> None:
-        """Publish, wait until the recorder's subscriber has queued them all, then drain and flush."""
-        self.rec.drain()
-        n0 = len(self.rec.q)
+        """Publish, drain until the recorder has handled every one of them, then flush the chunk."""
+        want = Counter(items)
         for key, payload in items:
             put(attacker, key, payload)
-        wait_for(lambda: len(self.rec.q) - n0 >= len(items), timeout_s=10, what="the recorder to receive")
-        self.rec.drain()
+
+        def handled_all() -> bool:
+            self.rec.drain()
+            return not (want - self.handled)
+        wait_for(handled_all, timeout_s=10, what="the recorder to receive every payload")
+        self.handled.subtract(want)
         self.rec.mcap.flush()
 
     def close(self) -> None:
@@ -625,7 +638,7 @@ def recorder_hostile(draw):
     return key, p
 
 
-@fuzz_settings(12)
+@fuzz_settings(12, shrink=False)
 @given(batch=st.lists(recorder_hostile(), min_size=1, max_size=10))
 def test_recorder_keeps_hostile_bytes_marked_invalid(recorder, zenoh_pair, batch):
     h = recorder
@@ -643,7 +656,7 @@ def test_recorder_keeps_hostile_bytes_marked_invalid(recorder, zenoh_pair, batch
     _check_recording(h, complete=False)
 
 
-@fuzz_settings(12)
+@fuzz_settings(12, shrink=False)
 @given(batch=st.lists(ANY_VALID, min_size=1, max_size=8))
 def test_recorder_records_valid_messages_at_their_bounds(recorder, zenoh_pair, batch):
     """Any message the schema accepts is recorded byte for byte (the recorder must not die on one)."""

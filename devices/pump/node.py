@@ -132,13 +132,15 @@ class PumpNode:
             log.warning("refused command %d from %s: %s", cmd.seq, cmd.controller_id, dec.reason)
             if dec.alarm:
                 self._alarm(dec.alarm, f"refused command from {cmd.controller_id}: {dec.reason}", True, transient=True)
-        self.node.publish(self.answer_key, PumpAnswer, command_source=cmd.controller_id, command_seq=cmd.seq,
-                          t_s=now, step=cmd.step if self.cfg.clock == "sim" else -1, accepted=dec.accepted,
-                          applied_rate_ml_per_h=float(self.core.rate_ml_per_h[0]), reason=dec.reason)
+        applied = float(self.core.rate_ml_per_h[0])
         # lockstep: the controlling controller's command for this step advances the pump one step
-        # (an unleased pump steps for whoever asked, so a refused first command does not stall it)
+        # (an unleased pump steps for whoever asked, so a refused first command does not stall it);
+        # the status goes out first: it is what the patient waits for
         if self.cfg.clock == "sim" and cmd.step == self.k and self.gate.lease_holder in (cmd.controller_id, ""):
             self._deliver()
+        self.node.publish(self.answer_key, PumpAnswer, command_source=cmd.controller_id, command_seq=cmd.seq,
+                          t_s=now, step=cmd.step if self.cfg.clock == "sim" else -1, accepted=dec.accepted,
+                          applied_rate_ml_per_h=applied, reason=dec.reason)
 
     # -- delivery -------------------------------------------------------------------------------
     def _alarm(self, condition: str, text: str, active: bool, transient: bool = False) -> None:

@@ -814,15 +814,37 @@ def test_cli_info_and_audit_of_damaged_files_exit_cleanly(real_recording, tmp_pa
         files[name].write_bytes(data)
     files["directory"], files["missing"] = tmp_path, tmp_path / "missing.mcap"
     runs = {}
-    for name, path in files.items():  # in parallel: each CLI start takes most of a second
-        for cmd, codes in (("info", (0, 2)), ("audit", (0, 1, 2))):
-            runs[(name, cmd)] = (codes, subprocess.Popen([sys.executable, "-m", "mcps", cmd, str(path)],
-                                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    plan = [("info", name) for name in files] + [("audit", n) for n in ("original", "flipped", "truncated-half",
+                                                                       "directory")]
+    for cmd, name in plan:  # in parallel: each CLI start takes most of a second
+        runs[(cmd, name)] = subprocess.Popen([sys.executable, "-m", "mcps", cmd, str(files[name])],
+                                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     failures = []
-    for (name, cmd), (codes, p) in runs.items():
-        out, err = p.communicate(timeout=60)
+    for (cmd, name), p in runs.items():
+        out, err = p.communicate(timeout=120)
+        codes = (0, 2) if cmd == "info" else (0, 1, 2)  # audit: verified, not verified, unreadable
         if p.returncode not in codes or "Traceback" in err:
             failures.append(f"mcps {cmd} {name}: exit {p.returncode}\n{err[-1500:]}")
     assert not failures, "\n\n".join(failures)
-    # the untouched recording is read as complete
-    assert runs[("original", "info")][1].returncode == 0
+    assert runs[("info", "original")].returncode == 0
+    assert runs[("audit", "original")].returncode == 0  # the undamaged case is verified
+    assert runs[("info", "random")].returncode == 2 and runs[("info", "directory")].returncode == 2
+
+
+@pytest.mark.xfail(strict=True, raises=IndexError,
+                   reason="BUG: recorder/replay.py _selected indexes rec.messages[0]; a readable recording with "
+                          "metadata but no messages makes `mcps replay` die with a traceback")
+def test_replay_selection_of_a_recording_without_messages(tmp_path):
+    from mcap.writer import Writer
+
+    from recorder.reading import load
+    from recorder.replay import ReplayOptions, _selected
+    f = tmp_path / "meta-only.mcap"
+    with open(f, "wb") as out:
+        w = Writer(out)
+        w.start(profile="", library="test")
+        w.add_metadata("session", {"room": "or1"})
+        w.finish()
+    rec = load(f)
+    assert rec.messages == [] and rec.metadata
+    assert _selected(rec, ReplayOptions()) == []

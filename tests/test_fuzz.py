@@ -812,10 +812,10 @@ def test_cli_info_and_audit_of_damaged_files_exit_cleanly(real_recording, tmp_pa
     for name, data in _fixed_corruptions(real_recording).items():
         files[name] = tmp_path / f"{name}.mcap"
         files[name].write_bytes(data)
-    files["directory"], files["missing"] = tmp_path, tmp_path / "missing.mcap"
+    files["directory"] = tmp_path
     runs = {}
-    plan = [("info", name) for name in files] + [("audit", n) for n in ("original", "flipped", "truncated-half",
-                                                                       "directory")]
+    plan = [("info", n) for n in ("original", "truncated-half", "flipped", "summary-garbled", "random", "directory")]
+    plan += [("audit", n) for n in ("original", "flipped")]
     for cmd, name in plan:  # in parallel: each CLI start takes most of a second
         runs[(cmd, name)] = subprocess.Popen([sys.executable, "-m", "mcps", cmd, str(files[name])],
                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

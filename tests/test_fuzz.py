@@ -23,7 +23,7 @@ import random
 import re
 import subprocess
 import sys
-import threading
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -305,9 +305,9 @@ def mutated(draw, types=MESSAGE_TYPES):
         d["schema"] = draw(st.sampled_from([v for k, v in TAGS.items() if k is not t]))
         typed = True
     if kind == "huge-string":
-        f = draw(st.sampled_from([f for f in fields if isinstance(_unwrap(f.type), mi.StrType)] or fields))
+        f = draw(st.sampled_from([f for f in fields if isinstance(_unwrap(f.type), mi.StrType)]))  # `source` at least
         d[f.name] = "A" * draw(st.sampled_from([2001, MAX_PAYLOAD_BYTES + 1]))
-        typed = anyt = isinstance(_unwrap(f.type), mi.StrType) or t is not DeliveryHistory
+        typed = anyt = True  # no string field allows 2001 characters
     if kind == "id-newline":
         ids = [f for f in fields if isinstance(_unwrap(f.type), mi.StrType) and _unwrap(f.type).pattern]
         f = draw(st.sampled_from(ids))
@@ -492,6 +492,9 @@ def device_cores(zenoh_pair):
             except AssertionError:
                 return False
         wait_for(routed, timeout_s=20, what="zenoh routes from the attacker to every device", interval_s=0.0)
+        counts = None
+        while counts != (counts := [d.node.refused for d in made.values()]):  # late probes have landed
+            time.sleep(0.3)
         yield made
     finally:
         for d in made.values():
@@ -532,10 +535,12 @@ def test_every_subscriber_refuses_hostile_payloads_and_changes_nothing(device_co
     want = {n: sum(_matches(s, key) for key, _ in batch for s in SUBSCRIPTIONS[n]) for n in d}
     for key, payload in batch:
         put(zenoh_pair[2], key, payload)
-    wait_for(lambda: all(d[n].node.refused - base[n] >= want[n] for n in d), timeout_s=10,
-             what=f"refusals {want} (got { {n: d[n].node.refused - base[n] for n in d} })")
+    got = lambda: {n: d[n].node.refused - base[n] for n in d}  # noqa: E731
+    deadline = time.monotonic() + 10.0
+    while any(got()[n] < want[n] for n in d) and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert got() == want, "every hostile payload is refused once per matching subscription"
     for n, x in d.items():
-        assert x.node.refused - base[n] == want[n], n
         assert not x.node.stop.is_set(), f"{n}: a handler raised"
     assert observable(d) == before
 
@@ -558,7 +563,6 @@ class RecorderHarness:
         self.path = path
         self.rec = Recorder(RecorderConfig(out=path, room=ROOM3, net=net))
         self.types = TYPES
-        self.lock = threading.Lock()
         self.invalid_sent: Counter = Counter()
         self.valid_sent: list[tuple[str, bytes]] = []
         self.closed = False
@@ -819,6 +823,8 @@ def test_cli_info_and_audit_of_damaged_files_exit_cleanly(real_recording, tmp_pa
     for cmd, name in plan:  # in parallel: each CLI start takes most of a second
         runs[(cmd, name)] = subprocess.Popen([sys.executable, "-m", "mcps", cmd, str(files[name])],
                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for path in files.values():  # in process meanwhile: every fixed corruption through load, info, audit, replay
+        _read_everything(path)
     failures = []
     for (cmd, name), p in runs.items():
         out, err = p.communicate(timeout=120)

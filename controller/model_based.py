@@ -12,9 +12,9 @@ Table 1 patients; IAE of Eq. 7 over the whole 40 min case with a +10 BIS step fr
 20; IAE_n without F1/F2 and without noise; IAE_n,filter with F1 = 0.1 and F2 = Tf2; the induction
 refinement below switched off). Noise-free IAE_n,filter: the worst-case degradation rises with Tf2
 and crosses 30 % at Tf2 = 11.1 s (about 27 % at 9.7871 s); read in minutes the same
-curve is already 94 % at 0.5 min and ~1370 % at 9.7871 min, so the crossing would sit at ~0.17 min.
-With BIS noise (std 3, seed 1) in IAE_n,filter the curve is U-shaped, 260 % at 0.5 s (noise
-passed to the innovation) and 63 % at its minimum, Tf2 = 12.7 s, the noise/regulation balance the
+curve is already 84 % at 0.5 min and ~1200 % at 9.7871 min.
+With BIS noise (std 3, seed 1) in IAE_n,filter the curve is U-shaped, ~95 % at 0.5 s (noise
+passed to the innovation) and 72 % at its minimum, Tf2 = 12.7 s, the noise/regulation balance the
 paper describes; it never reaches 30 % (in minutes it is > 100 % everywhere). Both readings put
 the paper's 9.7871 in seconds. Tf1 = 0.1 s is then far below the 1 s sample time, i.e. F1 is
 nearly a pass-through, as the paper says ("eliminating the potential disturbance with no free of

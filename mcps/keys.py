@@ -17,7 +17,7 @@ class InvalidKey(ValueError):
 
 
 def _seg(what: str, value: str) -> str:
-    if not _SEGMENT.match(value or ""):
+    if not _SEGMENT.fullmatch(value or ""):
         raise InvalidKey(f"invalid {what} {value!r}: use 1-64 of A-Z a-z 0-9 _ . -")
     return value
 

@@ -207,7 +207,6 @@ class MessageError(ValueError):
 
 _encoder = msgspec.json.Encoder()
 _any = msgspec.json.Decoder(AnyMessage)
-_decoders: dict[type, msgspec.json.Decoder] = {t: msgspec.json.Decoder(t) for t in MESSAGE_TYPES}
 
 MAX_PAYLOAD_BYTES = 64 * 1024
 HISTORY_MAX_BYTES = 16 * 1024 * 1024
@@ -227,9 +226,12 @@ def decode(payload: bytes, expected: type[Message] | None = None, key: str = "?"
     if len(payload) > limit:
         raise MessageError(key, f"payload of {len(payload)} bytes exceeds {limit}")
     try:
-        return (_decoders[expected] if expected else _any).decode(payload)
+        msg = _any.decode(payload)  # the union needs the schema tag: no message without its version
     except (msgspec.ValidationError, msgspec.DecodeError) as e:
         raise MessageError(key, str(e)) from None
+    if expected is not None and type(msg) is not expected:
+        raise MessageError(key, f"expected {schema_name(expected)}, got {schema_name(type(msg))}")
+    return msg
 
 
 def json_schema(t: type[Message]) -> dict:

@@ -31,6 +31,8 @@ class ReplayOptions:
 
 
 def _selected(rec: Recording, opts: ReplayOptions):
+    if not rec.messages:
+        return []
     t0 = rec.messages[0].log_time
     ke = zenoh.KeyExpr(opts.key_filter) if opts.key_filter else None
     out = []

@@ -279,7 +279,7 @@ def mutated(draw, types=MESSAGE_TYPES):
         name = draw(st.sampled_from(["schema"] + [f.name for f in fields]))
         del d[name]
         anyt = True if name == "schema" else any(f.name == name and f.required for f in fields)
-        typed = name != "schema" and anyt  # (a typed decoder does not require the tag: see the xfail below)
+        typed = anyt  # a message without its schema tag is refused by every decoder
     elif kind == "extra":
         name = draw(st.sampled_from(ALL_FIELDS) | st.text(min_size=1, max_size=12))
         assume(name not in d)
@@ -400,8 +400,6 @@ def test_valid_messages_round_trip(t):
     check()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: a typed decoder accepts a message without its schema tag "
-                                       "(msgspec only checks the tag when decoding a union)")
 def test_typed_decoder_requires_the_schema_tag():
     d = msgspec.to_builtins(FaultInjection(source="m", seq=0, stamp_ns=0, fault="artefact", active=True))
     del d["schema"]
@@ -837,9 +835,6 @@ def test_cli_info_and_audit_of_damaged_files_exit_cleanly(real_recording, tmp_pa
     assert runs[("info", "random")].returncode == 2 and runs[("info", "directory")].returncode == 2
 
 
-@pytest.mark.xfail(strict=True, raises=IndexError,
-                   reason="BUG: recorder/replay.py _selected indexes rec.messages[0]; a readable recording with "
-                          "metadata but no messages makes `mcps replay` die with a traceback")
 def test_replay_selection_of_a_recording_without_messages(tmp_path):
     from mcap.writer import Writer
 

@@ -1,0 +1,77 @@
+"""Key expressions (one module, set relations as zenoh's keyexpr tests check them) and the schema files."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jsonschema
+import pytest
+import zenoh
+
+from mcps import keys
+from mcps.messages import MESSAGE_TYPES, BisMeasurement, PumpCommand, decode, encode, schema_name
+from mcps.schema_files import check_files
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_schema_files_are_generated_from_the_code_and_current():
+    assert check_files(ROOT / "schemas") == []
+    assert {p.stem for p in (ROOT / "schemas").glob("*.json")} == {t.__name__ for t in MESSAGE_TYPES}
+
+
+def test_schema_files_validate_what_the_code_encodes_and_refuse_what_it_refuses():
+    schema = json.loads((ROOT / "schemas" / "BisMeasurement.json").read_text())
+    v = jsonschema.Draft202012Validator(schema)
+    msg = BisMeasurement(source="monitor1", seq=3, stamp_ns=1, t_s=2.0, step=2, bis=47.5, signal_quality_pct=95.0, valid=True)
+    v.validate(json.loads(encode(msg)))
+    bad = json.loads(encode(msg)) | {"bis": 120.0}
+    assert not v.is_valid(bad)
+    with pytest.raises(ValueError, match="refused message on k"):
+        decode(json.dumps(bad).encode(), BisMeasurement, "k")
+
+
+def test_every_message_carries_its_schema_name_and_version():
+    for t in MESSAGE_TYPES:
+        name = schema_name(t)
+        assert name == f"mcps.{t.__name__}/1"
+        assert json.loads((ROOT / "schemas" / f"{t.__name__}.json").read_text())["$id"] == name
+
+
+def test_a_message_of_another_type_is_refused_on_a_typed_key():
+    cmd = PumpCommand(source="c", seq=0, stamp_ns=0, controller_id="c", t_s=0.0, step=0, action="rate")
+    with pytest.raises(ValueError, match="expected mcps.BisMeasurement/1"):
+        decode(encode(cmd), BisMeasurement, "k")
+
+
+def test_key_shape_and_subscriber_wildcards():
+    k = keys.bis("or1", "monitor1")
+    assert k == "mcps/or1/monitor/monitor1/bis"
+    assert keys.parse(k) == ("or1", "monitor", "monitor1", "bis")
+    assert zenoh.KeyExpr(keys.any_of("or1", "monitor", "bis")).includes(zenoh.KeyExpr(k))
+    assert zenoh.KeyExpr(keys.room_all("or1")).includes(zenoh.KeyExpr(keys.pump_command("or1", "pump1")))
+    assert zenoh.KeyExpr(keys.room_all("*")).includes(zenoh.KeyExpr(keys.pump_command("or9", "pump1")))
+    assert zenoh.KeyExpr(keys.any_alive("or1")).includes(zenoh.KeyExpr(keys.alive("or1", "pump", "pump1")))
+
+
+def test_rooms_do_not_intersect():
+    for sub in (keys.room_all("or1"), keys.any_of("or1", "pump", "command"), keys.any_alive("or1")):
+        for other in (keys.pump_command("or2", "pump1"), keys.bis("or2", "monitor1"), keys.alive("or2", "pump", "p")):
+            assert not zenoh.KeyExpr(sub).intersects(zenoh.KeyExpr(other))
+
+
+def test_data_keys_map_to_their_message_types():
+    assert keys.message_type_name(keys.bis("or1", "m")) == "BisMeasurement"
+    assert keys.message_type_name(keys.patient_state("or1", "p")) == "PatientState"
+    assert keys.message_type_name(keys.controller_state("or1", "c")) == "ControllerState"
+    assert keys.message_type_name(keys.alarm("or1", "pump", "p")) == "Alarm"
+    assert keys.message_type_name("mcps/or1/pump/p/nonsense") is None
+    assert keys.with_room(keys.bis("or1", "m"), "replay1") == "mcps/replay1/monitor/m/bis"
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "a*", "p\n", "x" * 65, "ü"])
+def test_invalid_segments_are_refused(bad):
+    with pytest.raises(keys.InvalidKey):
+        keys.pump_command("or1", bad)
+    with pytest.raises(keys.InvalidKey):
+        keys.bis(bad, "m")

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import time
 
+import zenoh
+
 from mcps import keys
 from mcps.messages import FaultInjection, OperatorCommand, encode
 from mcps.net import ZenohOptions, open_session
@@ -53,17 +55,21 @@ def send(action: str, args: list[str], room: str, dev_id: str, net: ZenohOptions
     target, msg = build(action, args, dev_id)
     if target == "operator":
         key = keys.operator_command(room, dev_id)
+        receiver = keys.alive(room, "controller", "*")
     else:
         kind, dev = target.split("/", 1)
         key = keys.fault(room, kind, dev)
+        receiver = keys.alive(room, kind, dev)
     s = open_session(net)
     try:
-        # wait briefly for a subscriber so the command is not lost on a fresh session
-        pub = s.declare_publisher(key)
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline and not pub.matching_status.matching:
-            time.sleep(0.01)
-        pub.put(encode(msg))
+        # A fresh session knows no routes yet. Wait until the receiver's liveliness token is visible:
+        # it declared its subscriptions before its token, so from then on the put reaches it.
+        deadline = time.monotonic() + 5.0
+        while not any(r.ok is not None for r in s.liveliness().get(receiver, timeout=0.5)):
+            if time.monotonic() > deadline:
+                raise OperatorError(f"nobody to receive the command: no {receiver} in room {room}")
+            time.sleep(0.05)
+        s.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE).put(encode(msg))
         time.sleep(0.05)
     finally:
         s.close()

@@ -260,7 +260,9 @@ def test_standby_controller_takes_over_bumplessly(stack):
              what="takeover", timeout_s=30)
     wait_for(lambda: any(s["lease_holder"] == "controller2" for s in stack.status), what="lease to controller2", timeout_s=30)
     first = next(s for s in stack.states[n:] if s["source"] == "controller2" and s["mode"] != "standby")
-    assert abs(first["requested_rate_mg_per_s"] - before) <= 0.10 * before
+    last = [s for s in stack.states if s["source"] == "controller1"][-1]  # the original's last command
+    assert before > 0
+    assert abs(first["requested_rate_mg_per_s"] - last["requested_rate_mg_per_s"]) <= 0.10 * last["requested_rate_mg_per_s"]
     stack.check_limits()
     stack.finish()
 
@@ -273,7 +275,9 @@ def test_algorithm_hot_swap_is_bumpless(stack):
     n = len(stack.states)
     subprocess.run([sys.executable, "-m", "mcps", "cmd", "switch-algorithm", "pid", *net], check=True)
     wait_for(lambda: any(s["algorithm"] == "pid" for s in stack.states[n:]), what="the switch", timeout_s=30)
-    first = next(s for s in stack.states[n:] if s["algorithm"] == "pid")
-    assert abs(first["requested_rate_mg_per_s"] - before) <= 0.10 * before
+    i = next(i for i, s in enumerate(stack.states) if i >= n and s["algorithm"] == "pid")
+    first, last = stack.states[i], stack.states[i - 1]  # no jump between the two consecutive commands
+    assert last["algorithm"] == "model-based" and before > 0
+    assert abs(first["requested_rate_mg_per_s"] - last["requested_rate_mg_per_s"]) <= 0.10 * last["requested_rate_mg_per_s"]
     stack.check_limits()
     stack.finish()

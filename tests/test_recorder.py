@@ -185,3 +185,27 @@ def test_truncated_recording_is_read_up_to_its_last_complete_chunk(lockstep_reco
     part = load(cut)
     assert not part.complete and 0 < len(part.messages) < len(full.messages)
     assert {(m.topic, m.sequence) for m in part.messages} <= {(m.topic, m.sequence) for m in full.messages}
+
+
+def test_split_by_size_writes_a_series_of_complete_files(tmp_path):
+    """--split-mb: each part is a finished MCAP with the session metadata; together they hold every message."""
+    from mcps.messages import BisMeasurement, encode
+    from recorder.writer import McapSession, RecorderConfig
+    cfg = RecorderConfig(out=tmp_path / "s.mcap", split_bytes=30_000, chunk_size=4096, case_config='{"patient": 13}')
+    s = McapSession(cfg)
+    key = keys.bis("or1", "monitor1")
+    n = 3000
+    for i in range(n):
+        data = encode(BisMeasurement(source="monitor1", seq=i, stamp_ns=i + 1, t_s=float(i), step=i, bis=50.0,
+                                     signal_quality_pct=95.0, valid=True))
+        s.write(key, "BisMeasurement", True, data, i + 1, i + 1, i)
+    s.finish()
+    s.finish()  # idempotent
+    assert len(s.paths) >= 3
+    seqs = []
+    for p in s.paths:
+        part = load(p)
+        assert part.complete and part.meta("session")["session_id"] == s.session_id
+        assert part.meta("case")["patient"] == "13"
+        seqs += [m.sequence for m in part.messages]
+    assert seqs == list(range(n))

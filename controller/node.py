@@ -187,6 +187,7 @@ class ControllerNode:
         pump = self.selected["pump"]
         self.conc = pump.concentration_mg_per_ml
         self.max_rate = ml_per_h_to_mg_per_s(pump.max_rate_ml_per_h, self.conc)
+        self.max_rate_ml_per_h = pump.max_rate_ml_per_h
         self.traits = traits_from_record(self.selected["patient"])
         self.ctrl = create(self.algorithm, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate), **self.params)
         if self.cfg.clock == "wall":
@@ -299,8 +300,10 @@ class ControllerNode:
             rate, mode = self.paused_rate, "paused"
         if self.standby:
             mode = "standby"
+        # the mg/s -> mL/h round trip may land a hair above the pump's maximum: never ask for more than it allows
         fields = dict(controller_id=self.cfg.dev_id, t_s=m.t_s, step=m.step, action="rate",
-                      rate_ml_per_h=float(mg_per_s_to_ml_per_h(rate, self.conc)), ttl_s=self.cfg.ttl_s)
+                      rate_ml_per_h=min(float(mg_per_s_to_ml_per_h(rate, self.conc)), self.max_rate_ml_per_h),
+                      ttl_s=self.cfg.ttl_s)
         if not self.standby:
             self.last_cmd = fields
             sent = self._send(fields)
@@ -318,6 +321,13 @@ class ControllerNode:
         return self.node.publish(keys.pump_command(self.cfg.room, self.selected["pump"].source), PumpCommand, **fields)
 
     def _on_operator(self, key: str, op: OperatorCommand) -> None:
+        """Operator input never stops the loop: a command that cannot be applied is logged and refused."""
+        try:
+            self._apply_operator(op)
+        except ValueError as e:
+            log.error("operator command %s refused: %s", op.action, e)
+
+    def _apply_operator(self, op: OperatorCommand) -> None:
         log.info("operator: %s %s %s", op.action, op.value, op.algorithm)
         if op.action == "set-target-bis" and self.ctrl is not None:
             try:
@@ -341,8 +351,11 @@ class ControllerNode:
             self._switch(op.algorithm)
 
     def _switch(self, name: str) -> None:
+        from controller.base import available
+        if name not in available():
+            raise ValueError(f"unknown algorithm {name!r}")
         if self.ctrl is None:
-            self.algorithm = name
+            self.algorithm, self.params = name, {}
             return
         try:
             new = switch_algorithm(self.ctrl, name, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate))

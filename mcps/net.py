@@ -230,16 +230,26 @@ class Node:
         """handler(key, alive) for every liveliness token matching key_expr (existing ones too)."""
         def cb(sample: zenoh.Sample) -> None:
             with self.lock:
-                if not self.stop.is_set():
+                if self.stop.is_set():
+                    return
+                try:
                     handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+                except keys.InvalidKey:
+                    log.warning("ignoring presence of a foreign key %s", sample.key_expr)
+                except Exception:  # a handler bug must not leave the node half-working: stop it
+                    log.exception("presence handler failed on %s", sample.key_expr)
+                    self.stop.set()
         self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
 
     def serve(self, key: str, make_reply: Callable[[], Message]) -> None:
         """A queryable answering with a freshly built message (taken under the node's lock)."""
         def cb(query: zenoh.Query) -> None:
-            with self.lock:
-                msg = make_reply()
-            query.reply(query.key_expr, encode(msg))
+            try:
+                with self.lock:
+                    msg = make_reply()
+                query.reply(query.key_expr, encode(msg))
+            except Exception:  # answer nothing rather than kill the zenoh thread; the asker times out
+                log.exception("queryable %s failed", key)
         self._subs.append(self.session.declare_queryable(key, cb))
 
     def query(self, key: str, msg_type: type[Message], timeout_s: float = 2.0) -> Message | None:

@@ -26,7 +26,7 @@ def build(action: str, args: list[str], dev_id: str) -> tuple[str, object]:
             raise OperatorError("usage: mcps cmd fault KIND/ID FAULT on|off (e.g. monitor/monitor1 electrode-off on)")
         if args[1] not in ("electrode-off", "artefact", "occlusion", "syringe-empty"):
             raise OperatorError(f"unknown fault {args[1]!r}")
-        return args[0], FaultInjection(source=dev_id, seq=now, stamp_ns=now, fault=args[1], active=args[2] == "on")
+        return args[0], FaultInjection(source=dev_id, seq=0, stamp_ns=now, fault=args[1], active=args[2] == "on")
     fields: dict = {}
     if action in ("set-target-bis", "set-target-ce", "bolus"):
         if len(args) != 1:
@@ -48,7 +48,8 @@ def build(action: str, args: list[str], dev_id: str) -> tuple[str, object]:
         if len(args) != 1:
             raise OperatorError("ack-alarm needs an alarm id")
         fields["alarm_id"] = args[0]
-    return "operator", OperatorCommand(source=dev_id, seq=now, stamp_ns=now, action=action, **fields)
+    # one message per invocation: a publisher of its own, numbered from 0 like every publisher
+    return "operator", OperatorCommand(source=dev_id, seq=0, stamp_ns=now, action=action, **fields)
 
 
 def send(action: str, args: list[str], room: str, dev_id: str, net: ZenohOptions) -> None:

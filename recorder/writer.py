@@ -233,7 +233,7 @@ class Recorder:
         self.q: collections.deque = collections.deque()
         self.mcap = McapSession(cfg)
         self.node = Node("recorder", cfg.dev_id, cfg.room if cfg.room != "*" else "all", cfg.net)
-        self.next_seq: dict[str, int] = {}
+        self.next_seq: dict[tuple[str, str], int] = {}
         self.counts = collections.Counter()
         self.pending_info: list[tuple[str, str, str]] = []
         self.event_key = keys.recorder_event(self.node.room, cfg.dev_id)
@@ -288,14 +288,15 @@ class Recorder:
             self.event("invalid-message", key, e.reason)
             return
         seq = msg.seq
-        exp = self.next_seq.get(key, 0)  # publishers count from 0: a first message > 0 is a gap too
+        stream = (key, msg.source)  # each publisher numbers its own messages (several may share a key)
+        exp = self.next_seq.get(stream, 0)  # publishers count from 0: a first message > 0 is a gap too
         if seq != exp:
             if seq > exp:
-                self.event("gap", key, f"missing {seq - exp} message(s) from seq {exp}", exp, seq - exp)
+                self.event("gap", key, f"missing {seq - exp} message(s) from seq {exp} of {msg.source}", exp, seq - exp)
                 self.counts["gaps"] += 1
             else:
-                self.event("gap", key, f"publisher restarted: seq {seq} after {exp - 1}", -1, 0)
-        self.next_seq[key] = seq + 1
+                self.event("gap", key, f"publisher {msg.source} restarted: seq {seq} after {exp - 1}", -1, 0)
+        self.next_seq[stream] = seq + 1
         self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, seq)
         self._n_messages += 1
         if type_name == "DeviceInfo":  # a configuration change (controller algorithm and parameters)
@@ -321,10 +322,14 @@ class Recorder:
             while n < limit:
                 item = popleft()
                 n += 1
-                if item[0] == "msg":
-                    handle_msg(item[1], item[2], item[3])
-                else:
-                    self._handle_alive(item[1], item[2])
+                try:
+                    if item[0] == "msg":
+                        handle_msg(item[1], item[2], item[3])
+                    else:
+                        self._handle_alive(item[1], item[2])
+                except Exception:  # one bad sample must not cost the rest of the recording
+                    log.exception("could not record a sample on %s", item[1])
+                    self.counts["errors"] += 1
         finally:
             if self._n_messages:
                 self.counts["messages"] += self._n_messages
@@ -353,12 +358,14 @@ class Recorder:
                     self.mcap.flush()
                     last_flush = now
         finally:
-            for s in self._subs:
-                s.undeclare()
-            while self.drain():
-                pass
-            self.mcap.finish()
-            self.node.close()
+            try:
+                for s in self._subs:
+                    s.undeclare()
+                while self.drain():
+                    pass
+            finally:
+                self.mcap.finish()  # the summary is written whatever happened above
+                self.node.close()
             log.info("recorded %s into %s", dict(self.counts), ", ".join(map(str, self.mcap.paths)))
 
 

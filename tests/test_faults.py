@@ -74,13 +74,21 @@ class Stack:
     def alarm(self, condition: str, active: bool = True, since: int = 0):
         return [a for a in self.alarms[since:] if a["condition"] == condition and a["active"] == active]
 
-    def finish(self) -> object:
+    def finish(self, complete: bool = True, foreign: tuple[str, ...] = ()) -> object:
+        """Stop everything; unless the recorder itself was the fault, check the recording lost nothing."""
         for s in self._subs:
             s.undeclare()
         for name in ("patient", "controller", "controller2", "monitor", "pump", "recorder"):
             if name in self.procs.procs:
                 self.procs.stop(name)
-        return load(self.mcap) if self.mcap.exists() else None
+        rec = load(self.mcap) if self.mcap.exists() else None
+        if complete:
+            assert rec is not None and rec.complete
+            events = [json.loads(m.data) for m in rec.of_type("RecorderEvent")]
+            lost = [e for e in events if e["kind"] == "gap" and e["missing_count"] > 0
+                    and not any(e["detail"].endswith(f" of {src}") for src in foreign)]
+            assert lost == [], [(e['key'], e['detail']) for e in lost]  # a restarted publisher counts from 0 again: marked, nothing missing
+        return rec
 
     def check_limits(self) -> None:
         assert self.status, "no pump status seen"
@@ -169,7 +177,8 @@ def test_patient_killed_and_restarted_resumes_from_pump_history(stack):
     # the same patient, carrying the drug the pump delivered, not a fresh drug-free one
     assert after["step"] > before["step"] and after["ce_ug_per_ml"] > 0.5 * before["ce_ug_per_ml"] > 0
     stack.check_limits()
-    stack.finish()
+    rec = stack.finish()
+    assert recorded_alarms(rec, "bis-invalid")
 
 
 def test_recorder_killed_and_restarted_marks_its_gap(stack, tmp_path):
@@ -182,7 +191,7 @@ def test_recorder_killed_and_restarted_marks_its_gap(stack, tmp_path):
     wait_for(lambda: second.exists() and second.stat().st_size > 2000, what="second recording", timeout_s=60)
     time.sleep(2.0)
     stack.procs.stop("recorder2")
-    stack.finish()
+    stack.finish(complete=False)
     first = load(stack.mcap)
     assert not first.complete and len(first.messages) > 50
     rec2 = load(second)
@@ -222,7 +231,7 @@ def test_out_of_limit_stale_and_unleased_commands_are_refused(stack):
         wait_for(lambda: stack.alarm(cond), what=f"alarm {cond}", timeout_s=10)
     time.sleep(0.5)
     stack.check_limits()
-    rec = stack.finish()
+    rec = stack.finish(foreign=("rogue",))  # the rogue's made-up sequence numbers are its own business
     assert any(not json.loads(m.data)["accepted"] for m in rec.of_type("PumpAnswer"))
     assert recorded_alarms(rec, "rate-limit")
 

@@ -129,3 +129,46 @@ def test_bad_pump_configuration_raises():
         DrugLibraryEntry(max_rate_ml_per_h=0.0)
     with pytest.raises(PumpError):
         PumpCore(DrugLibraryEntry(), 1, syringe_ml=-1.0)
+
+
+# -- the pump's command gate (devices/pump/safety.py), as a pure core -------------------------------
+from devices.pump.safety import CommandGate, SafetyConfig  # noqa: E402
+
+
+def _gate() -> CommandGate:
+    return CommandGate(DrugLibraryEntry(max_bolus_ml=30.0, max_dose_mg_per_h=3000.0), SafetyConfig(watchdog_s=3.0))
+
+
+def _ok(g, **kw):
+    base = dict(controller="c1", seq=kw.pop("seq"), action="rate", rate_ml_per_h=100.0, bolus_ml=0.0, age_s=0.0,
+                ttl_s=5.0, now_s=kw.pop("now", 0.0))
+    base.update(kw)
+    return g.check(**base)
+
+
+def test_gate_counts_pending_boluses_against_the_bolus_limit():
+    g = _gate()
+    assert _ok(g, seq=1, action="bolus", bolus_ml=20.0).accepted
+    d = _ok(g, seq=2, action="bolus", bolus_ml=20.0, pending_bolus_ml=20.0)
+    assert not d.accepted and "pending" in d.reason and d.alarm == "bolus-limit"
+
+
+def test_gate_dose_limit_is_sticky_and_refuses_infusion():
+    g = _gate()
+    assert _ok(g, seq=1).accepted
+    for t in range(3000):
+        ok = g.record_delivery(float(t), 1.0)
+    assert not ok and g.dose_limited
+    assert not _ok(g, seq=2, rate_ml_per_h=50.0, now=3000.0).accepted
+    assert not _ok(g, seq=3, action="bolus", bolus_ml=1.0, now=3000.0).accepted
+    assert _ok(g, seq=4, rate_ml_per_h=0.0, now=3000.0).accepted  # stopping is always allowed
+
+
+def test_gate_release_only_by_the_holder_and_ttl_bounded_by_the_watchdog():
+    g = _gate()
+    assert _ok(g, seq=1).accepted and g.lease_holder == "c1"
+    assert not g.check(controller="c2", seq=1, action="release", rate_ml_per_h=0.0, bolus_ml=0.0, age_s=0.0,
+                       ttl_s=5.0, now_s=10.0).accepted  # lease expired by time, but c2 never held it
+    d = _ok(g, seq=2, age_s=4.0, ttl_s=3600.0)  # the sender asked for an hour; the watchdog is 3 s
+    assert not d.accepted and d.alarm == "stale-command"
+    assert not _ok(g, seq=3, age_s=-5.0).accepted  # stamped in the future

@@ -42,6 +42,9 @@ class PumpNodeConfig:
 
 class PumpNode:
     def __init__(self, cfg: PumpNodeConfig) -> None:
+        if cfg.safety.fallback_rate_ml_per_h > cfg.drug.max_rate_ml_per_h:
+            raise ValueError(f"fallback rate {cfg.safety.fallback_rate_ml_per_h} mL/h exceeds the drug library "
+                             f"maximum {cfg.drug.max_rate_ml_per_h} mL/h")
         self.cfg = cfg
         self.core = PumpCore(cfg.drug, 1, cfg.syringe_ml)
         self.gate = CommandGate(cfg.drug, cfg.safety)
@@ -106,11 +109,12 @@ class PumpNode:
             if self.last_status is not None and cmd.step == self.k - 1:  # a re-sent command: re-send the outcome
                 self.node.publish(self.status_key, PumpStatus, **self.last_status)
             return
-        age = max(0.0, (time.time_ns() - cmd.stamp_ns) / 1e9)
+        age = (time.time_ns() - cmd.stamp_ns) / 1e9  # negative: stamped in the future (refused beyond 1 s)
         dec = self.gate.check(controller=cmd.controller_id, seq=cmd.seq, action=cmd.action,
                               rate_ml_per_h=cmd.rate_ml_per_h, bolus_ml=cmd.bolus_ml,
                               age_s=0.0 if self.cfg.clock == "sim" else age, ttl_s=cmd.ttl_s, now_s=now,
-                              step_ok=self.cfg.clock != "sim" or cmd.step == self.k)
+                              step_ok=self.cfg.clock != "sim" or cmd.step == self.k,
+                              pending_bolus_ml=float(self.core.bolus_remaining_ml[0]))
         if dec.accepted:
             self.supervised = self.supervised or cmd.action != "release"
             self.last_valid_s = now
@@ -126,6 +130,9 @@ class PumpNode:
                 self.core.set_rate(np.array([0.0]))
                 self.core.bolus_remaining_ml[:] = 0.0
             elif cmd.action == "release":
+                # handing back control stops the infusion: nothing runs unsupervised
+                self.core.set_rate(np.array([0.0]))
+                self.core.bolus_remaining_ml[:] = 0.0
                 self.supervised = False
             self.held_rate = float(self.core.rate_ml_per_h[0])
         else:
@@ -163,7 +170,8 @@ class PumpNode:
                         f"{self.held_rate:.1f} mL/h for at most {self.cfg.safety.hold_s:.0f} s", True)
             self.core.bolus_remaining_ml[:] = 0.0
             self.core.set_rate(np.array([min(self.held_rate, self.cfg.drug.max_rate_ml_per_h)]))
-        elif state == "fallback" and self.core.rate_ml_per_h[0] != self.cfg.safety.fallback_rate_ml_per_h:
+        elif (state == "fallback" and not self.gate.dose_limited
+              and self.core.rate_ml_per_h[0] != self.cfg.safety.fallback_rate_ml_per_h):
             log.warning("watchdog: fallback rate %.1f mL/h", self.cfg.safety.fallback_rate_ml_per_h)
             self.core.set_rate(np.array([self.cfg.safety.fallback_rate_ml_per_h]))
             self.gate.expire()  # the silent controller loses the lease; a standby may take over
@@ -175,6 +183,7 @@ class PumpNode:
         self.history.append(rate)
         if not self.gate.record_delivery(now, mg):
             self.core.set_rate(np.array([0.0]))
+            self.core.bolus_remaining_ml[:] = 0.0
             self._alarm("dose-limit", "maximum dose per hour reached: infusion stopped", True)
         if self.core.syringe_empty[0]:
             self._alarm("syringe-empty", "syringe empty", True)
@@ -190,7 +199,7 @@ class PumpNode:
             infused_ml=float(self.core.infused_ml[0]), infused_mg=float(self.core.infused_mg[0]),
             remaining_ml=float(max(self.core.remaining_ml[0], 0.0)),
             bolus_remaining_ml=float(self.core.bolus_remaining_ml[0]),
-            lease_holder=self.gate.lease_holder, alarms=sorted(self.active_alarms))
+            lease_holder=self.gate.lease_holder if self.gate.lease_valid(now) else "", alarms=sorted(self.active_alarms))
         self.k += 1
         self.node.publish(self.status_key, PumpStatus, **self.last_status)
 

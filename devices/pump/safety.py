@@ -43,6 +43,7 @@ class CommandGate:
     last_seq: dict[str, int] = field(default_factory=dict)
     _dose_window: deque = field(default_factory=deque)  # (t_s, mg)
     _dose_sum: float = 0.0
+    dose_limited: bool = False
 
     def lease_valid(self, now_s: float) -> bool:
         return bool(self.lease_holder) and now_s - self.lease_renewed_s <= self.cfg.lease_s
@@ -57,11 +58,17 @@ class CommandGate:
         self.lease_holder = ""
 
     def check(self, *, controller: str, seq: int, action: str, rate_ml_per_h: float, bolus_ml: float,
-              age_s: float, ttl_s: float, now_s: float, step_ok: bool = True) -> Decision:
+              age_s: float, ttl_s: float, now_s: float, step_ok: bool = True,
+              pending_bolus_ml: float = 0.0) -> Decision:
         if action not in ("rate", "bolus", "stop", "release"):
             return Decision(False, f"unknown action {action!r}")
         if self.lease_valid(now_s) and controller != self.lease_holder:
             return Decision(False, f"control lease held by {self.lease_holder}", "command-without-lease")
+        if action == "release" and controller != self.lease_holder:
+            return Decision(False, "only the lease holder can release the lease", "command-without-lease")
+        ttl_s = min(ttl_s, self.cfg.watchdog_s)  # a command may not outlive the watchdog
+        if age_s < -1.0:
+            return Decision(False, f"command stamped {-age_s:.3f} s in the future", "stale-command")
         last = self.last_seq.get(controller)
         if last is not None and seq <= last:
             return Decision(False, f"sequence {seq} not after {last}", "command-out-of-sequence")
@@ -71,10 +78,13 @@ class CommandGate:
         if action == "rate" and rate_ml_per_h > self.drug.max_rate_ml_per_h:
             return Decision(False, f"rate {rate_ml_per_h:.1f} mL/h exceeds the drug library maximum "
                                    f"{self.drug.max_rate_ml_per_h:.1f} mL/h", "rate-limit")
-        if action == "bolus" and bolus_ml > self.drug.max_bolus_ml:
-            return Decision(False, f"bolus {bolus_ml:.1f} mL exceeds the drug library maximum "
-                                   f"{self.drug.max_bolus_ml:.1f} mL", "bolus-limit")
-        if action == "bolus" and self._dose_sum + bolus_ml * self.drug.concentration_mg_per_ml > self.drug.max_dose_mg_per_h:
+        if self.dose_limited and (action == "bolus" or (action == "rate" and rate_ml_per_h > 0)):
+            return Decision(False, "maximum dose per hour reached: infusion stopped", "dose-limit")
+        if action == "bolus" and bolus_ml + pending_bolus_ml > self.drug.max_bolus_ml:
+            return Decision(False, f"bolus {bolus_ml:.1f} mL (+{pending_bolus_ml:.1f} mL pending) exceeds the drug "
+                                   f"library maximum {self.drug.max_bolus_ml:.1f} mL", "bolus-limit")
+        conc = self.drug.concentration_mg_per_ml
+        if action == "bolus" and self._dose_sum + (bolus_ml + pending_bolus_ml) * conc > self.drug.max_dose_mg_per_h:
             return Decision(False, "bolus would exceed the maximum dose per hour", "dose-limit")
         self.last_seq[controller] = seq
         if action == "release":
@@ -89,7 +99,12 @@ class CommandGate:
         self._dose_sum += mg
         while self._dose_window and self._dose_window[0][0] <= now_s - 3600.0:
             self._dose_sum -= self._dose_window.popleft()[1]
-        return self._dose_sum < self.drug.max_dose_mg_per_h
+        # sticky until the rolling hour has room again (10 % below the limit)
+        if self._dose_sum >= self.drug.max_dose_mg_per_h:
+            self.dose_limited = True
+        elif self._dose_sum < 0.9 * self.drug.max_dose_mg_per_h:
+            self.dose_limited = False
+        return not self.dose_limited
 
     @property
     def dose_last_hour_mg(self) -> float:

@@ -73,6 +73,8 @@ class PumpNode:
         self.node.serve(keys.pump_history(cfg.room, cfg.dev_id), self._history)
         self.node.await_recorder = cfg.await_recorder
         self.node.announce()
+        with self.node.lock:  # the case clock starts when others can see the pump (announce may wait)
+            self.t0 = time.monotonic()
 
     # -- time -----------------------------------------------------------------------------------
     def now_s(self) -> float:
@@ -213,8 +215,7 @@ class PumpNode:
 
     def run(self) -> None:
         try:
-            self.t0 = time.monotonic()
-            self.node.run_until_stopped(self.tick)
+            self.node.run_until_stopped(self.tick)  # t0 was set before anything was declared
         finally:
             self.node.close()
 

@@ -90,28 +90,30 @@ class CaseRunner:
             (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(k)
             self.cv.notify_all()
 
-    def _on_state(self, s) -> None:
+    @staticmethod
+    def _decoded(sample, msg_type):
+        """The sample's message, or None when it does not validate (the devices log those)."""
         try:
-            m = decode(s.payload.to_bytes(), PatientState, str(s.key_expr))
+            return decode(sample.payload.to_bytes(), msg_type, str(sample.key_expr))
         except MessageError:
-            return
-        self.step = max(self.step, m.step)
-        if m.end_of_case:
-            self.ended.set()
+            return None
+
+    def _on_state(self, s) -> None:
+        m = self._decoded(s, PatientState)
+        if m is not None:
+            self.step = max(self.step, m.step)
+            if m.end_of_case:
+                self.ended.set()
 
     def _on_bis(self, s) -> None:
-        try:
-            m = decode(s.payload.to_bytes(), BisMeasurement, str(s.key_expr))
-        except MessageError:
-            return
-        self.bis[m.step if m.step >= 0 else int(round(m.t_s))] = m.bis
+        m = self._decoded(s, BisMeasurement)
+        if m is not None:
+            self.bis[m.step if m.step >= 0 else int(round(m.t_s))] = m.bis
 
     def _on_pump(self, s) -> None:
-        try:
-            m = decode(s.payload.to_bytes(), PumpStatus, str(s.key_expr))
-        except MessageError:
-            return
-        self.rate[m.step if m.step >= 0 else int(round(m.t_s))] = m.delivered_mg_per_s
+        m = self._decoded(s, PumpStatus)
+        if m is not None:
+            self.rate[m.step if m.step >= 0 else int(round(m.t_s))] = m.delivered_mg_per_s
 
     def wait_alive(self, kind: str, dev: str, timeout_s: float = 60.0) -> None:
         key = keys.alive(self.spec.room, kind, dev)

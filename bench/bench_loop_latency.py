@@ -20,8 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,14 +30,11 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+from conftest import free_port, stop_groups  # noqa: E402  (the tests' process helpers)
+
 ROOM = "benchlat"
 RAW_KEY = "mcps/benchlat/raw/hop"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # -- raw publisher process -------------------------------------------------------------------------
@@ -124,15 +119,7 @@ class Procs:
                 raise RuntimeError(f"{name} exited with {p.returncode}; see {self.tmp / (name + '.log')}")
 
     def stop_all(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGINT)
-        for p in self.procs.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+        stop_groups(self.procs.values())
 
 
 def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp: Path,

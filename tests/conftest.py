@@ -31,6 +31,23 @@ def wait_for(cond, timeout_s: float = 20.0, what: str = "condition", interval_s:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def stop_groups(procs, timeout_s: float = 10.0) -> None:
+    """SIGINT every still-running process group at once, wait, SIGKILL (and reap) stragglers."""
+    procs = list(procs)
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    for p in procs:
+        try:
+            p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
 class Procs:
     """Device processes started with start_new_session=True and stopped with SIGINT to the group."""
 

@@ -121,7 +121,8 @@ def test_cut_links_pump_goes_safe_controller_and_recorder_resume(net, tmp_path):
     hosts.link("rec", False)
     time.sleep(12.0)
     hosts.link("rec", True)
-    wait_for(lambda: _gaps(mcap), what="gap events after the recorder's link came back", timeout_s=90)
+    bis_gap = lambda: [g for g in _gaps(mcap) if "/monitor/monitor1/bis" in g["key"] and g["missing_count"] > 0]  # noqa: E731
+    wait_for(bis_gap, what="the BIS gap event after the recorder's link came back", timeout_s=90)
     procs.stop_all()
     rec = load(mcap)
     st = [json.loads(m.data) for m in rec.of_type("PumpStatus")]

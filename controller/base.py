@@ -6,7 +6,7 @@ drives many patients; the controller process uses N = 1) and is chosen by name.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar, Protocol
+from typing import Callable, ClassVar, NamedTuple, Protocol
 
 import numpy as np
 
@@ -22,10 +22,10 @@ class UnknownController(ControllerError):
         super().__init__(f"unknown controller {name!r}; available: {', '.join(available())}")
 
 
-@dataclass(frozen=True, slots=True)
-class Observation:
+class Observation(NamedTuple):
     """What a controller sees at one sample: t_s, measured BIS, its validity, and the infusion the
-    pump reports as delivered over the previous sample period (average mg/s)."""
+    pump reports as delivered over the previous sample period (average mg/s). (A NamedTuple: built
+    every sample, and immutable at a tenth of a frozen dataclass's construction cost.)"""
 
     t_s: float
     bis: np.ndarray
@@ -33,8 +33,7 @@ class Observation:
     delivered_mg_per_s: np.ndarray
 
 
-@dataclass(frozen=True, slots=True)
-class Command:
+class Command(NamedTuple):
     """A controller's decision: the infusion rate to ask for, and its internal signals for display."""
 
     rate_mg_per_s: np.ndarray

@@ -100,7 +100,7 @@ class ModelBasedController:
     def step(self, obs: Observation) -> Command:
         self.law.advance(obs.delivered_mg_per_s)
         valid = np.asarray(obs.bis_valid, dtype=bool)
-        all_valid = bool(valid.all())
+        all_valid = np.count_nonzero(valid) == valid.size
         if self.e0 is None:
             if not all_valid:
                 return self._hold(obs, "waiting-for-bis")

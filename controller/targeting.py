@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from devices.patient.model import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply, zoh_columns
+from devices.patient.model import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply, zoh_stack
 
 
 @dataclass
@@ -50,15 +50,14 @@ class EffectSiteTargeting:
                 self.g_unit[i, j] = xu[3]
                 p = phi @ p
         self.x = np.zeros((n, 4))
-        self._cols = zoh_columns(self.ad)
-        self._bdt = np.ascontiguousarray(self.bd.T)
+        self._c = zoh_stack(self.ad, self.bd)
         # rate_for evaluates min_j (target / u_j - (G_j / u_j) x): multiplications instead of divisions
         self._w = 1.0 / self.g_unit
-        self._s = tuple(np.ascontiguousarray(self.g_free[:, :, j] / self.g_unit) for j in range(4))
+        self._s = np.ascontiguousarray((self.g_free / self.g_unit[:, :, None]).transpose(2, 0, 1))  # (4, N, h+1)
 
     def advance(self, delivered_mg_per_s: np.ndarray) -> None:
         """Drive the internal model with what the pump delivered over the last period."""
-        self.x = zoh_apply(self._cols, self._bdt, self.x, np.asarray(delivered_mg_per_s, dtype=float))
+        self.x = zoh_apply(self._c, self.x, np.asarray(delivered_mg_per_s, dtype=float))
 
     def replay(self, delivered_mg_per_s: np.ndarray) -> None:
         """Advance the internal model through a delivered-rate history (same rate for every patient)."""
@@ -75,7 +74,7 @@ class EffectSiteTargeting:
 
         Element-wise per patient (see `zoh_apply`); the minimum over the horizon is exact.
         """
-        x = self.x
-        s0, s1, s2, s3 = self._s
-        room = target_ce_ug_per_ml[:, None] * self._w - (s0 * x[:, 0:1] + s1 * x[:, 1:2] + s2 * x[:, 2:3] + s3 * x[:, 3:4])
+        # (((s0 x0 + s1 x1) + s2 x2) + s3 x3): the reduction over the leading axis adds in order
+        free = np.add.reduce(self._s * self.x.T[:, :, None], axis=0)
+        room = target_ce_ug_per_ml[:, None] * self._w - free
         return np.minimum(np.maximum(room.min(axis=1), 0.0), self.max_rate_mg_per_s)

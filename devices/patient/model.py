@@ -161,31 +161,31 @@ class DiscretePK:
         return cls(dt_s, np.stack([m[0] for m in mats]), np.stack([m[1] for m in mats]))
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_cols", zoh_columns(self.ad))
-        object.__setattr__(self, "_bdt", np.ascontiguousarray(self.bd.T))
+        object.__setattr__(self, "_c", zoh_stack(self.ad, self.bd))
 
     def step(self, x: np.ndarray, rate_mg_per_s: np.ndarray) -> np.ndarray:
         """One exact step with the infusion held constant over dt; x (N, 4), rate (N,)."""
-        return zoh_apply(self._cols, self._bdt, x, rate_mg_per_s)
+        return zoh_apply(self._c, x, rate_mg_per_s)
 
 
-def zoh_columns(ad: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The columns Ad[:, :, j] of N matrices, each transposed to a contiguous (4, N) array."""
-    return tuple(np.ascontiguousarray(ad[:, :, j].T) for j in range(ad.shape[2]))
+def zoh_stack(ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
+    """(5, 4, N) contiguous: the columns Ad[:, :, j] of N matrices, each transposed, then Bd transposed."""
+    return np.ascontiguousarray(np.concatenate([ad.transpose(2, 1, 0), bd.T[None]]))
 
 
-def zoh_apply(cols: tuple[np.ndarray, ...], bd_t: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+def zoh_apply(c: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """x' = Ad x + Bd u for N systems, element-wise: (((Ad_0 x_0 + Ad_1 x_1) + Ad_2 x_2) + Ad_3 x_3) + Bd u.
 
-    `cols` from `zoh_columns`, `bd_t` = Bd transposed (4, N); x is (N, 4) and so is the result (a
-    transposed view of a contiguous (4, N) array, which makes the next step's x[:, j] contiguous).
-    A batched matrix product would hand each patient to BLAS, whose kernels may sum in an order
-    that depends on memory layout; element-wise ufuncs round every patient exactly alike, so a
-    patient's numbers do not depend on the batch size N.
+    `c` from `zoh_stack`; x is (N, 4) and so is the result (a transposed view of a contiguous (4, N)
+    array, which makes the next step's x[:, j] contiguous). One product of (5, 4, N) terms and one
+    reduction over the leading axis, which numpy accumulates in order, row after row (not pairwise:
+    pairwise summation applies only along the contiguous axis). A batched matrix product would hand
+    each patient to BLAS, whose kernels may sum in an order that depends on memory layout;
+    element-wise ufuncs round every patient exactly alike, so a patient's numbers do not depend on
+    the batch size N.
     """
-    c0, c1, c2, c3 = cols
-    xt = x.T
-    return (c0 * xt[0] + c1 * xt[1] + c2 * xt[2] + c3 * xt[3] + bd_t * u).T
+    terms = np.concatenate((x.T, u[None]))[:, None, :]  # (5, 1, N): x_0..x_3, u
+    return np.add.reduce(c * terms, axis=0).T
 
 
 def hill_bis(ce_ug_per_ml: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.ndarray, emax: np.ndarray) -> np.ndarray:
@@ -203,9 +203,10 @@ def inverse_hill(bis: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.nd
     """
     num = e0 - bis
     den = emax - e0 + bis
-    ok = (num > 0) & (den > 0)
-    if ok.all():  # fast path; the same numbers as the general expression below
+    low = np.minimum(num, den)
+    if np.count_nonzero(low > 0) == low.size:  # both > 0 everywhere: fast path, same numbers as below
         return np.minimum(ce50 * (num / den) ** (1.0 / gamma), ce_max_ug_per_ml)
+    ok = (num > 0) & (den > 0)
     ratio = np.where(ok, num / np.where(den > 0, den, 1.0), 0.0)
     ce = ce50 * np.where(ok, ratio, 0.0) ** (1.0 / gamma)
     ce = np.where((num > 0) & (den <= 0), ce_max_ug_per_ml, ce)

@@ -104,7 +104,8 @@ class PumpCore:
         return got_ml * self.drug.concentration_mg_per_ml
 
     def _bolus_or_occlusion(self) -> bool:
-        return bool(self.bolus_remaining_ml.any() or self.occluded.any())
+        # count_nonzero: any() without the reduction machinery (a few times faster on small arrays)
+        return bool(np.count_nonzero(self.bolus_remaining_ml) or np.count_nonzero(self.occluded))
 
     @property
     def infused_mg(self) -> np.ndarray:

@@ -42,22 +42,20 @@ HOPS = 4
 
 def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path | None = None) -> dict:
     from mcps import keys
-    from mcps.messages import PatientState, decode
+    from mcps.messages import ControllerState, decode
     from mcps.up import CaseRunner, CaseSpec
     runner = CaseRunner(CaseSpec(room="lockbench", duration_min=duration_min, clock="sim", record=record, out_dir=tmp))
     first: dict[str, int] = {}
     last = [0, 0]
-    ended = threading.Event()
 
-    def on_state(s) -> None:
-        m = decode(s.payload.to_bytes(), PatientState)
+    def on_state(s) -> None:  # the controller's state: published after its command, off the loop's path
+        m = decode(s.payload.to_bytes(), ControllerState)
         first.setdefault("t0", m.stamp_ns)
         if m.step == 1:
             first.setdefault("t1", m.stamp_ns)
-        last[0], last[1] = m.stamp_ns, m.step
-        if m.end_of_case:
-            ended.set()
-    sub = runner.hub.declare_subscriber(keys.any_of("lockbench", "patient", "state"), on_state)
+        if m.step >= last[1]:
+            last[0], last[1] = m.stamp_ns, m.step
+    sub = runner.hub.declare_subscriber(keys.any_of("lockbench", "controller", "state"), on_state)
     spies = []
     t_wall = time.monotonic()
     try:
@@ -70,7 +68,6 @@ def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path |
                     [str(Path(sys.executable).parent / "py-spy"), "record", "--pid", str(c.proc.pid), "-r", "100",
                      "--format", "raw", "-o", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)))
         runner.wait_end(timeout_s=duration_min * 60 / 5 + 120)
-        ended.wait(5)
     finally:
         runner.stop()
         sub.undeclare() if not runner.hub.is_closed() else None

@@ -20,7 +20,7 @@ from controller.base import ControllerSetup, Observation, create
 from devices.patient.model import PatientTraits
 from devices.pump.model import mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
 from mcps import keys
-from mcps.messages import (BisMeasurement, ControllerState, DeliveryHistory, DeviceInfo, OperatorCommand, PumpAnswer,
+from mcps.messages import (BisMeasurement, ControllerState, DeviceInfo, OperatorCommand, PumpAnswer,
                            PumpCommand, PumpStatus, schema_versions)
 from mcps.net import Node, ZenohOptions
 
@@ -110,7 +110,8 @@ class ControllerNode:
         self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_status)
         self.node.subscribe(keys.any_of(cfg.room, "pump", "answer"), PumpAnswer, self._on_answer)
         self.node.subscribe(keys.operator_command(cfg.room, "*"), OperatorCommand, self._on_operator)
-        self.node.subscribe(keys.any_of(cfg.room, "controller", "state"), ControllerState, self._on_peer_state)
+        self.node.subscribe(keys.any_of(cfg.room, "controller", "state"), ControllerState, self._on_peer_state,
+                            remote_only=True)  # its own states would only cost a decode per step
         self.node.await_recorder = cfg.await_recorder
         self.node.announce()
 
@@ -191,7 +192,7 @@ class ControllerNode:
         self.traits = traits_from_record(self.selected["patient"])
         self.ctrl = create(self.algorithm, ControllerSetup((self.traits,), self.cfg.dt_s, self.max_rate), **self.params)
         if self.cfg.clock == "wall":
-            hist = self.node.query(keys.pump_history(self.cfg.room, pump.source), DeliveryHistory, timeout_s=2.0)
+            hist = self.node.query_history(keys.pump_history(self.cfg.room, pump.source), timeout_s=2.0)
             if hist is not None and hist.delivered_mg_per_s:
                 mon = self.selected.get("monitor")
                 e0 = float(mon.detail["baseline_bis"]) if mon is not None and "baseline_bis" in mon.detail else None

@@ -168,13 +168,19 @@ class FaultInjection(Message, tag=_tag("FaultInjection")):
     active: bool
 
 
+# Rates per DeliveryHistory message: at most 24 JSON bytes each, so a chunk stays well under MAX_PAYLOAD_BYTES
+# (Zenoh's low-latency transport does not fragment: every message must fit one 64 KiB batch).
+HISTORY_CHUNK_STEPS = 2000
+
+
 class DeliveryHistory(Message, tag=_tag("DeliveryHistory")):
-    """The pump's delivered infusion, one average rate per step from `first_step` (answers history queries),
-    so a restarted patient or a controller taking over can rebuild its drug state."""
+    """The pump's delivered infusion, one average rate per step from `first_step` (answers history queries,
+    in chunks of at most 2000 steps), so a restarted patient or a controller taking over can rebuild its
+    drug state."""
 
     dt_s: Annotated[float, Meta(gt=0.0, le=3600.0)]
     first_step: Annotated[int, Meta(ge=0)]
-    delivered_mg_per_s: list[RateMgS]
+    delivered_mg_per_s: Annotated[list[RateMgS], Meta(max_length=HISTORY_CHUNK_STEPS)]
     clock: Literal["wall", "sim"] = "wall"
     t_s: TimeS = 0.0
 
@@ -209,7 +215,6 @@ _encoder = msgspec.json.Encoder()
 _any = msgspec.json.Decoder(AnyMessage)
 
 MAX_PAYLOAD_BYTES = 64 * 1024
-HISTORY_MAX_BYTES = 16 * 1024 * 1024
 
 
 def schema_name(t: type[Message]) -> str:
@@ -222,9 +227,8 @@ def encode(msg: Message) -> bytes:
 
 def decode(payload: bytes, expected: type[Message] | None = None, key: str = "?") -> Message:
     """Decode and validate; raises MessageError naming the key and the reason."""
-    limit = HISTORY_MAX_BYTES if expected is DeliveryHistory else MAX_PAYLOAD_BYTES
-    if len(payload) > limit:
-        raise MessageError(key, f"payload of {len(payload)} bytes exceeds {limit}")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError(key, f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     try:
         msg = _any.decode(payload)  # the union needs the schema tag: no message without its version
     except (msgspec.ValidationError, msgspec.DecodeError) as e:
@@ -232,6 +236,31 @@ def decode(payload: bytes, expected: type[Message] | None = None, key: str = "?"
     if expected is not None and type(msg) is not expected:
         raise MessageError(key, f"expected {schema_name(expected)}, got {schema_name(type(msg))}")
     return msg
+
+
+def history_chunks(source: str, dt_s: float, delivered_mg_per_s: list[float], clock: str, t_s: float,
+                   stamp_ns: int) -> list[DeliveryHistory]:
+    """A delivery history as the replies of one history query: consecutive chunks (at least one)."""
+    n = HISTORY_CHUNK_STEPS
+    return [DeliveryHistory(source=source, seq=i // n, stamp_ns=stamp_ns, dt_s=dt_s, first_step=i,
+                            delivered_mg_per_s=delivered_mg_per_s[i:i + n], clock=clock, t_s=t_s)
+            for i in range(0, max(len(delivered_mg_per_s), 1), n)]
+
+
+def join_history(chunks: list[DeliveryHistory]) -> DeliveryHistory | None:
+    """The whole history from the replies to one query: the chunks of the first replying pump, in step
+    order; None when there are none, or when they do not cover steps 0.. without a gap or overlap."""
+    if not chunks:
+        return None
+    mine = sorted((c for c in chunks if c.source == chunks[0].source), key=lambda c: c.first_step)
+    rates: list[float] = []
+    for c in mine:
+        if c.first_step != len(rates) or c.dt_s != mine[0].dt_s:
+            return None
+        rates.extend(c.delivered_mg_per_s)
+    last = mine[-1]
+    return DeliveryHistory(source=last.source, seq=0, stamp_ns=last.stamp_ns, dt_s=last.dt_s, first_step=0,
+                           delivered_mg_per_s=rates, clock=last.clock, t_s=last.t_s)
 
 
 def json_schema(t: type[Message]) -> dict:

@@ -19,7 +19,8 @@ from typing import Callable
 import zenoh
 
 from mcps import __version__, keys
-from mcps.messages import Alarm, DeviceInfo, Message, MessageError, decode, encode, schema_versions
+from mcps.messages import (Alarm, DeliveryHistory, DeviceInfo, Message, MessageError, decode, encode, join_history,
+                           schema_versions)
 
 log = logging.getLogger("mcps")
 
@@ -76,7 +77,20 @@ def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -
             conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast))
             conf.insert_json5("scouting/delay", "0")
             conf.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}")
+            # Zenoh's low-latency unicast transport: a put is written to the link from the caller's thread,
+            # with no batching queue in between. It needs QoS off and does not fragment, hence every message
+            # <= 64 KiB (MAX_PAYLOAD_BYTES; histories travel in chunks). A peer or router configured without
+            # it negotiates the ordinary transport with us.
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
         listen = listen_override if listen_override is not None else list(opts.listen)
+        if not opts.config_file and listen:
+            # Of two listening peers only the one with the greater id dials the other: with the low-latency
+            # transport, two peers dialling each other at once sometimes end up with a link that carries
+            # nothing (seen here: 1 start in 6 of a 5-process mesh never closed the loop; 0 in 40 with
+            # this). A peer that does not listen (e.g. `mcps cmd`) cannot be dialled, so it dials everyone.
+            conf.insert_json5("scouting/gossip/autoconnect_strategy",
+                              '{peer: {to_router: "always", to_peer: "greater-zid"}}')
         if listen or not opts.config_file:
             conf.insert_json5("listen/endpoints", json.dumps(listen))
         if opts.connect:
@@ -206,8 +220,11 @@ class Node:
                          acknowledged=True, **a)
 
     # -- subscribing ----------------------------------------------------------------------------
-    def subscribe(self, key_expr: str, msg_type: type[Message], handler: Callable[[str, Message], None]) -> None:
-        """Decode and validate every sample; a bad one is logged with its key and reason, never handled."""
+    def subscribe(self, key_expr: str, msg_type: type[Message], handler: Callable[[str, Message], None],
+                  remote_only: bool = False) -> None:
+        """Decode and validate every sample; a bad one is logged with its key and reason, never handled.
+
+        `remote_only`: not this session's own publications (e.g. a controller watching its peers' states)."""
         def cb(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             try:
@@ -224,7 +241,8 @@ class Node:
                 except Exception:  # a handler bug must not kill the zenoh callback thread silently
                     log.exception("handler failed on %s", key)
                     self.stop.set()
-        self._subs.append(self.session.declare_subscriber(key_expr, cb))
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._subs.append(self.session.declare_subscriber(key_expr, cb, allowed_origin=origin))
 
     def watch_presence(self, key_expr: str, handler: Callable[[str, bool], None]) -> None:
         """handler(key, alive) for every liveliness token matching key_expr (existing ones too)."""
@@ -241,26 +259,43 @@ class Node:
                     self.stop.set()
         self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
 
-    def serve(self, key: str, make_reply: Callable[[], Message]) -> None:
-        """A queryable answering with a freshly built message (taken under the node's lock)."""
+    def serve(self, key: str, make_reply: Callable[[], Message | list[Message]]) -> None:
+        """A queryable answering with a freshly built message, or several (taken under the node's lock)."""
         def cb(query: zenoh.Query) -> None:
             try:
                 with self.lock:
-                    msg = make_reply()
-                query.reply(query.key_expr, encode(msg))
+                    msgs = make_reply()
+                for msg in msgs if isinstance(msgs, list) else [msgs]:
+                    query.reply(query.key_expr, encode(msg))
             except Exception:  # answer nothing rather than kill the zenoh thread; the asker times out
                 log.exception("queryable %s failed", key)
         self._subs.append(self.session.declare_queryable(key, cb))
 
     def query(self, key: str, msg_type: type[Message], timeout_s: float = 2.0) -> Message | None:
         """First valid reply of `msg_type` to a get on `key`, or None."""
+        for m in self._replies(key, msg_type, timeout_s):
+            return m
+        return None
+
+    def query_all(self, key: str, msg_type: type[Message], timeout_s: float = 2.0) -> list[Message]:
+        """Every valid reply of `msg_type` to a get on `key` (e.g. the chunks of a history)."""
+        return list(self._replies(key, msg_type, timeout_s))
+
+    def query_history(self, key: str, timeout_s: float = 2.0) -> DeliveryHistory | None:
+        """A pump's whole delivery history, joined from the chunks it answers with (see `join_history`)."""
+        chunks = self.query_all(key, DeliveryHistory, timeout_s)
+        hist = join_history(chunks)
+        if chunks and hist is None:
+            log.warning("delivery history on %s came with gaps or overlaps: not used", key)
+        return hist
+
+    def _replies(self, key: str, msg_type: type[Message], timeout_s: float):
         for r in self.session.get(key, timeout=timeout_s):
             if r.ok is not None:
                 try:
-                    return decode(r.ok.payload.to_bytes(), msg_type, key)
+                    yield decode(r.ok.payload.to_bytes(), msg_type, key)
                 except MessageError as e:
                     log.warning("%s", e)
-        return None
 
     def query_info(self, room: str, kind: str, dev: str, timeout_s: float = 2.0) -> DeviceInfo | None:
         return self.query(keys.info(room, kind, dev), DeviceInfo, timeout_s)

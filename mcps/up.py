@@ -24,7 +24,7 @@ import zenoh
 
 from mcps import keys
 from mcps.cli import app
-from mcps.messages import BisMeasurement, PatientState, PumpStatus, decode, MessageError
+from mcps.messages import ControllerState, MessageError, decode
 from mcps.net import ZenohOptions, open_session
 
 
@@ -75,13 +75,13 @@ class CaseRunner:
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         self.run_dir = spec.out_dir / f"{stamp}-{spec.room}-p{spec.patient}"
         self.mcap_path = self.run_dir / "session.mcap"
+        # One subscription on the controller's state, which it publishes after its pump command, i.e. off the
+        # loop's path: the progress and (without a recording) the case's series. A subscription here on the
+        # patient's, monitor's or pump's messages would add a destination to the puts the loop waits for.
         self._subs = [
             self.hub.liveliness().declare_subscriber(keys.any_alive(spec.room), self._on_alive, history=True),
-            self.hub.declare_subscriber(keys.any_of(spec.room, "patient", "state"), self._on_state),
+            self.hub.declare_subscriber(keys.any_of(spec.room, "controller", "state"), self._on_controller),
         ]
-        if not spec.record:  # with a recording the metrics come from the file: no extra copies on the loop's path
-            self._subs += [self.hub.declare_subscriber(keys.any_of(spec.room, "monitor", "bis"), self._on_bis),
-                           self.hub.declare_subscriber(keys.any_of(spec.room, "pump", "status"), self._on_pump)]
 
     # -- observation ----------------------------------------------------------------------------
     def _on_alive(self, s) -> None:
@@ -98,22 +98,16 @@ class CaseRunner:
         except MessageError:
             return None
 
-    def _on_state(self, s) -> None:
-        m = self._decoded(s, PatientState)
-        if m is not None:
-            self.step = max(self.step, m.step)
-            if m.end_of_case:
-                self.ended.set()
-
-    def _on_bis(self, s) -> None:
-        m = self._decoded(s, BisMeasurement)
-        if m is not None:
-            self.bis[m.step if m.step >= 0 else int(round(m.t_s))] = m.bis
-
-    def _on_pump(self, s) -> None:
-        m = self._decoded(s, PumpStatus)
-        if m is not None:
-            self.rate[m.step if m.step >= 0 else int(round(m.t_s))] = m.delivered_mg_per_s
+    def _on_controller(self, s) -> None:
+        m = self._decoded(s, ControllerState)
+        if m is None:
+            return
+        k = m.step if m.step >= 0 else int(round(m.t_s))  # wall clock: 1 s samples
+        self.step = max(self.step, k)
+        if not self.spec.record:  # with a recording the series come from the file
+            self.bis[k] = m.input_bis
+            if k >= 1:
+                self.rate[k - 1] = m.input_delivered_mg_per_s  # what the pump delivered over the period before k
 
     def wait_alive(self, kind: str, dev: str, timeout_s: float = 60.0) -> None:
         key = keys.alive(self.spec.room, kind, dev)
@@ -181,10 +175,11 @@ class CaseRunner:
             if deadline is not None and time.monotonic() > deadline:
                 raise RuntimeError("case did not finish in time")
             time.sleep(0.1)
-        if progress is not None:
-            progress(self.step, total)
         if patient.proc.returncode != 0:
             raise RuntimeError(f"patient exited with code {patient.proc.returncode}")
+        self.ended.set()  # the case is over: the others may now stop as they like
+        if progress is not None:
+            progress(total, total)
 
     def stop(self, timeout_s: float = 10.0) -> list[int]:
         """SIGINT every child (recorder last, so it sees the others leave), then wait; SIGKILL stragglers."""

@@ -28,6 +28,7 @@ from collections import Counter
 from pathlib import Path
 
 import msgspec
+import zenoh
 import msgspec.inspect as mi
 import pytest
 from hypothesis import HealthCheck, Phase, assume, given, note, settings
@@ -35,10 +36,11 @@ from hypothesis import strategies as st
 
 from conftest import free_port, wait_for
 from mcps import keys
-from mcps.messages import (HISTORY_MAX_BYTES, MAX_PAYLOAD_BYTES, MESSAGE_TYPES, BisMeasurement, ControllerState,
+from mcps.messages import (HISTORY_CHUNK_STEPS, MAX_PAYLOAD_BYTES, MESSAGE_TYPES, BisMeasurement, ControllerState,
                            DeliveryHistory, FaultInjection, Message, MessageError, OperatorCommand, PatientState,
-                           PumpAnswer, PumpCommand, PumpStatus, decode, encode, json_schema, schema_name)
-from mcps.net import ZenohOptions, open_session
+                           PumpAnswer, PumpCommand, PumpStatus, decode, encode, history_chunks, join_history,
+                           json_schema, schema_name)
+from mcps.net import ZenohOptions, open_session, zenoh_config
 
 pytestmark = pytest.mark.fuzz
 
@@ -316,9 +318,9 @@ def mutated(draw, types=MESSAGE_TYPES):
     payload = json.dumps(d).encode()
     if token is not None:
         payload = payload.replace(json.dumps(SENTINEL).encode(), token.encode())
-    if kind == "huge-pad":  # valid JSON, too big (except a DeliveryHistory, which may be up to 16 MiB)
+    if kind == "huge-pad":  # valid JSON, too big: no message may exceed 64 KiB
         payload = payload[:-1] + b" " * (MAX_PAYLOAD_BYTES - len(payload) + draw(st.integers(1, 4096))) + b"}"
-        typed, anyt = t is not DeliveryHistory, True
+        typed = anyt = True
     elif kind == "truncate":
         payload = payload[:draw(st.integers(0, len(payload) - 1))]
         typed = anyt = True
@@ -356,14 +358,24 @@ def test_decode_huge_random_payloads_are_refused(n, seed, expected):
     assert try_decode(payload, expected, "k") is None
 
 
-def test_decode_history_size_limit():
-    """A DeliveryHistory may be large (up to 16 MiB), nothing else may exceed 64 KiB."""
-    h = DeliveryHistory(source="p", seq=0, stamp_ns=0, dt_s=1.0, first_step=0, delivered_mg_per_s=[0.125] * 20_000)
-    data = encode(h)
-    assert MAX_PAYLOAD_BYTES < len(data) < HISTORY_MAX_BYTES
-    assert try_decode(data, DeliveryHistory, "h") == h
-    assert try_decode(data, None, "h") is None
-    assert try_decode(b" " * (HISTORY_MAX_BYTES + 1), DeliveryHistory, "h") is None
+def test_history_travels_in_chunks_under_the_payload_limit():
+    """A long delivery history (5 h of 1 s steps, the longest rates JSON can print) is served as chunks that
+    each decode under the 64 KiB limit and join back to the same rates; a chunk too long is refused."""
+    rates = [0.12345678901234567 + 1e-17 * i for i in range(18_000)]  # 19-20 significant digits each
+    chunks = history_chunks("pump1", 1.0, rates, "sim", 18_000.0, 5)
+    assert len(chunks) == 9 and [c.first_step for c in chunks] == list(range(0, 18_000, HISTORY_CHUNK_STEPS))
+    wire = [encode(c) for c in chunks]
+    assert max(len(w) for w in wire) < MAX_PAYLOAD_BYTES
+    back = [try_decode(w, DeliveryHistory, "h") for w in wire]
+    joined = join_history(list(reversed(back)))  # replies may arrive in any order
+    assert joined is not None and joined.delivered_mg_per_s == rates and joined.first_step == 0
+    assert join_history(back[:3] + back[4:]) is None  # a missing chunk: no history rather than a wrong one
+    assert join_history(back + back[:1]) is None  # an overlap, too
+    assert join_history([]) is None
+    assert history_chunks("pump1", 1.0, [], "sim", 0.0, 5)[0].delivered_mg_per_s == []
+    too_long = DeliveryHistory(source="p", seq=0, stamp_ns=0, dt_s=1.0, first_step=0,
+                               delivered_mg_per_s=[0.125] * (HISTORY_CHUNK_STEPS + 1))
+    assert try_decode(encode(too_long), DeliveryHistory, "h") is None
 
 
 @fuzz_settings(400)
@@ -414,7 +426,12 @@ def zenoh_pair():
     port = free_port()
     hub = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
     net = ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), listen=("tcp/127.0.0.1:0",))
-    attacker = open_session(net)
+    # the attacker is not bound by our configuration: Zenoh's ordinary transport, which fragments, so
+    # payloads over 64 KiB reach our low-latency peers (they negotiate the ordinary transport with it)
+    conf = zenoh_config(net)
+    conf.insert_json5("transport/unicast/lowlatency", "false")
+    conf.insert_json5("transport/unicast/qos/enabled", "true")
+    attacker = zenoh.open(conf)
     yield net, hub, attacker
     attacker.close()
     hub.close()

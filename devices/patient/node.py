@@ -15,7 +15,7 @@ import numpy as np
 
 from devices.patient.model import PatientBatch, PatientTraits
 from mcps import keys
-from mcps.messages import DeliveryHistory, PatientState, PumpStatus
+from mcps.messages import PatientState, PumpStatus
 from mcps.net import Node, ZenohOptions
 
 log = logging.getLogger("mcps.patient")
@@ -69,7 +69,7 @@ class PatientNode:
         while time.monotonic() < deadline and not any(
                 r.ok is not None for r in self.node.session.liveliness().get(keys.alive(self.cfg.room, "pump", "*"), timeout=0.5)):
             time.sleep(0.05)
-        hist = self.node.query(keys.pump_history(self.cfg.room, "*"), DeliveryHistory, timeout_s=1.0)
+        hist = self.node.query_history(keys.pump_history(self.cfg.room, "*"), timeout_s=1.0)
         if hist is None or not any(hist.delivered_mg_per_s) or abs(hist.dt_s - self.cfg.dt_s) > 1e-9:
             return  # no case under way (nothing delivered yet)
         for r in hist.delivered_mg_per_s:

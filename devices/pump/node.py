@@ -16,7 +16,7 @@ import numpy as np
 from devices.pump.model import DrugLibraryEntry, PumpCore, ml_per_h_to_mg_per_s
 from devices.pump.safety import CommandGate, SafetyConfig, Watchdog
 from mcps import keys
-from mcps.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus
+from mcps.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, history_chunks
 from mcps.net import Node, ZenohOptions
 
 log = logging.getLogger("mcps.pump")
@@ -83,9 +83,9 @@ class PumpNode:
         return (time.monotonic() - self.t0) * self.cfg.speed
 
     # -- inputs ---------------------------------------------------------------------------------
-    def _history(self) -> DeliveryHistory:
-        return DeliveryHistory(source=self.cfg.dev_id, seq=0, stamp_ns=time.time_ns(), dt_s=self.cfg.dt_s, first_step=0,
-                               delivered_mg_per_s=list(self.history), clock=self.cfg.clock, t_s=self.now_s())
+    def _history(self) -> list[DeliveryHistory]:
+        return history_chunks(self.cfg.dev_id, self.cfg.dt_s, list(self.history), self.cfg.clock, self.now_s(),
+                              time.time_ns())
 
     def _on_controller(self, key: str, alive: bool) -> None:
         dev = keys.parse(key)[2]

@@ -78,9 +78,13 @@ class CaseRunner:
         # One subscription on the controller's state, which it publishes after its pump command, i.e. off the
         # loop's path: the progress and (without a recording) the case's series. A subscription here on the
         # patient's, monitor's or pump's messages would add a destination to the puts the loop waits for.
+        # Its samples wait in a ring in Zenoh (no Python callback per step competing with the devices for
+        # the CPU) and are drained every 0.1 s by wait_end; a ring never blocks the network when full.
+        self._states = self.hub.declare_subscriber(keys.any_of(spec.room, "controller", "state"),
+                                                   zenoh.handlers.RingChannel(1 << 16))
         self._subs = [
             self.hub.liveliness().declare_subscriber(keys.any_alive(spec.room), self._on_alive, history=True),
-            self.hub.declare_subscriber(keys.any_of(spec.room, "controller", "state"), self._on_controller),
+            self._states,
         ]
 
     # -- observation ----------------------------------------------------------------------------
@@ -97,6 +101,11 @@ class CaseRunner:
             return decode(sample.payload.to_bytes(), msg_type, str(sample.key_expr))
         except MessageError:
             return None
+
+    def drain(self) -> None:
+        """Take in the controller states received so far."""
+        while (s := self._states.try_recv()) is not None:
+            self._on_controller(s)
 
     def _on_controller(self, s) -> None:
         m = self._decoded(s, ControllerState)
@@ -170,6 +179,7 @@ class CaseRunner:
         patient = next(c for c in self.children if c.name == "patient")
         while patient.proc.poll() is None:
             self._check_children()
+            self.drain()
             if progress is not None:
                 progress(self.step, total)
             if deadline is not None and time.monotonic() > deadline:
@@ -200,6 +210,8 @@ class CaseRunner:
                     c.proc.wait()
                 codes.append(c.proc.returncode)
         try:
+            if not self.hub.is_closed():
+                self.drain()  # the last states, before the session (and its ring) goes
             self.hub.close()
         except Exception:  # noqa: BLE001 - closing twice
             pass
@@ -215,6 +227,8 @@ class CaseRunner:
                 return t, bis, rate
             except RecordingError:
                 return np.zeros(0), np.zeros(0), np.zeros(0)
+        if not self.hub.is_closed():
+            self.drain()
         steps = sorted(k for k in self.bis if k in self.rate)
         return (np.array(steps, dtype=float), np.array([self.bis[k] for k in steps]),
                 np.array([self.rate[k] for k in steps]))

@@ -3,22 +3,22 @@
     .venv/bin/python bench/bench_lockstep.py [--repeat 3] [--duration-min 120] [--record] [--profile DIR]
 
 Networked: `CaseRunner(CaseSpec(duration_min=120, clock="sim", record=False))` (what `mcps up
---no-record` runs): patient, monitor, pump and controller each their own process. Timed from the
-patient's first PatientState to its last (end_of_case), by the states' own stamp_ns as seen by a
-subscriber on the runner's hub session; also from step 1 (the first step the closed loop advanced,
-i.e. without the controller's device discovery). In-process: `mcps.sim.run_case(CaseConfig(
-patient_ids=(13,), duration_s=7200))`. Prints medians of both, the speed-up over real time
-(target >= 1000x, i.e. < 7.2 s for 2 h) and the Zenoh hops per simulated step.
+--no-record` runs): patient, monitor, pump and controller each their own process, Zenoh peers on
+loopback with the low-latency transport (mcps/net.py). Timed from the controller's first
+ControllerState to its last, by the states' own stamp_ns, read after the run from a Zenoh ring on
+the runner's hub session (no Python callback here during the case); also from step 1 (the first step
+the closed loop advanced, i.e. without the controller's device discovery). In-process:
+`mcps.sim.run_case(CaseConfig(patient_ids=(13,), duration_s=7200))`. Prints medians of both, the
+speed-up over real time (target >= 1000x, i.e. < 7.2 s for 2 h) and the Zenoh hops per simulated step.
 
 Hops per step, from the code (devices/*/node.py, controller/node.py), on the critical path:
   1 patient  PatientState(k)   -> monitor     (MonitorNode._on_state measures, publishes BIS)
   2 monitor  BisMeasurement(k) -> controller  (ControllerNode._on_bis -> _run_sim -> _control)
-  3 controller PumpCommand(k)  -> pump        (PumpNode._on_command: answer, then _deliver)
+  3 controller PumpCommand(k)  -> pump        (PumpNode._on_command: _deliver, then answer)
   4 pump     PumpStatus(k)     -> patient     (PatientNode._on_pump -> _advance_sim: step k+1)
 Off the critical path the same step also sends PumpAnswer(k) -> controller, PumpStatus(k) ->
-controller (needed by step k+1's _control, races hop 4), ControllerState(k) (no subscriber without
-a recorder) and, to the runner's hub, PatientState, BIS and PumpStatus: 6 puts and 9 deliveries
-per step (12 with a recorder, which also takes every put).
+controller (needed by step k+1's _control, races hop 4) and ControllerState(k) -> the runner's hub:
+6 puts and 7 deliveries per step (more with a recorder, which also takes every put).
 
 --profile DIR attaches py-spy (pip install py-spy) to each device process during one extra run
 and prints where each spends its samples (self time by function and by file).

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from devices.patient.model import zoh
+from mcps.jit import kernel
 
 
 def lowpass2_coefficients(time_constant_s: float, dt_s: float) -> tuple[float, float, float, float, float]:
@@ -69,11 +70,22 @@ class SecondOrderLowPass:
         self.x2 = np.array(value, dtype=float)
 
     def step(self, u: np.ndarray) -> np.ndarray:
-        """Output at this sample, then advance the state with input u held over dt."""
+        """Output at this sample, then advance the state with input u (N,) held over dt."""
         if self.passthrough:
             return np.asarray(u, dtype=float)
         y = self.x2
-        x1 = self.x1
-        self.x1 = self.a11 * x1 + self.b1 * u
-        self.x2 = self.a21 * x1 + self.a22 * y + self.b2 * u
+        self.x1, self.x2 = _lowpass2_step(self.a11, self.a21, self.a22, self.b1, self.b2, self.x1, y,
+                                          np.asarray(u, dtype=float))
         return y
+
+
+@kernel
+def _lowpass2_step(a11, a21, a22, b1, b2, x1, x2, u):
+    """x1' = a11 x1 + b1 u, x2' = (a21 x1 + a22 x2) + b2 u per channel (new arrays)."""
+    n = x1.shape[0]
+    n1 = np.empty(n)
+    n2 = np.empty(n)
+    for i in range(n):
+        n1[i] = a11[i] * x1[i] + b1[i] * u[i]
+        n2[i] = a21[i] * x1[i] + a22[i] * x2[i] + b2[i] * u[i]
+    return n1, n2

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from devices.patient.model import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply, zoh_stack
+from mcps.jit import kernel
 
 
 @dataclass
@@ -72,9 +73,23 @@ class EffectSiteTargeting:
     def rate_for(self, target_ce_ug_per_ml: np.ndarray) -> np.ndarray:
         """Largest rate (mg/s) whose predicted Ce peak does not exceed the target.
 
-        Element-wise per patient (see `zoh_apply`); the minimum over the horizon is exact.
+        Element-wise per patient (a compiled loop, see `mcps.jit`); the minimum over the horizon is exact.
         """
-        # (((s0 x0 + s1 x1) + s2 x2) + s3 x3): the reduction over the leading axis adds in order
-        free = np.add.reduce(self._s * self.x.T[:, :, None], axis=0)
-        room = target_ce_ug_per_ml[:, None] * self._w - free
-        return np.minimum(np.maximum(room.min(axis=1), 0.0), self.max_rate_mg_per_s)
+        return _largest_rate(self._s, self._w, self.x, np.asarray(target_ce_ug_per_ml, dtype=float),
+                             self.max_rate_mg_per_s)
+
+
+@kernel
+def _largest_rate(s, w, x, target, max_rate):
+    """min over the horizon j of (target / u_j - (G_j / u_j) x), clamped to [0, max_rate], per patient;
+    the free response summed as (((s0 x0 + s1 x1) + s2 x2) + s3 x3)."""
+    n, h = w.shape
+    out = np.empty(n)
+    for i in range(n):
+        t, x0, x1, x2, x3 = target[i], x[i, 0], x[i, 1], x[i, 2], x[i, 3]
+        best = np.inf
+        for j in range(h):
+            free = s[0, i, j] * x0 + s[1, i, j] * x1 + s[2, i, j] * x2 + s[3, i, j] * x3
+            best = np.minimum(best, t * w[i, j] - free)
+        out[i] = np.minimum(np.maximum(best, 0.0), max_rate)
+    return out

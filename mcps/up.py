@@ -68,7 +68,8 @@ class CaseRunner:
         self.children: list[Child] = []
         self.alive: set[str] = set()
         self.cv = threading.Condition()
-        self.step = 0
+        self._step = 0
+        self._drain_lock = threading.Lock()
         self.bis: dict[int, float] = {}
         self.rate: dict[int, float] = {}
         self.ended = threading.Event()
@@ -104,15 +105,23 @@ class CaseRunner:
 
     def drain(self) -> None:
         """Take in the controller states received so far."""
-        while (s := self._states.try_recv()) is not None:
-            self._on_controller(s)
+        with self._drain_lock:
+            while (s := self._states.try_recv()) is not None:
+                self._on_controller(s)
+
+    @property
+    def step(self) -> int:
+        """The latest step the controller has reported."""
+        if not self.hub.is_closed():
+            self.drain()
+        return self._step
 
     def _on_controller(self, s) -> None:
         m = self._decoded(s, ControllerState)
         if m is None:
             return
         k = m.step if m.step >= 0 else int(round(m.t_s))  # wall clock: 1 s samples
-        self.step = max(self.step, k)
+        self._step = max(self._step, k)
         if not self.spec.record:  # with a recording the series come from the file
             self.bis[k] = m.input_bis
             if k >= 1:

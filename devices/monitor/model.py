@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from typing import Protocol, Sequence
 
 import numpy as np
-from scipy.signal import lfilter
+from mcps.jit import ufunc
 
 
 class MonitorError(ValueError):
@@ -57,6 +57,8 @@ class BandLimitedNoise:
 
         The recursion runs in scipy's lfilter (b = [g], a = [1, -a]): per sample it computes
         g*w + a*v, the very operations of `next()`, so the results are bit-identical (tested)."""
+        from scipy.signal import lfilter  # here, not at import: scipy.signal costs a device process ~0.6 s
+
         out = np.empty(n)
         i = 0
         while i < n:
@@ -147,9 +149,9 @@ def disturbance_by_name(name: str) -> Disturbance:
         raise MonitorError(f"unknown disturbance {name!r}; choose one of {sorted(table)}") from None
 
 
+@ufunc("float64(float64, float64, float64)")
 def measured_bis(true_bis, disturbance_bis, noise_bis):
-    """The displayed BIS: true BIS + disturbance + noise, clamped to the monitor's 0-100 range."""
-    # minimum(maximum(.)) is np.clip's result without its Python-level overhead
+    """The displayed BIS: true BIS + disturbance + noise, clamped to the monitor's 0-100 range (a ufunc)."""
     return np.minimum(np.maximum(true_bis + disturbance_bis + noise_bis, 0.0), 100.0)
 
 

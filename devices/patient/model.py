@@ -15,6 +15,8 @@ from typing import Literal
 import numpy as np
 from scipy.linalg import expm
 
+from mcps.jit import kernel, ufunc
+
 Sex = Literal["F", "M"]
 
 
@@ -173,26 +175,40 @@ def zoh_stack(ad: np.ndarray, bd: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([ad.transpose(2, 1, 0), bd.T[None]]))
 
 
+@kernel
 def zoh_apply(c: np.ndarray, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """x' = Ad x + Bd u for N systems, element-wise: (((Ad_0 x_0 + Ad_1 x_1) + Ad_2 x_2) + Ad_3 x_3) + Bd u.
+    """x' = Ad x + Bd u for N systems: per row (((Ad_0 x_0 + Ad_1 x_1) + Ad_2 x_2) + Ad_3 x_3) + Bd u.
 
-    `c` from `zoh_stack`; x is (N, 4) and so is the result (a transposed view of a contiguous (4, N)
-    array, which makes the next step's x[:, j] contiguous). One product of (5, 4, N) terms and one
-    reduction over the leading axis, which numpy accumulates in order, row after row (not pairwise:
-    pairwise summation applies only along the contiguous axis). A batched matrix product would hand
-    each patient to BLAS, whose kernels may sum in an order that depends on memory layout;
-    element-wise ufuncs round every patient exactly alike, so a patient's numbers do not depend on
-    the batch size N.
+    `c` from `zoh_stack`; x (N, 4), u (N,), result (N, 4). One compiled loop per patient (see
+    `mcps.jit`): a patient's numbers do not depend on the batch size N, which a batched matrix
+    product handed to BLAS (whose summation order may depend on memory layout) would not promise.
     """
-    terms = np.concatenate((x.T, u[None]))[:, None, :]  # (5, 1, N): x_0..x_3, u
-    return np.add.reduce(c * terms, axis=0).T
+    n = x.shape[0]
+    out = np.empty((n, 4))
+    for i in range(n):
+        x0, x1, x2, x3, ui = x[i, 0], x[i, 1], x[i, 2], x[i, 3], u[i]
+        for r in range(4):
+            out[i, r] = c[0, r, i] * x0 + c[1, r, i] * x1 + c[2, r, i] * x2 + c[3, r, i] * x3 + c[4, r, i] * ui
+    return out
 
 
-def hill_bis(ce_ug_per_ml: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.ndarray, emax: np.ndarray) -> np.ndarray:
-    """Hill curve (seed Eq. 4), BIS clamped to the monitor's 0-100 range (ERRATA: Emax > E0)."""
-    ce = np.maximum(ce_ug_per_ml, 0.0)
-    r = (ce / ce50) ** gamma
-    return np.minimum(np.maximum(e0 - emax * r / (1.0 + r), 0.0), 100.0)  # = np.clip, faster
+@ufunc("float64(float64, float64, float64, float64, float64)")
+def hill_bis(ce_ug_per_ml, ce50, gamma, e0, emax):
+    """Hill curve (seed Eq. 4), BIS clamped to the monitor's 0-100 range (ERRATA: Emax > E0). A ufunc:
+    any shapes broadcast, as hill_bis(ce, ce50, gamma, e0, emax)."""
+    r = (np.maximum(ce_ug_per_ml, 0.0) / ce50) ** gamma
+    return np.minimum(np.maximum(e0 - emax * r / (1.0 + r), 0.0), 100.0)
+
+
+@ufunc("float64(float64, float64, float64, float64, float64, float64)")
+def _inverse_hill(bis, ce50, gamma, e0, emax, ce_max):
+    num = e0 - bis
+    den = emax - e0 + bis
+    if num > 0.0 and den > 0.0:
+        return np.minimum(ce50 * (num / den) ** (1.0 / gamma), ce_max)
+    if num > 0.0:  # at or below E0 - Emax: unreachable, the most the model allows
+        return np.minimum(ce_max, ce_max)
+    return np.minimum(0.0, ce_max)  # at or above E0 (or not a number): no drug
 
 
 def inverse_hill(bis: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.ndarray, emax: np.ndarray,
@@ -200,17 +216,9 @@ def inverse_hill(bis: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.nd
     """Inverse Hill (seed Eq. 5): the effect-site concentration that gives this BIS.
 
     BIS at or above E0 maps to 0; BIS at or below E0 - Emax (unreachable) maps to ce_max.
+    Element-wise over broadcast arguments (a compiled ufunc).
     """
-    num = e0 - bis
-    den = emax - e0 + bis
-    low = np.minimum(num, den)
-    if np.count_nonzero(low > 0) == low.size:  # both > 0 everywhere: fast path, same numbers as below
-        return np.minimum(ce50 * (num / den) ** (1.0 / gamma), ce_max_ug_per_ml)
-    ok = (num > 0) & (den > 0)
-    ratio = np.where(ok, num / np.where(den > 0, den, 1.0), 0.0)
-    ce = ce50 * np.where(ok, ratio, 0.0) ** (1.0 / gamma)
-    ce = np.where((num > 0) & (den <= 0), ce_max_ug_per_ml, ce)
-    return np.minimum(ce, ce_max_ug_per_ml)
+    return _inverse_hill(bis, ce50, gamma, e0, emax, ce_max_ug_per_ml)
 
 
 @dataclass

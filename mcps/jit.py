@@ -1,0 +1,35 @@
+"""Compiled per-element kernels for the device cores (numba), set up the one way they are used.
+
+A core step is a few dozen arithmetic operations per patient; as numpy expressions on small arrays
+each costs a ufunc dispatch (about 0.5 us, several times that when the process has just woken up),
+so the kernels that run every sample are compiled loops or ufuncs instead. The rules that keep a
+patient's numbers independent of how many patients are stepped together (and so the networked
+lockstep equal to the in-process runner, bit for bit):
+- strict IEEE arithmetic: no fastmath, so no reassociation and no fused multiply-add;
+- no vector maths library: with Intel SVML present, numba would call vector `pow` for full
+  lanes and scalar `pow` for the rest, which round differently;
+- one loop body per element, the same for every N.
+Compiled code is cached next to the sources (`cache=True`), so a process loads it in milliseconds
+after the first compilation.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("NUMBA_DISABLE_INTEL_SVML", "1")
+
+from numba import njit as _njit, vectorize as _vectorize  # noqa: E402
+
+
+def kernel(fn):
+    """A compiled loop (numba njit, strict IEEE, cached)."""
+    return _njit(cache=True, fastmath=False, nogil=False)(fn)
+
+
+def ufunc(*signatures: str):
+    """A compiled element-wise numpy ufunc (numba vectorize, strict IEEE, cached): broadcasting and
+    scalars work as for numpy's own ufuncs. The plain numpy ufunc is returned, not numba's dynamic
+    wrapper (whose Python-level call costs more than the kernel): only the given signatures exist."""
+    def wrap(fn):
+        return _vectorize(list(signatures), cache=True, fastmath=False)(fn).ufunc
+    return wrap

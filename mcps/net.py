@@ -7,11 +7,13 @@ own examples for deployments across hosts.
 """
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import signal
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -136,7 +138,13 @@ def install_stop_handlers(stop: threading.Event) -> None:
 @dataclass
 class Node:
     """One device's presence on Zenoh: session, liveliness token, info queryable, numbered publishers,
-    validating subscribers and alarms. Handlers run under one lock, so a node's logic is sequential."""
+    validating subscribers and alarms. Handlers run under one lock, so a node's logic is sequential.
+
+    Sending is not under that lock: a message published by a handler (or a tick) is numbered and queued
+    under it, and put on the network once the handler has returned, in publishing order per key, under
+    that key's own send lock. A slow put (the low-latency transport writes to the link in the caller's
+    thread) then holds up later messages of its own key only, never another handler's logic or keys:
+    the pump's answer to a command does not wait for its periodic status to finish sending."""
 
     kind: str
     dev_id: str
@@ -154,6 +162,10 @@ class Node:
         self.session = open_session(self.net)
         self._seq: dict[str, int] = {}
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._outbox: dict[str, collections.deque] = {}  # per key: encoded messages not yet put, in seq order
+        self._send_locks: dict[str, threading.Lock] = {}
+        self._due: list[str] = []  # keys with queued messages, in the order they were first queued
+        self._handling = threading.local()  # depth of handler/tick calls on this thread
         self._subs: list = []
         self.refused = 0
         self._info_q = self.session.declare_queryable(keys.info(self.room, self.kind, self.dev_id), self._on_info)
@@ -189,17 +201,53 @@ class Node:
 
     # -- publishing -----------------------------------------------------------------------------
     def publish(self, key: str, msg_type: type[Message], **fields) -> Message:
+        """Number, stamp and queue a message; it is put when the current handler returns (at once when
+        not called from one)."""
         with self.lock:
             seq = self._seq.get(key, 0)
             self._seq[key] = seq + 1
             msg = msg_type(source=self.dev_id, seq=seq, stamp_ns=time.time_ns(), **fields)
-            pub = self._pubs.get(key)
-            if pub is None:
-                pub = self._pubs[key] = self.session.declare_publisher(
+            if key not in self._pubs:
+                self._pubs[key] = self.session.declare_publisher(
                     key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK,
                     express=True)
-            pub.put(encode(msg))
-            return msg
+                self._outbox[key] = collections.deque()
+                self._send_locks[key] = threading.Lock()
+            self._outbox[key].append(encode(msg))
+            if key not in self._due:
+                self._due.append(key)
+        if not getattr(self._handling, "depth", 0):
+            self._send()
+        return msg
+
+    def _send(self) -> None:
+        """Put every queued message, key by key in the order the keys were first queued (a handler's
+        first message first), each key's in publishing order under that key's send lock."""
+        while True:
+            with self.lock:
+                if not self._due:
+                    return
+                key = self._due.pop(0)
+            with self._send_locks[key]:
+                q, pub = self._outbox[key], self._pubs[key]
+                while q:
+                    data = q.popleft()
+                    if self.session.is_closed():
+                        return
+                    pub.put(data)
+
+    @contextmanager
+    def handling(self):
+        """Run a handler: under the node's lock, its messages put after it returns."""
+        h = self._handling
+        h.depth = getattr(h, "depth", 0) + 1
+        try:
+            with self.lock:
+                yield
+        finally:
+            h.depth -= 1
+            if not h.depth:
+                self._send()
 
     def raise_alarm(self, alarm_id: str, priority: str, condition: str, text: str, t_s: float,
                     active: bool = True) -> None:
@@ -233,7 +281,7 @@ class Node:
                 self.refused += 1
                 log.warning("%s", e)
                 return
-            with self.lock:
+            with self.handling():
                 if self.stop.is_set():
                     return
                 try:
@@ -247,7 +295,7 @@ class Node:
     def watch_presence(self, key_expr: str, handler: Callable[[str, bool], None]) -> None:
         """handler(key, alive) for every liveliness token matching key_expr (existing ones too)."""
         def cb(sample: zenoh.Sample) -> None:
-            with self.lock:
+            with self.handling():
                 if self.stop.is_set():
                     return
                 try:
@@ -307,7 +355,7 @@ class Node:
         wait = 0.1
         while not self.stop.is_set():
             if tick is not None:
-                with self.lock:
+                with self.handling():
                     w = tick()
                 wait = 0.1 if w is None else max(0.0, w)
             self.stop.wait(wait)
@@ -315,6 +363,8 @@ class Node:
     def close(self) -> None:
         self.stop.set()
         try:
+            if not self.session.is_closed():
+                self._send()  # what handlers queued last (e.g. a final state) still goes out
             self.session.close()
         except zenoh.ZError:  # already closed
             pass

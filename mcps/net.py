@@ -8,6 +8,7 @@ own examples for deployments across hosts.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import logging
 import signal
@@ -44,6 +45,9 @@ class ZenohOptions:
     config_file: str | None = None
     multicast: bool = False
     lease_ms: int | None = None
+    # Zenoh's low-latency transport (see zenoh_config); off for a session that takes bulk traffic rather
+    # than the loop's (the recorder: batching keeps its throughput), its peers then talk to it batched
+    low_latency: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in (None, "peer", "client", "router"):
@@ -83,8 +87,9 @@ def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -
             # with no batching queue in between. It needs QoS off and does not fragment, hence every message
             # <= 64 KiB (MAX_PAYLOAD_BYTES; histories travel in chunks). A peer or router configured without
             # it negotiates the ordinary transport with us.
-            conf.insert_json5("transport/unicast/lowlatency", "true")
-            conf.insert_json5("transport/unicast/qos/enabled", "false")
+            if opts.low_latency:
+                conf.insert_json5("transport/unicast/lowlatency", "true")
+                conf.insert_json5("transport/unicast/qos/enabled", "false")
         listen = listen_override if listen_override is not None else list(opts.listen)
         if not opts.config_file and listen:
             # Of two listening peers only the one with the greater id dials the other: with the low-latency
@@ -123,7 +128,8 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
     try:
         return zenoh.open(zenoh_config(opts, [hub]))
     except zenoh.ZError:
-        opts2 = ZenohOptions(opts.mode, (hub,), ("tcp/127.0.0.1:0",), None, False, opts.lease_ms)
+        opts2 = dataclasses.replace(opts, connect=(hub,), listen=("tcp/127.0.0.1:0",), config_file=None,
+                                    multicast=False)
         return zenoh.open(zenoh_config(opts2))
 
 

@@ -11,6 +11,7 @@ recorder killed with SIGKILL leaves a file whose older messages `mcps recover` r
 from __future__ import annotations
 
 import collections
+import dataclasses
 import io
 import json
 import logging
@@ -232,7 +233,9 @@ class Recorder:
         self._n_messages = 0  # messages since the last drain; added to counts["messages"] per batch
         self.q: collections.deque = collections.deque()
         self.mcap = McapSession(cfg)
-        self.node = Node("recorder", cfg.dev_id, cfg.room if cfg.room != "*" else "all", cfg.net)
+        # the ordinary (batching) transport for the recorder's links: it takes every message of the room
+        net = dataclasses.replace(cfg.net, low_latency=False)
+        self.node = Node("recorder", cfg.dev_id, cfg.room if cfg.room != "*" else "all", net)
         self.next_seq: dict[tuple[str, str], int] = {}
         self.counts = collections.Counter()
         self.pending_info: list[tuple[str, str, str]] = []

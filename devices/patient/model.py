@@ -207,7 +207,7 @@ def _inverse_hill(bis, ce50, gamma, e0, emax, ce_max):
     if num > 0.0 and den > 0.0:
         return np.minimum(ce50 * (num / den) ** (1.0 / gamma), ce_max)
     if num > 0.0:  # at or below E0 - Emax: unreachable, the most the model allows
-        return np.minimum(ce_max, ce_max)
+        return ce_max
     return np.minimum(0.0, ce_max)  # at or above E0 (or not a number): no drug
 
 

@@ -1,6 +1,8 @@
 """Device, controller and operator commands of `mcps` (the networked system)."""
 from __future__ import annotations
 
+import dataclasses
+
 import logging
 import sys
 from typing import Optional
@@ -198,6 +200,9 @@ def router(
     from mcps.net import install_stop_handlers, open_session
     setup_logging(verbose)
     opts = net_options("router", connect, listen or ([] if config else ["tcp/0.0.0.0:7447"]), config)
+    # the ordinary (batching) transport on a router's links: with the low-latency one, a Python router
+    # panicked in Zenoh's routing thread once when a host's link came back after a 12 s cut (netns test)
+    opts = dataclasses.replace(opts, low_latency=False)
     try:
         s = open_session(opts)
     except NetError as e:

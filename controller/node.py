@@ -319,7 +319,9 @@ class ControllerNode:
                           internal_state=[float(v) for v in self.ctrl.export_state()] if self.cfg.clock == "wall" else [])
 
     def _send(self, fields: dict):
-        return self.node.publish(keys.pump_command(self.cfg.room, self.selected["pump"].source), PumpCommand, **fields)
+        # put at once: the pump (and the loop) waits on it, not on the controller's state built after it
+        return self.node.publish(keys.pump_command(self.cfg.room, self.selected["pump"].source), PumpCommand, now=True,
+                                 **fields)
 
     def _on_operator(self, key: str, op: OperatorCommand) -> None:
         """Operator input never stops the loop: a command that cannot be applied is logged and refused."""

@@ -172,6 +172,8 @@ class Node:
         self._send_locks: dict[str, threading.Lock] = {}
         self._due: list[str] = []  # keys with queued messages, in the order they were first queued
         self._handling = threading.local()  # depth of handler/tick calls on this thread
+        self._inflight = 0  # _send calls putting a key's messages right now (close waits for them)
+        self._idle = threading.Condition(self.lock)
         self._subs: list = []
         self.refused = 0
         self._info_q = self.session.declare_queryable(keys.info(self.room, self.kind, self.dev_id), self._on_info)
@@ -206,9 +208,10 @@ class Node:
         query.reply(query.key_expr, encode(self.info()))
 
     # -- publishing -----------------------------------------------------------------------------
-    def publish(self, key: str, msg_type: type[Message], **fields) -> Message:
+    def publish(self, key: str, msg_type: type[Message], now: bool = False, **fields) -> Message:
         """Number, stamp and queue a message; it is put when the current handler returns (at once when
-        not called from one)."""
+        not called from one). `now`: put it (and what was queued before it) at once, still holding the
+        node's lock: for the message the loop waits on, sent before the handler builds the rest."""
         with self.lock:
             seq = self._seq.get(key, 0)
             self._seq[key] = seq + 1
@@ -222,7 +225,7 @@ class Node:
             self._outbox[key].append(encode(msg))
             if key not in self._due:
                 self._due.append(key)
-        if not getattr(self._handling, "depth", 0):
+        if now or not getattr(self._handling, "depth", 0):
             self._send()
         return msg
 
@@ -234,13 +237,23 @@ class Node:
                 if not self._due:
                     return
                 key = self._due.pop(0)
-            with self._send_locks[key]:
-                q, pub = self._outbox[key], self._pubs[key]
-                while q:
-                    data = q.popleft()
-                    if self.session.is_closed():
-                        return
-                    pub.put(data)
+                self._inflight += 1
+            try:
+                with self._send_locks[key]:
+                    q, pub = self._outbox[key], self._pubs[key]
+                    while q:
+                        data = q.popleft()
+                        try:
+                            pub.put(data)
+                        except zenoh.ZError:
+                            if self.session.is_closed():  # closed under us (only after close() timed out)
+                                log.warning("session closed: %d message(s) on %s not sent", len(q) + 1, key)
+                                return
+                            raise
+            finally:
+                with self.lock:
+                    self._inflight -= 1
+                    self._idle.notify_all()
 
     @contextmanager
     def handling(self):
@@ -371,6 +384,8 @@ class Node:
         try:
             if not self.session.is_closed():
                 self._send()  # what handlers queued last (e.g. a final state) still goes out
+                with self._idle:  # and what another thread is putting right now (e.g. the last BIS sample)
+                    self._idle.wait_for(lambda: not self._inflight and not self._due, timeout=2.0)
             self.session.close()
         except zenoh.ZError:  # already closed
             pass

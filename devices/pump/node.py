@@ -203,7 +203,7 @@ class PumpNode:
             bolus_remaining_ml=float(self.core.bolus_remaining_ml[0]),
             lease_holder=self.gate.lease_holder if self.gate.lease_valid(now) else "", alarms=sorted(self.active_alarms))
         self.k += 1
-        self.node.publish(self.status_key, PumpStatus, **self.last_status)
+        self.node.publish(self.status_key, PumpStatus, now=True, **self.last_status)  # the patient waits on it
 
     def tick(self) -> float:
         if self.cfg.clock == "sim":

@@ -4,21 +4,22 @@
 
 Networked: `CaseRunner(CaseSpec(duration_min=120, clock="sim", record=False))` (what `mcps up
 --no-record` runs): patient, monitor, pump and controller each their own process, Zenoh peers on
-loopback with the low-latency transport (mcps/net.py). Timed from the controller's first
-ControllerState to its last, by the states' own stamp_ns, read after the run from a Zenoh ring on
-the runner's hub session (no Python callback here during the case); also from step 1 (the first step
-the closed loop advanced, i.e. without the controller's device discovery). In-process:
-`mcps.sim.run_case(CaseConfig(patient_ids=(13,), duration_s=7200))`. Prints medians of both, the
-speed-up over real time (target >= 1000x, i.e. < 7.2 s for 2 h) and the Zenoh hops per simulated step.
+loopback with the low-latency transport (mcps/net.py), run twice per repeat: with mcps up's default
+placement (the four loop processes on one CPU, `--loop-cpus auto`) and with placement left to the OS
+(`--loop-cpus none`). Timed from the controller's first decision to its last, by the stamps of those
+ControllerStates, which the runner reads from the controller's history after the case (nothing
+watches the case step by step). In-process: `mcps.sim.run_case(CaseConfig(patient_ids=(13,),
+duration_s=7200))`. Prints medians, the speed-up over real time (target >= 1000x, i.e. < 7.2 s for
+2 h) and the Zenoh hops per simulated step.
 
 Hops per step, from the code (devices/*/node.py, controller/node.py), on the critical path:
   1 patient  PatientState(k)   -> monitor     (MonitorNode._on_state measures, publishes BIS)
   2 monitor  BisMeasurement(k) -> controller  (ControllerNode._on_bis -> _run_sim -> _control)
   3 controller PumpCommand(k)  -> pump        (PumpNode._on_command: _deliver, then answer)
   4 pump     PumpStatus(k)     -> patient     (PatientNode._on_pump -> _advance_sim: step k+1)
-Off the critical path the same step also sends PumpAnswer(k) -> controller, PumpStatus(k) ->
-controller (needed by step k+1's _control, races hop 4) and ControllerState(k) -> the runner's hub:
-6 puts and 7 deliveries per step (more with a recorder, which also takes every put).
+Off the critical path the same step also sends PumpAnswer(k) -> controller and PumpStatus(k) ->
+controller (needed by step k+1's _control, races hop 4): 5 puts and 6 deliveries per step (more with
+a recorder, which also takes every put; ControllerState(k) then goes to it too).
 
 --profile DIR attaches py-spy (pip install py-spy) to each device process during one extra run
 and prints where each spends its samples (self time by function and by file).
@@ -32,7 +33,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -40,22 +40,11 @@ REPO = Path(__file__).resolve().parents[1]
 HOPS = 4
 
 
-def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path | None = None) -> dict:
-    from mcps import keys
-    from mcps.messages import ControllerState, decode
+def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path | None = None,
+                   cpus: str = "auto") -> dict:
     from mcps.up import CaseRunner, CaseSpec
-    runner = CaseRunner(CaseSpec(room="lockbench", duration_min=duration_min, clock="sim", record=record, out_dir=tmp))
-    first: dict[str, int] = {}
-    last = [0, 0]
-
-    def on_state(s) -> None:  # the controller's state: published after its command, off the loop's path
-        m = decode(s.payload.to_bytes(), ControllerState)
-        first.setdefault("t0", m.stamp_ns)
-        if m.step == 1:
-            first.setdefault("t1", m.stamp_ns)
-        if m.step >= last[1]:
-            last[0], last[1] = m.stamp_ns, m.step
-    sub = runner.hub.declare_subscriber(keys.any_of("lockbench", "controller", "state"), on_state)
+    runner = CaseRunner(CaseSpec(room="lockbench", duration_min=duration_min, clock="sim", record=record, out_dir=tmp,
+                                 cpus=cpus))
     spies = []
     t_wall = time.monotonic()
     try:
@@ -68,17 +57,17 @@ def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path |
                     [str(Path(sys.executable).parent / "py-spy"), "record", "--pid", str(c.proc.pid), "-r", "100",
                      "--format", "raw", "-o", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)))
         runner.wait_end(timeout_s=duration_min * 60 / 5 + 120)
+        hist = runner.history if not record else runner.fetch_history()
     finally:
         runner.stop()
-        sub.undeclare() if not runner.hub.is_closed() else None
         for _, _, p in spies:
             p.wait(30)
     t_wall = time.monotonic() - t_wall
     steps = int(round(duration_min * 60))
-    if last[1] != steps:
-        raise RuntimeError(f"case ended at step {last[1]}, expected {steps}")
-    res = dict(first_to_last_s=(last[0] - first["t0"]) / 1e9, step1_to_last_s=(last[0] - first["t1"]) / 1e9,
-               total_wall_s=t_wall, steps=steps)
+    if hist is None or not hist.step or hist.step[-1] != steps:
+        raise RuntimeError(f"case ended at step {hist.step[-1] if hist and hist.step else None}, expected {steps}")
+    # the controller's first and last decisions, by its own clock (the stamps of those ControllerStates)
+    res = dict(first_to_last_s=(hist.last_stamp_ns - hist.first_stamp_ns) / 1e9, total_wall_s=t_wall, steps=steps)
     if spies:
         res["profile"] = {name: str(out) for name, out, _ in spies}
     return res
@@ -121,32 +110,36 @@ def main() -> None:
     dur_s = a.duration_min * 60
     print(f"lockstep {a.duration_min:g}-minute case (patient 13, model-based), {a.repeat} runs each; "
           f"networked {'with' if a.record else 'without'} recorder; logs in {tmp}")
-    net, inproc = [], []
+    placements = {"auto": "loop on one CPU (mcps up's default)", "none": "placement left to the OS"}
+    net: dict[str, list[dict]] = {p: [] for p in placements}
+    inproc = []
     for r in range(a.repeat):
         inproc.append(inprocess_once(dur_s))
-        n = networked_once(a.duration_min, a.record, tmp)
-        net.append(n)
-        print(f"  run {r + 1}: networked {n['first_to_last_s']:.2f} s first->last state "
-              f"({n['step1_to_last_s']:.2f} s from step 1; {n['total_wall_s']:.1f} s with start-up and stop) | "
-              f"in-process {inproc[-1]:.3f} s")
+        line = [f"  run {r + 1}:"]
+        for p in placements:
+            n = networked_once(a.duration_min, a.record, tmp, cpus=p)
+            net[p].append(n)
+            line.append(f"{p} {n['first_to_last_s']:.2f} s ({n['total_wall_s']:.1f} s with start-up and stop) |")
+        print(" ".join(line), f"in-process {inproc[-1]:.3f} s")
     med = statistics.median
-    f2l = med(n["first_to_last_s"] for n in net)
-    s2l = med(n["step1_to_last_s"] for n in net)
-    tot = med(n["total_wall_s"] for n in net)
     ip = med(inproc)
     steps = int(round(dur_s))
-    print(f"\n{'':40}{'wall s':>9}{'x real time':>13}{'us/step':>10}")
-    print(f"{'networked, first -> last state':40}{f2l:>9.2f}{dur_s / f2l:>13.0f}{f2l / steps * 1e6:>10.0f}")
-    print(f"{'networked, step 1 -> last state':40}{s2l:>9.2f}{dur_s / s2l:>13.0f}{s2l / steps * 1e6:>10.0f}")
-    print(f"{'networked, whole run incl. start/stop':40}{tot:>9.2f}{dur_s / tot:>13.0f}")
-    print(f"{'in-process run_case':40}{ip:>9.3f}{dur_s / ip:>13.0f}{ip / steps * 1e6:>10.1f}")
-    print(f"networked / in-process = {f2l / ip:.0f}x; target >= 1000x real time (< {dur_s / 1000:.1f} s): "
-          f"{'met' if dur_s / f2l >= 1000 else 'MISSED'}")
-    print(f"Zenoh hops per simulated step on the critical path: {HOPS} (patient->monitor->controller->pump->patient), "
-          f"so {f2l / steps / HOPS * 1e6:.0f} us per hop including each node's work")
-    res = {"networked_first_to_last_s": round(f2l, 3), "networked_step1_to_last_s": round(s2l, 3),
-           "speedup_x_real_time": round(dur_s / f2l), "inprocess_s": round(ip, 4), "hops_per_step": HOPS,
-           "us_per_step": round(f2l / steps * 1e6, 1)}
+    print(f"\n{'':52}{'wall s':>9}{'x real time':>13}{'us/step':>10}")
+    res: dict = {"inprocess_s": round(ip, 4), "hops_per_step": HOPS}
+    for p, label in placements.items():
+        f2l = med(n["first_to_last_s"] for n in net[p])
+        tot = med(n["total_wall_s"] for n in net[p])
+        print(f"{'networked, ' + label:52}{f2l:>9.2f}{dur_s / f2l:>13.0f}{f2l / steps * 1e6:>10.0f}")
+        print(f"{'  whole run incl. start-up and stop':52}{tot:>9.2f}{dur_s / tot:>13.0f}")
+        res[p] = {"first_to_last_s": round(f2l, 3), "speedup_x_real_time": round(dur_s / f2l),
+                  "us_per_step": round(f2l / steps * 1e6, 1), "us_per_hop": round(f2l / steps / HOPS * 1e6, 1)}
+    print(f"{'in-process run_case':52}{ip:>9.3f}{dur_s / ip:>13.0f}{ip / steps * 1e6:>10.1f}")
+    best = res["auto"]["speedup_x_real_time"]
+    print(f"target >= 1000x real time (< {dur_s / 1000:.1f} s) with mcps up's default placement: "
+          f"{'met' if best >= 1000 else 'MISSED'} ({best}x); OS placement {res['none']['speedup_x_real_time']}x")
+    print(f"Zenoh hops per simulated step on the critical path: {HOPS} (patient->monitor->controller->pump->patient): "
+          f"{res['auto']['us_per_hop']:.0f} us per hop on one CPU, {res['none']['us_per_hop']:.0f} us left to the OS, "
+          "each including the node's work")
     if a.profile is not None:
         n = networked_once(a.duration_min, a.record, tmp, a.profile)
         print(f"\nprofiled run (py-spy attached, slower): {n['first_to_last_s']:.2f} s")

@@ -20,8 +20,8 @@ from controller.base import ControllerSetup, Observation, create
 from devices.patient.model import PatientTraits
 from devices.pump.model import mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
 from mcps import keys
-from mcps.messages import (BisMeasurement, ControllerState, DeviceInfo, OperatorCommand, PumpAnswer,
-                           PumpCommand, PumpStatus, schema_versions)
+from mcps.messages import (BisMeasurement, ControllerHistory, ControllerState, DeviceInfo, OperatorCommand, PumpAnswer,
+                           PumpCommand, PumpStatus, controller_history_chunks, schema_versions)
 from mcps.net import Node, ZenohOptions
 
 log = logging.getLogger("mcps.controller")
@@ -105,6 +105,11 @@ class ControllerNode:
         self._reported = ""
         self.pending_ack: dict[int, int] = {}
         self.loop_latency_us = -1
+        # every decision's inputs (t_s, step, BIS, delivered), answered to history queries: the case's series
+        # for a runner that does not record, fetched at the end rather than watched step by step
+        self.taken: list[tuple[float, int, float, float]] = []
+        self.taken_stamps_ns = [0, 0]
+        self.last_state: ControllerState | None = None
         self.node.watch_presence(keys.any_alive(cfg.room), self._on_presence)
         self.node.subscribe(keys.any_of(cfg.room, "monitor", "bis"), BisMeasurement, self._on_bis)
         self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_status)
@@ -112,8 +117,14 @@ class ControllerNode:
         self.node.subscribe(keys.operator_command(cfg.room, "*"), OperatorCommand, self._on_operator)
         self.node.subscribe(keys.any_of(cfg.room, "controller", "state"), ControllerState, self._on_peer_state,
                             remote_only=True)  # its own states would only cost a decode per step
+        self.node.serve(keys.controller_history(cfg.room, cfg.dev_id), self._history)
+        self.node.serve(self.state_key, lambda: [self.last_state] if self.last_state is not None else [])
         self.node.await_recorder = cfg.await_recorder
         self.node.announce()
+
+    def _history(self) -> list[ControllerHistory]:
+        return controller_history_chunks(self.cfg.dev_id, list(self.taken), tuple(self.taken_stamps_ns),
+                                         time.time_ns())
 
     # -- discovery ------------------------------------------------------------------------------
     def _on_presence(self, key: str, alive: bool) -> None:
@@ -253,8 +264,8 @@ class ControllerNode:
         if a.command_source != self.cfg.dev_id:
             return
         sent = self.pending_ack.pop(a.command_seq, None)
-        if sent is not None:
-            self.loop_latency_us = (time.time_ns() - sent) // 1000
+        if sent is not None:  # BIS sample sent by the monitor -> the pump's answer here (before our lock)
+            self.loop_latency_us = (self.node.received_ns - sent) // 1000
         if not a.accepted:
             log.warning("pump refused command %d: %s", a.command_seq, a.reason)
 
@@ -310,13 +321,17 @@ class ControllerNode:
             sent = self._send(fields)
             self.pending_ack = {sent.seq: m.stamp_ns}  # the answer to this command closes the loop
         num = lambda a: None if not np.isfinite(a[0]) else float(a[0])  # noqa: E731
-        self.node.publish(self.state_key, ControllerState, t_s=m.t_s, step=m.step, algorithm=self.algorithm,
+        self.taken.append((m.t_s, m.step, m.bis, delivered))
+        self.last_state = self.node.publish(self.state_key, ControllerState, t_s=m.t_s, step=m.step, algorithm=self.algorithm,
                           mode=mode, target_bis=float(getattr(self.ctrl, "target_bis", 50.0)),
                           requested_rate_mg_per_s=rate, target_ce_ug_per_ml=num(cmd.target_ce_ug_per_ml),
                           model_ce_ug_per_ml=num(cmd.model_ce_ug_per_ml), innovation_ug_per_ml=num(cmd.innovation_ug_per_ml),
                           input_bis=m.bis, input_bis_valid=m.valid, input_bis_seq=m.seq, input_delivered_mg_per_s=delivered,
                           loop_latency_us=self.loop_latency_us,
                           internal_state=[float(v) for v in self.ctrl.export_state()] if self.cfg.clock == "wall" else [])
+        if not self.taken_stamps_ns[0]:
+            self.taken_stamps_ns[0] = self.last_state.stamp_ns
+        self.taken_stamps_ns[1] = self.last_state.stamp_ns
 
     def _send(self, fields: dict):
         # put at once: the pump (and the loop) waits on it, not on the controller's state built after it

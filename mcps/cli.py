@@ -1,10 +1,40 @@
 """The `mcps` command line: one program, one subcommand per job."""
 from __future__ import annotations
 
+import os
+from typing import Optional
+
 import typer
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
                   help="anesthesia-mcps: closed-loop propofol anaesthesia on Zenoh, recorded to MCAP, viewed in Rerun.")
+
+
+def parse_cpus(text: str) -> set[int]:
+    """'1', '0,2' or '0-3' -> a set of CPU numbers."""
+    cpus: set[int] = set()
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            cpus.update(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise ValueError(f"--cpus takes CPU numbers such as 1, 0,2 or 0-3, got {text!r}") from None
+    if not cpus or min(cpus) < 0:
+        raise ValueError(f"--cpus takes CPU numbers such as 1, 0,2 or 0-3, got {text!r}")
+    return cpus
+
+
+@app.callback()
+def main(cpus: Optional[str] = typer.Option(
+        None, "--cpus", help="Run this process (all its threads) on these CPUs only, e.g. 1 or 0-1 (Linux).")) -> None:
+    """anesthesia-mcps: closed-loop propofol anaesthesia on Zenoh, recorded to MCAP, viewed in Rerun."""
+    if cpus is None:
+        return
+    try:
+        wanted = parse_cpus(cpus)
+        os.sched_setaffinity(0, wanted)  # before any session opens: Zenoh's threads inherit it
+    except (ValueError, OSError, AttributeError) as e:
+        raise typer.BadParameter(f"cannot run on CPUs {cpus!r}: {e}") from None
 
 
 def _register() -> None:

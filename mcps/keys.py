@@ -91,6 +91,11 @@ def pump_history(room: str, pump: str) -> str:
     return _key(room, "pump", pump, "history")
 
 
+def controller_history(room: str, dev: str) -> str:
+    """Queryable answering what the controller took in at each decision (a case's series without a recording)."""
+    return _key(room, "controller", dev, "history")
+
+
 # Subscriber-side wildcards
 def any_alive(room: str = "*") -> str:
     return f"{PREFIX}/{room if room == '*' else _seg('room', room)}/*/*/alive"

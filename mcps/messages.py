@@ -185,6 +185,26 @@ class DeliveryHistory(Message, tag=_tag("DeliveryHistory")):
     t_s: TimeS = 0.0
 
 
+# Entries per ControllerHistory message: four numbers each (at most ~70 JSON bytes), well under MAX_PAYLOAD_BYTES
+CONTROLLER_HISTORY_CHUNK_STEPS = 500
+
+
+class ControllerHistory(Message, tag=_tag("ControllerHistory")):
+    """What the controller took in at each of its control decisions from entry `first_index` on: the case
+    time and step, the measured BIS and the delivery over the step before (answers history queries, in
+    chunks of at most 500 entries). The series of a case run without a recording, fetched once at the end
+    instead of watched step by step. `first_stamp_ns`/`last_stamp_ns`: when the chunk's first and last
+    decisions were taken."""
+
+    first_index: Annotated[int, Meta(ge=0)]
+    t_s: Annotated[list[TimeS], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
+    step: Annotated[list[Step], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
+    input_bis: Annotated[list[Bis], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
+    input_delivered_mg_per_s: Annotated[list[RateMgS], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
+    first_stamp_ns: StampNs = 0
+    last_stamp_ns: StampNs = 0
+
+
 class RecorderEvent(Message, tag=_tag("RecorderEvent")):
     """What the recorder saw that is not a sample: presence changes, gaps, invalid messages."""
 
@@ -197,10 +217,11 @@ class RecorderEvent(Message, tag=_tag("RecorderEvent")):
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     DeviceInfo, PatientState, BisMeasurement, PumpCommand, PumpAnswer, PumpStatus, ControllerState,
-    Alarm, OperatorCommand, FaultInjection, DeliveryHistory, RecorderEvent,
+    Alarm, OperatorCommand, FaultInjection, DeliveryHistory, ControllerHistory, RecorderEvent,
 )
 AnyMessage = Union[DeviceInfo, PatientState, BisMeasurement, PumpCommand, PumpAnswer, PumpStatus,
-                   ControllerState, Alarm, OperatorCommand, FaultInjection, DeliveryHistory, RecorderEvent]
+                   ControllerState, Alarm, OperatorCommand, FaultInjection, DeliveryHistory, ControllerHistory,
+                   RecorderEvent]
 
 
 class MessageError(ValueError):
@@ -247,20 +268,59 @@ def history_chunks(source: str, dt_s: float, delivered_mg_per_s: list[float], cl
             for i in range(0, max(len(delivered_mg_per_s), 1), n)]
 
 
+def _join(chunks: list, first: str, lists: tuple[str, ...]) -> tuple[object, dict[str, list]] | None:
+    """The chunks of the first replier in order, their lists concatenated: (last chunk, lists); None when
+    there are none, or when they do not cover entries 0.. without a gap or overlap."""
+    if not chunks:
+        return None
+    mine = sorted((c for c in chunks if c.source == chunks[0].source), key=lambda c: getattr(c, first))
+    out: dict[str, list] = {f: [] for f in lists}
+    for c in mine:
+        if getattr(c, first) != len(out[lists[0]]) or any(len(getattr(c, f)) != len(getattr(c, lists[0])) for f in lists):
+            return None
+        for f in lists:
+            out[f].extend(getattr(c, f))
+    return mine, out
+
+
 def join_history(chunks: list[DeliveryHistory]) -> DeliveryHistory | None:
     """The whole history from the replies to one query: the chunks of the first replying pump, in step
     order; None when there are none, or when they do not cover steps 0.. without a gap or overlap."""
-    if not chunks:
+    joined = _join(chunks, "first_step", ("delivered_mg_per_s",))
+    if joined is None or any(c.dt_s != joined[0][0].dt_s for c in joined[0]):
         return None
-    mine = sorted((c for c in chunks if c.source == chunks[0].source), key=lambda c: c.first_step)
-    rates: list[float] = []
-    for c in mine:
-        if c.first_step != len(rates) or c.dt_s != mine[0].dt_s:
-            return None
-        rates.extend(c.delivered_mg_per_s)
-    last = mine[-1]
+    last = joined[0][-1]
     return DeliveryHistory(source=last.source, seq=0, stamp_ns=last.stamp_ns, dt_s=last.dt_s, first_step=0,
-                           delivered_mg_per_s=rates, clock=last.clock, t_s=last.t_s)
+                           delivered_mg_per_s=joined[1]["delivered_mg_per_s"], clock=last.clock, t_s=last.t_s)
+
+
+CONTROLLER_HISTORY_LISTS = ("t_s", "step", "input_bis", "input_delivered_mg_per_s")
+
+
+def controller_history_chunks(source: str, rows: list[tuple[float, int, float, float]],
+                              stamps_ns: tuple[int, int], stamp_ns: int) -> list[ControllerHistory]:
+    """A controller's history as the replies of one query: rows (t_s, step, BIS, delivered) in order, in
+    consecutive chunks (at least one); stamps_ns[i] of the first and last row of the whole history."""
+    n = CONTROLLER_HISTORY_CHUNK_STEPS
+    out = []
+    for i in range(0, max(len(rows), 1), n):
+        part = rows[i:i + n]
+        cols = list(zip(*part)) if part else [(), (), (), ()]
+        out.append(ControllerHistory(
+            source=source, seq=i // n, stamp_ns=stamp_ns, first_index=i,
+            **{f: list(c) for f, c in zip(CONTROLLER_HISTORY_LISTS, cols)},
+            first_stamp_ns=stamps_ns[0], last_stamp_ns=stamps_ns[1]))
+    return out
+
+
+def join_controller_history(chunks: list[ControllerHistory]) -> ControllerHistory | None:
+    """The whole controller history from the replies to one query (see join_history)."""
+    joined = _join(chunks, "first_index", CONTROLLER_HISTORY_LISTS)
+    if joined is None:
+        return None
+    last = joined[0][-1]
+    return ControllerHistory(source=last.source, seq=0, stamp_ns=last.stamp_ns, first_index=0,
+                             first_stamp_ns=last.first_stamp_ns, last_stamp_ns=last.last_stamp_ns, **joined[1])
 
 
 def json_schema(t: type[Message]) -> dict:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import gc
 import json
 import logging
 import signal
@@ -173,6 +174,7 @@ class Node:
         self._due: list[str] = []  # keys with queued messages, in the order they were first queued
         self._handling = threading.local()  # depth of handler/tick calls on this thread
         self._inflight = 0  # _send calls putting a key's messages right now (close waits for them)
+        self._closing = False
         self._idle = threading.Condition(self.lock)
         self._subs: list = []
         self.refused = 0
@@ -197,6 +199,11 @@ class Node:
                 if time.monotonic() > deadline or self.stop.is_set():
                     raise NetError(f"no recorder visible in room {self.room}")
                 time.sleep(0.05)
+        # What was built so far (modules, numba's compiled kernels, the cores) lives as long as the process:
+        # keep it out of the cyclic garbage collector, which otherwise walks it all again and again (seen
+        # here: a fifth of a lockstep monitor's CPU time went to gc). Later garbage is collected as usual.
+        gc.collect()
+        gc.freeze()
         self._token = self.session.liveliness().declare_token(keys.alive(self.room, self.kind, self.dev_id))
 
     def info(self) -> DeviceInfo:
@@ -253,7 +260,8 @@ class Node:
             finally:
                 with self.lock:
                     self._inflight -= 1
-                    self._idle.notify_all()
+                    if self._closing:
+                        self._idle.notify_all()
 
     @contextmanager
     def handling(self):
@@ -266,6 +274,31 @@ class Node:
         finally:
             h.depth -= 1
             if not h.depth:
+                self._send()
+
+    @property
+    def received_ns(self) -> int:
+        """When the message being handled on this thread had arrived and passed validation (wall clock, ns)."""
+        return getattr(self._handling, "received_ns", 0)
+
+    def _handle(self, handler: Callable, *args) -> None:
+        """`handler(*args)` as `handling()` runs it (without a generator: the per-sample path); a failing
+        handler stops the node rather than kill the zenoh callback thread silently."""
+        h = self._handling
+        depth = getattr(h, "depth", 0)
+        h.depth = depth + 1
+        try:
+            with self.lock:
+                if not self.stop.is_set():
+                    handler(*args)
+        except keys.InvalidKey:
+            log.warning("ignoring a foreign key in %s", args[:1])
+        except Exception:
+            log.exception("handler failed on %s", args[:1])
+            self.stop.set()
+        finally:
+            h.depth = depth
+            if not depth:
                 self._send()
 
     def raise_alarm(self, alarm_id: str, priority: str, condition: str, text: str, t_s: float,
@@ -300,30 +333,15 @@ class Node:
                 self.refused += 1
                 log.warning("%s", e)
                 return
-            with self.handling():
-                if self.stop.is_set():
-                    return
-                try:
-                    handler(key, msg)
-                except Exception:  # a handler bug must not kill the zenoh callback thread silently
-                    log.exception("handler failed on %s", key)
-                    self.stop.set()
+            self._handling.received_ns = time.time_ns()  # arrived and valid (the handler may wait for the lock)
+            self._handle(handler, key, msg)
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         self._subs.append(self.session.declare_subscriber(key_expr, cb, allowed_origin=origin))
 
     def watch_presence(self, key_expr: str, handler: Callable[[str, bool], None]) -> None:
         """handler(key, alive) for every liveliness token matching key_expr (existing ones too)."""
         def cb(sample: zenoh.Sample) -> None:
-            with self.handling():
-                if self.stop.is_set():
-                    return
-                try:
-                    handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-                except keys.InvalidKey:
-                    log.warning("ignoring presence of a foreign key %s", sample.key_expr)
-                except Exception:  # a handler bug must not leave the node half-working: stop it
-                    log.exception("presence handler failed on %s", sample.key_expr)
-                    self.stop.set()
+            self._handle(handler, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
         self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
 
     def serve(self, key: str, make_reply: Callable[[], Message | list[Message]]) -> None:
@@ -357,7 +375,9 @@ class Node:
         return hist
 
     def _replies(self, key: str, msg_type: type[Message], timeout_s: float):
-        for r in self.session.get(key, timeout=timeout_s):
+        # no consolidation: Zenoh's default keeps one reply per key, and a history comes as several chunks
+        # on the same key
+        for r in self.session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
             if r.ok is not None:
                 try:
                     yield decode(r.ok.payload.to_bytes(), msg_type, key)
@@ -385,6 +405,7 @@ class Node:
             if not self.session.is_closed():
                 self._send()  # what handlers queued last (e.g. a final state) still goes out
                 with self._idle:  # and what another thread is putting right now (e.g. the last BIS sample)
+                    self._closing = True
                     self._idle.wait_for(lambda: not self._inflight and not self._due, timeout=2.0)
             self.session.close()
         except zenoh.ZError:  # already closed

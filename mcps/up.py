@@ -24,7 +24,7 @@ import zenoh
 
 from mcps import keys
 from mcps.cli import app
-from mcps.messages import ControllerState, MessageError, decode
+from mcps.messages import ControllerHistory, ControllerState, MessageError, decode, join_controller_history
 from mcps.net import ZenohOptions, open_session
 
 
@@ -48,6 +48,32 @@ class CaseSpec:
     record: bool = True
     rerun: bool = False
     extra: dict = field(default_factory=dict)
+    # where the processes run: "auto" puts a lockstep case's four loop processes on one CPU and the
+    # recorder and viewer on the others (see loop_cpus); "none" leaves placement to the OS; else a CPU list
+    cpus: str = "auto"
+
+
+LOOP = ("patient", "monitor", "pump", "controller")
+
+
+def loop_cpus(spec: CaseSpec) -> tuple[str | None, str | None]:
+    """(CPUs of the loop's processes, CPUs of the recorder and viewer), as `mcps --cpus` lists; None: any.
+
+    A lockstep step is a chain (patient -> monitor -> controller -> pump -> patient): one process runs at
+    a time, so the chain loses nothing on one CPU and saves a cross-CPU wake-up per hop, which on these
+    virtual machines costs far more than the hop itself (bench/bench_lockstep.py prints both placements).
+    A wall-clock case is left to the OS, as are machines with one CPU."""
+    if spec.cpus == "none":
+        return None, None
+    if spec.cpus != "auto":
+        return spec.cpus, None
+    try:
+        avail = sorted(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return None, None
+    if spec.clock != "sim" or len(avail) < 2:
+        return None, None
+    return str(avail[-1]), ",".join(map(str, avail[:-1]))
 
 
 @dataclass
@@ -62,6 +88,7 @@ class CaseRunner:
     def __init__(self, spec: CaseSpec, join: tuple[str, ...] = ()) -> None:
         """`join`: endpoints of an existing network to join (several rooms on one network)."""
         self.spec = spec
+        self.cpus = loop_cpus(spec)
         self.port = free_port()
         self.hub = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{self.port}",), connect=tuple(join)))
         self.net_args = ["--connect", f"tcp/127.0.0.1:{self.port}", "--listen", "tcp/127.0.0.1:0"]
@@ -69,23 +96,18 @@ class CaseRunner:
         self.alive: set[str] = set()
         self.cv = threading.Condition()
         self._step = 0
-        self._drain_lock = threading.Lock()
-        self.bis: dict[int, float] = {}
-        self.rate: dict[int, float] = {}
         self.ended = threading.Event()
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         self.run_dir = spec.out_dir / f"{stamp}-{spec.room}-p{spec.patient}"
         self.mcap_path = self.run_dir / "session.mcap"
-        # One subscription on the controller's state, which it publishes after its pump command, i.e. off the
-        # loop's path: the progress and (without a recording) the case's series. A subscription here on the
-        # patient's, monitor's or pump's messages would add a destination to the puts the loop waits for.
-        # Its samples wait in a ring in Zenoh (no Python callback per step competing with the devices for
-        # the CPU) and are drained every 0.1 s by wait_end; a ring never blocks the network when full.
-        self._states = self.hub.declare_subscriber(keys.any_of(spec.room, "controller", "state"),
-                                                   zenoh.handlers.RingChannel(1 << 16))
+        # No subscription here on the loop's messages: each would add a destination to a put the loop waits
+        # for (measured: ~13 % of a lockstep step for the controller's state alone). Progress comes from a
+        # query of the controller's latest state (at most every 0.1 s), and a case without a recording
+        # gets its series from the controller's history, queried once when the patient has ended.
+        self.history = None  # ControllerHistory of the case, once fetched
+        self._last_poll = 0.0
         self._subs = [
             self.hub.liveliness().declare_subscriber(keys.any_alive(spec.room), self._on_alive, history=True),
-            self._states,
         ]
 
     # -- observation ----------------------------------------------------------------------------
@@ -95,37 +117,35 @@ class CaseRunner:
             (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(k)
             self.cv.notify_all()
 
-    @staticmethod
-    def _decoded(sample, msg_type):
-        """The sample's message, or None when it does not validate (the devices log those)."""
-        try:
-            return decode(sample.payload.to_bytes(), msg_type, str(sample.key_expr))
-        except MessageError:
-            return None
+    def _replies(self, key: str, msg_type, timeout_s: float) -> list:
+        """The valid replies of `msg_type` to a get on `key` (the devices log invalid ones)."""
+        out = []
+        for r in self.hub.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):  # see Node._replies
+            if r.ok is not None:
+                try:
+                    out.append(decode(r.ok.payload.to_bytes(), msg_type, str(r.ok.key_expr)))
+                except MessageError:
+                    pass
+        return out
 
-    def drain(self) -> None:
-        """Take in the controller states received so far."""
-        with self._drain_lock:
-            while (s := self._states.try_recv()) is not None:
-                self._on_controller(s)
+    def poll(self) -> None:
+        """Ask the controller for its latest state (progress)."""
+        self._last_poll = time.monotonic()
+        for m in self._replies(keys.controller_state(self.spec.room, "*"), ControllerState, 0.5):
+            self._step = max(self._step, m.step if m.step >= 0 else int(round(m.t_s)))  # wall clock: 1 s samples
 
     @property
     def step(self) -> int:
-        """The latest step the controller has reported."""
-        if not self.hub.is_closed():
-            self.drain()
+        """The latest step the controller has reported (asked at most every 0.1 s)."""
+        if not self.hub.is_closed() and time.monotonic() - self._last_poll >= 0.1:
+            self.poll()
         return self._step
 
-    def _on_controller(self, s) -> None:
-        m = self._decoded(s, ControllerState)
-        if m is None:
-            return
-        k = m.step if m.step >= 0 else int(round(m.t_s))  # wall clock: 1 s samples
-        self._step = max(self._step, k)
-        if not self.spec.record:  # with a recording the series come from the file
-            self.bis[k] = m.input_bis
-            if k >= 1:
-                self.rate[k - 1] = m.input_delivered_mg_per_s  # what the pump delivered over the period before k
+    def fetch_history(self) -> ControllerHistory | None:
+        """The controller's history (every decision's inputs), joined from its chunks; kept in self.history."""
+        chunks = self._replies(keys.controller_history(self.spec.room, "*"), ControllerHistory, 5.0)
+        self.history = join_controller_history(chunks) or self.history
+        return self.history
 
     def wait_alive(self, kind: str, dev: str, timeout_s: float = 60.0) -> None:
         key = keys.alive(self.spec.room, kind, dev)
@@ -148,11 +168,15 @@ class CaseRunner:
     def spawn(self, name: str, args: list[str]) -> Child:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         logf = open(self.run_dir / f"{name}.log", "wb")
-        cmd = [sys.executable, "-m", "mcps", *args, "--room", self.spec.room, *self.net_args]
-        if self.spec.record and name in ("patient", "monitor", "pump", "controller"):
+        cpus = self.cpus[0] if name in LOOP else self.cpus[1]
+        cmd = [sys.executable, "-m", "mcps", *(["--cpus", cpus] if cpus else []), *args, "--room", self.spec.room,
+               *self.net_args]
+        if self.spec.record and name in LOOP:
             cmd.append("--await-recorder")
+        # one thread for numpy's BLAS: its idle workers would only spin on the loop's CPU
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
         p = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                             start_new_session=True, env=env)
         c = Child(name, p)
         self.children.append(c)
         return c
@@ -188,7 +212,6 @@ class CaseRunner:
         patient = next(c for c in self.children if c.name == "patient")
         while patient.proc.poll() is None:
             self._check_children()
-            self.drain()
             if progress is not None:
                 progress(self.step, total)
             if deadline is not None and time.monotonic() > deadline:
@@ -197,6 +220,14 @@ class CaseRunner:
         if patient.proc.returncode != 0:
             raise RuntimeError(f"patient exited with code {patient.proc.returncode}")
         self.ended.set()  # the case is over: the others may now stop as they like
+        if not self.spec.record:  # the series, from the controller, while it still runs
+            until = time.monotonic() + 2.0
+            while True:
+                h = self.fetch_history()
+                last = (h.step[-1] if h.step[-1] >= 0 else int(round(h.t_s[-1]))) if h is not None and h.step else -1
+                if last >= total or time.monotonic() > until:  # its last decision may still be on its way
+                    break
+                time.sleep(0.05)
         if progress is not None:
             progress(total, total)
 
@@ -219,15 +250,13 @@ class CaseRunner:
                     c.proc.wait()
                 codes.append(c.proc.returncode)
         try:
-            if not self.hub.is_closed():
-                self.drain()  # the last states, before the session (and its ring) goes
             self.hub.close()
         except Exception:  # noqa: BLE001 - closing twice
             pass
         return codes
 
     def series(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(t_s, measured BIS, delivered mg/s) of the case: from the recording, else from the subscriptions."""
+        """(t_s, measured BIS, delivered mg/s) of the case: from the recording, else from the controller's history."""
         if self.spec.record and self.mcap_path.exists():
             from recorder.info import case_series
             from recorder.reading import RecordingError, load
@@ -236,11 +265,16 @@ class CaseRunner:
                 return t, bis, rate
             except RecordingError:
                 return np.zeros(0), np.zeros(0), np.zeros(0)
-        if not self.hub.is_closed():
-            self.drain()
-        steps = sorted(k for k in self.bis if k in self.rate)
-        return (np.array(steps, dtype=float), np.array([self.bis[k] for k in steps]),
-                np.array([self.rate[k] for k in steps]))
+        bis: dict[int, float] = {}
+        rate: dict[int, float] = {}
+        h = self.history
+        for t_s, step, b, d in zip(h.t_s, h.step, h.input_bis, h.input_delivered_mg_per_s) if h is not None else ():
+            k = step if step >= 0 else int(round(t_s))  # wall clock: 1 s samples
+            bis[k] = b
+            if k >= 1:
+                rate[k - 1] = d  # what the pump delivered over the period before k
+        steps = sorted(k for k in bis if k in rate)
+        return np.array(steps, dtype=float), np.array([bis[k] for k in steps]), np.array([rate[k] for k in steps])
 
 
 @app.command()
@@ -256,6 +290,9 @@ def up(
     out: Path = typer.Option(Path("runs"), "--out", help="Folder for the session's recording and logs."),
     record: bool = typer.Option(True, "--record/--no-record"),
     rerun_live: bool = typer.Option(False, "--rerun", help="Stream the case to a Rerun viewer while it runs."),
+    loop_cpus_opt: str = typer.Option("auto", "--loop-cpus", help="CPUs of patient, monitor, pump and controller: "
+                                      "auto (lockstep: one CPU, the recorder on the others), none (the OS decides) "
+                                      "or a list such as 1 or 0-1."),
 ) -> None:
     """Run a whole case: patient, monitor, pump, controller and recorder as separate processes."""
     from rich.console import Console
@@ -277,7 +314,14 @@ def up(
         disturbance_by_name(disturbance)
     except MonitorError as e:
         raise typer.BadParameter(str(e)) from None
-    spec = CaseSpec(room, patient, algorithm, duration_min, clock, speed, noise_seed, disturbance, out, record, rerun_live)
+    if loop_cpus_opt not in ("auto", "none"):
+        from mcps.cli import parse_cpus
+        try:
+            parse_cpus(loop_cpus_opt)
+        except ValueError as e:
+            raise typer.BadParameter(str(e)) from None
+    spec = CaseSpec(room, patient, algorithm, duration_min, clock, speed, noise_seed, disturbance, out, record, rerun_live,
+                    cpus=loop_cpus_opt)
     runner = CaseRunner(spec)
     interrupted = False
     try:

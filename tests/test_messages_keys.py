@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import jsonschema
@@ -75,3 +76,21 @@ def test_invalid_segments_are_refused(bad):
         keys.pump_command("or1", bad)
     with pytest.raises(keys.InvalidKey):
         keys.bis(bad, "m")
+
+
+def test_cpu_lists_and_loop_placement():
+    from mcps.cli import parse_cpus
+    from mcps.up import CaseSpec, loop_cpus
+    assert parse_cpus("1") == {1} and parse_cpus("0,2-3") == {0, 2, 3}
+    for bad in ("", "x", "-1", "2-x"):
+        with pytest.raises(ValueError):
+            parse_cpus(bad)
+    cpus = sorted(os.sched_getaffinity(0))
+    sim = loop_cpus(CaseSpec(clock="sim"))
+    if len(cpus) > 1:
+        assert sim == (str(cpus[-1]), ",".join(map(str, cpus[:-1])))  # loop on one CPU, recorder on the rest
+    else:
+        assert sim == (None, None)
+    assert loop_cpus(CaseSpec(clock="wall")) == (None, None)  # wall clock: left to the OS
+    assert loop_cpus(CaseSpec(clock="sim", cpus="none")) == (None, None)
+    assert loop_cpus(CaseSpec(clock="sim", cpus="0")) == ("0", None)

@@ -65,6 +65,41 @@ def test_sim_clock_case_equals_in_process_bit_for_bit(tmp_path, noise_seed):
     assert rate.max() > 0 and bis.min() < 60  # the loop really closed
 
 
+def test_case_without_recording_gets_whole_histories_over_zenoh(tmp_path):
+    """A 40-minute lockstep case without a recorder: its series come from the controller's history and
+    equal the in-process run; the pump's delivery history (2401 steps, two chunks) and the controller's
+    (five chunks) arrive whole over Zenoh (its default consolidation would keep one chunk per key)."""
+    from mcps.net import Node, ZenohOptions
+    minutes = 40.0
+    r = CaseRunner(CaseSpec(room="hist", duration_min=minutes, record=False, out_dir=tmp_path))
+    try:
+        r.start()
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) > 1:  # a lockstep case's loop runs on one CPU (mcps up's default placement)
+            for c in r.children:
+                if c.name in ("monitor", "pump", "controller"):  # up and announced: placed at their start
+                    assert os.sched_getaffinity(c.proc.pid) == {cpus[-1]}, c.name
+        r.wait_end(timeout_s=240)
+        node = Node("operator", "histcheck", "hist", ZenohOptions(connect=(f"tcp/127.0.0.1:{r.port}",)))
+        try:
+            pump = wait_for(lambda: node.query_history(keys.pump_history("hist", "*"), timeout_s=5.0), 10.0)
+        finally:
+            node.close()
+    finally:
+        codes = r.stop()
+    assert all(c == 0 for c in codes), f"exit codes {codes}"
+    steps = int(minutes * 60)
+    assert r.history is not None and r.history.step == list(range(steps + 1))
+    assert r.history.last_stamp_ns > r.history.first_stamp_ns > 0
+    assert len(pump.delivered_mg_per_s) >= steps
+    ref = run_case(CaseConfig(patient_ids=(13,), duration_s=minutes * 60))
+    t, bis, rate = r.series()
+    assert len(t) == steps
+    np.testing.assert_array_equal(rate, pump.delivered_mg_per_s[:steps])
+    np.testing.assert_array_equal(rate, ref.rate_mg_per_s[:steps, 0])
+    np.testing.assert_array_equal(bis, ref.bis_measured[:steps, 0])
+
+
 def test_two_rooms_on_one_network_do_not_cross(tmp_path):
     """Two cases on one Zenoh network: each equals its own in-process run, so nothing crossed."""
     a = CaseRunner(CaseSpec(room="or1", patient=3, duration_min=3.0, out_dir=tmp_path / "a"))

@@ -203,7 +203,8 @@ class PumpNode:
             bolus_remaining_ml=float(self.core.bolus_remaining_ml[0]),
             lease_holder=self.gate.lease_holder if self.gate.lease_valid(now) else "", alarms=sorted(self.active_alarms))
         self.k += 1
-        self.node.publish(self.status_key, PumpStatus, now=True, **self.last_status)  # the patient waits on it
+        # lockstep: put at once, the patient waits on it (wall clock: after the tick, not under the node lock)
+        self.node.publish(self.status_key, PumpStatus, now=self.cfg.clock == "sim", **self.last_status)
 
     def tick(self) -> float:
         if self.cfg.clock == "sim":

@@ -1,19 +1,23 @@
 """Benchmark: whole-loop latency beside the raw one-hop Zenoh latency, at the same message rate, in one run.
 
-    .venv/bin/python bench/bench_loop_latency.py [--rate 100] [--samples 10000] [--raw 5000]
+    .venv/bin/python bench/bench_loop_latency.py [--rate 100] [--samples 10000] [--raw 5000] [--placements auto,none]
 
 Loop: a wall-clock case (`--clock wall`, patient and pump `--speed RATE`, so BIS samples arrive at
 RATE Hz) with monitor, pump, controller and patient each its own process, started like
 tests/conftest.py's Procs (start_new_session, stopped with SIGINT to the group) around a Zenoh
 peer this process listens with. This process subscribes to the controller's ControllerState and
 collects `loop_latency_us`: BIS stamp_ns (monitor send time) -> controller receives it, computes,
-commands the pump -> the pump's PumpAnswer for that command received by the controller, i.e.
-three Zenoh hops plus the work of controller and pump (the value is the previous cycle's).
+commands the pump -> the pump's PumpAnswer for that command arrives at the controller, i.e. three
+Zenoh hops plus the work of controller and pump (the value is the previous cycle's).
 
 Raw hop: a second process publishes a ~200-byte JSON message carrying its time_ns at the same rate
 (RELIABLE, BLOCK, express, as Node.publish), this process records receive time - stamp (one way, same
 host clock). Half the raw samples are taken before the loop and half after, so both see the same
 machine. Prints p50/p99 of each and loop/raw ratios (target: loop within 4x raw at p50 and p99).
+
+Both figures are taken for each placement, the same for both: `auto` (mcps up's default, see
+mcps.up.loop_cpus: the loop's processes on one CPU, and here the raw pair and this process too) and
+`none` (the OS places every process).
 """
 from __future__ import annotations
 
@@ -38,11 +42,14 @@ RAW_KEY = "mcps/benchlat/raw/hop"
 
 
 # -- raw publisher process -------------------------------------------------------------------------
-def run_raw_publisher(port: int, rate: float, count: int) -> None:
+def run_raw_publisher(port: int, rate: float, count: int, cpus: str | None) -> None:
     import msgspec
     import zenoh
 
+    from mcps.cli import parse_cpus
     from mcps.net import ZenohOptions, open_session
+    if cpus:
+        os.sched_setaffinity(0, parse_cpus(cpus))  # before the session: its threads inherit it
     enc = msgspec.json.Encoder()
     session = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)))
     try:
@@ -69,7 +76,7 @@ def run_raw_publisher(port: int, rate: float, count: int) -> None:
         session.close()
 
 
-def raw_hop(session, port: int, rate: float, count: int, tmp: Path) -> np.ndarray:
+def raw_hop(session, port: int, rate: float, count: int, tmp: Path, cpus: str | None) -> np.ndarray:
     import msgspec
     lat: list[int] = []
     done = threading.Event()
@@ -84,7 +91,7 @@ def raw_hop(session, port: int, rate: float, count: int, tmp: Path) -> np.ndarra
     sub = session.declare_subscriber(RAW_KEY, cb)
     try:
         p = subprocess.Popen([sys.executable, __file__, "--role", "raw-pub", "--port", str(port), "--rate", str(rate),
-                              "--raw", str(count)], cwd=REPO, stdout=subprocess.DEVNULL,
+                              "--raw", str(count), *(["--cpus", cpus] if cpus else [])], cwd=REPO, stdout=subprocess.DEVNULL,
                              stderr=open(tmp / "rawpub.log", "ab"), start_new_session=True)
         done.wait(count / rate + 60)
         p.wait(30)
@@ -102,14 +109,14 @@ def raw_hop(session, port: int, rate: float, count: int, tmp: Path) -> np.ndarra
 class Procs:
     """As tests/conftest.py: processes in their own session, stopped with SIGINT to the group."""
 
-    def __init__(self, tmp: Path, hub_port: int) -> None:
-        self.tmp, self.hub_port = tmp, hub_port
+    def __init__(self, tmp: Path, hub_port: int, cpus: str | None) -> None:
+        self.tmp, self.hub_port, self.cpus = tmp, hub_port, cpus
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str, *args: str) -> None:
         log = open(self.tmp / f"{name}.log", "ab")
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "mcps", *args, "--room", ROOM, "--connect", f"tcp/127.0.0.1:{self.hub_port}",
+            [sys.executable, "-m", "mcps", *(["--cpus", self.cpus] if self.cpus else []), *args, "--room", ROOM, "--connect", f"tcp/127.0.0.1:{self.hub_port}",
              "--listen", "tcp/127.0.0.1:0"], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}, cwd=REPO)
 
@@ -123,7 +130,7 @@ class Procs:
 
 
 def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp: Path,
-                 breakdown: bool) -> tuple[np.ndarray, dict]:
+                 breakdown: bool, cpus: str | None) -> tuple[np.ndarray, dict]:
     from mcps import keys
     from mcps.messages import BisMeasurement, ControllerState, PumpAnswer, PumpCommand, decode
     lat: list[int] = []
@@ -157,7 +164,7 @@ def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp
         subs += [session.declare_subscriber(keys.any_of(ROOM, "monitor", "bis"), on_bis),
                  session.declare_subscriber(keys.any_of(ROOM, "pump", "command"), on_cmd),
                  session.declare_subscriber(keys.any_of(ROOM, "pump", "answer"), on_ans)]
-    procs = Procs(tmp, port)
+    procs = Procs(tmp, port, cpus)
     alive = set()
     lv = session.liveliness().declare_subscriber(keys.any_alive(ROOM), lambda s: alive.add(str(s.key_expr)), history=True)
     wall = ["--clock", "wall"]
@@ -214,6 +221,15 @@ def pct(a: np.ndarray) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
+def place_self(cpus: set[int]) -> None:
+    """Run every thread of this process (Zenoh's included) on `cpus`."""
+    for t in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(t), cpus)
+        except OSError:  # a thread that just ended
+            pass
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--role", default="bench", choices=("bench", "raw-pub"))
@@ -224,37 +240,57 @@ def main() -> None:
     ap.add_argument("--breakdown", action="store_true",
                     help="also split the loop by the BIS/command/answer stamps (adds subscribers: perturbs it a little)")
     ap.add_argument("--raw", type=int, default=5_000, help="raw one-hop messages (half before, half after the loop)")
+    ap.add_argument("--placements", default="auto,none", help="auto (mcps up's default: one CPU), none (the OS), or both")
+    ap.add_argument("--cpus", default=None, help=argparse.SUPPRESS)  # the raw publisher's placement
     a = ap.parse_args()
     if a.role == "raw-pub":
-        run_raw_publisher(a.port, a.rate, a.raw)
+        run_raw_publisher(a.port, a.rate, a.raw, a.cpus)
         return
 
     from mcps.net import ZenohOptions, open_session
+    from mcps.up import CaseSpec, loop_cpus
     tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
     port = free_port()
+    every = os.sched_getaffinity(0)
     session = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
     print(f"loop latency vs raw one-hop Zenoh latency at {a.rate:g} Hz; logs in {tmp}")
+    labels = {"auto": "on one CPU (mcps up's default)", "none": "placement left to the OS"}
+    results = {}
     try:
-        half = a.raw // 2
-        raw1 = raw_hop(session, port, a.rate, half, tmp)
-        loop, info = loop_latency(session, port, a.rate, a.samples, a.warmup, tmp, a.breakdown)
-        raw2 = raw_hop(session, port, a.rate, a.raw - half, tmp)
+        for placement in a.placements.split(","):
+            # the same placement for both figures: the raw pair (this process and the publisher) and the
+            # loop's processes (this process observes the loop)
+            cpus = loop_cpus(CaseSpec(cpus=placement))[0]
+            place_self({int(cpus)} if cpus else every)
+            (tmp / placement).mkdir()
+            print(f"{labels[placement]}: CPUs {cpus or 'any'}")
+            half = a.raw // 2
+            raw1 = raw_hop(session, port, a.rate, half, tmp, cpus)
+            loop, info = loop_latency(session, port, a.rate, a.samples, a.warmup, tmp / placement, a.breakdown, cpus)
+            raw2 = raw_hop(session, port, a.rate, a.raw - half, tmp, cpus)
+            results[placement] = (raw1, raw2, loop, info)
     finally:
         session.close()
-    raw = np.concatenate([raw1, raw2])
-    (r50, r99), (l50, l99) = pct(raw), pct(loop)
-    (a50, a99), (b50, b99) = pct(raw1), pct(raw2)
-    print(f"\n{'':34}{'p50 us':>10}{'p99 us':>10}{'n':>8}")
-    print(f"{'raw one hop (before the loop)':34}{a50:>10.0f}{a99:>10.0f}{len(raw1):>8}")
-    print(f"{'raw one hop (after the loop)':34}{b50:>10.0f}{b99:>10.0f}{len(raw2):>8}")
-    print(f"{'raw one hop (all)':34}{r50:>10.0f}{r99:>10.0f}{len(raw):>8}")
-    print(f"{'loop BIS -> command -> answer':34}{l50:>10.0f}{l99:>10.0f}{len(loop):>8}")
-    print(f"{'loop / raw':34}{l50 / r50:>10.2f}{l99 / r99:>10.2f}    (target <= 4 at both)")
-    print(f"loop p90 {np.percentile(loop, 90):.0f} us, max {loop.max():.0f} us; raw p90 {np.percentile(raw, 90):.0f} us, "
-          f"max {raw.max():.0f} us; pump log: {info['refusals']} refusal lines, {info['alarm_lines']} alarm lines")
-    print(json.dumps({"rate_hz": a.rate, "raw_p50_us": round(r50, 1), "raw_p99_us": round(r99, 1),
-                      "loop_p50_us": round(l50, 1), "loop_p99_us": round(l99, 1), "ratio_p50": round(l50 / r50, 2),
-                      "ratio_p99": round(l99 / r99, 2), "loop_n": len(loop), "raw_n": len(raw)}))
+    out = {"rate_hz": a.rate}
+    print(f"\n{'':46}{'p50 us':>10}{'p99 us':>10}{'n':>8}")
+    for placement, (raw1, raw2, loop, info) in results.items():
+        raw = np.concatenate([raw1, raw2])
+        (r50, r99), (l50, l99) = pct(raw), pct(loop)
+        (a50, a99), (b50, b99) = pct(raw1), pct(raw2)
+        print(labels[placement])
+        print(f"{'  raw one hop (before the loop)':46}{a50:>10.0f}{a99:>10.0f}{len(raw1):>8}")
+        print(f"{'  raw one hop (after the loop)':46}{b50:>10.0f}{b99:>10.0f}{len(raw2):>8}")
+        print(f"{'  raw one hop (all)':46}{r50:>10.0f}{r99:>10.0f}{len(raw):>8}")
+        print(f"{'  loop BIS -> command -> answer':46}{l50:>10.0f}{l99:>10.0f}{len(loop):>8}")
+        met = "met" if l50 / r50 <= 4 and l99 / r99 <= 4 else "MISSED"
+        print(f"{'  loop / raw':46}{l50 / r50:>10.2f}{l99 / r99:>10.2f}    (target <= 4 at both: {met})")
+        print(f"  loop p90 {np.percentile(loop, 90):.0f} us, max {loop.max():.0f} us; raw p90 "
+              f"{np.percentile(raw, 90):.0f} us, max {raw.max():.0f} us; pump log: {info['refusals']} refusal lines, "
+              f"{info['alarm_lines']} alarm lines")
+        out[placement] = {"raw_p50_us": round(r50, 1), "raw_p99_us": round(r99, 1), "loop_p50_us": round(l50, 1),
+                          "loop_p99_us": round(l99, 1), "ratio_p50": round(l50 / r50, 2),
+                          "ratio_p99": round(l99 / r99, 2), "loop_n": len(loop), "raw_n": len(raw)}
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":

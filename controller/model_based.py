@@ -37,9 +37,10 @@ from __future__ import annotations
 import numpy as np
 
 from controller.base import Command, ControllerError, ControllerSetup, Observation, register
-from controller.filters import SecondOrderLowPass
-from controller.targeting import EffectSiteTargeting
-from devices.patient.model import inverse_hill
+from controller.filters import SecondOrderLowPass, _lowpass2_step, lowpass2_coefficients
+from controller.targeting import EffectSiteTargeting, _largest_rate
+from devices.patient.model import inverse_hill, inverse_hill_1, zoh_apply
+from mcps.jit import kernel
 
 # Table 2 of the seed paper (from its reference [18]).
 AVERAGE_PD = {"emax_bis": 87.5, "gamma": 2.69, "ce50_ug_per_ml": 4.92}
@@ -79,6 +80,9 @@ class ModelBasedController:
         self.innovation = np.zeros(n)
         self._ce_target = np.zeros(n)
         self._last_target = np.zeros(n)
+        # the usual sample (every BIS valid, E0 known, F1 and F2 filtering) runs as one compiled call
+        self._fused = not self.f1.passthrough and not self.f2.passthrough
+        self._f2_maintenance = lowpass2_coefficients(self.tf2_s, setup.dt_s) if self.tf2_s > 0 else None
 
     def parameters(self) -> dict[str, float | str]:
         return {"algorithm": self.name, "target_bis": self.target_bis, "tf1_s": self.tf1_s,
@@ -98,9 +102,11 @@ class ModelBasedController:
                             AVERAGE_PD["emax_bis"], self.ce_max)
 
     def step(self, obs: Observation) -> Command:
-        self.law.advance(obs.delivered_mg_per_s)
         valid = np.asarray(obs.bis_valid, dtype=bool)
         all_valid = np.count_nonzero(valid) == valid.size
+        if all_valid and self._fused and self.e0 is not None and not self._prime:
+            return self._steady_step(obs)
+        self.law.advance(obs.delivered_mg_per_s)
         if self.e0 is None:
             if not all_valid:
                 return self._hold(obs, "waiting-for-bis")
@@ -133,6 +139,28 @@ class ModelBasedController:
         mode = "closed-loop" if all_valid else "open-loop-fallback"
         # law.x is replaced, never written in place, so its Ce column can be handed out as is
         return Command(rate, target, self.law.ce_ug_per_ml, self.innovation, mode)
+
+    def _steady_step(self, obs: Observation) -> Command:
+        """`step` for a sample with every BIS valid, E0 known and no priming: the same operations in the
+        same order as the general path, in one compiled call (a sample's work then costs one dispatch,
+        which matters most right after the process wakes up; tested equal bit for bit)."""
+        f1, f2, law = self.f1, self.f2, self.law
+        x, f1x1, f1x2, f2x1, f2x2, target, rate, ended = _closed_loop_step(
+            law._c, law.x, np.asarray(obs.delivered_mg_per_s, dtype=float),
+            f1.a11, f1.a21, f1.a22, f1.b1, f1.b2, f1.x1, f1.x2, np.asarray(obs.bis, dtype=float),
+            f2.a11, f2.a21, f2.a22, f2.b1, f2.b2, f2.x1, f2.x2, *self._f2_maintenance,
+            self.inducing, self.target_bis + self.induction_band, self.e0, AVERAGE_PD["ce50_ug_per_ml"],
+            AVERAGE_PD["gamma"], AVERAGE_PD["emax_bis"], self.ce_max, self._ce_target, law._s, law._w,
+            law.max_rate_mg_per_s)
+        self.innovation = f2.x2  # F2's output at this sample: its state before the update
+        law.x, f1.x1, f1.x2, f2.x1, f2.x2 = x, f1x1, f1x2, f2x1, f2x2
+        if self._inducing_any and ended.any():  # the kernel switched these channels to the maintenance F2
+            f2.tc_s = np.where(ended, self.tf2_s, f2.tc_s)
+            self.inducing = self.inducing & ~ended
+            self._inducing_any = bool(self.inducing.any())
+        self._last_target = target
+        self.last_rate = rate
+        return Command(rate, target, law.ce_ug_per_ml, self.innovation, "closed-loop")
 
     def warm_start(self, delivered_mg_per_s: np.ndarray, e0_bis: float | None = None) -> None:
         """Join a case already under way: run the internal model through the pump's delivered history
@@ -191,3 +219,29 @@ class ModelBasedController:
     def _hold(self, obs: Observation, mode: str) -> Command:
         z = np.zeros(len(obs.bis))
         return Command(z, self._last_target, self.law.ce_ug_per_ml.copy(), self.innovation.copy(), mode)
+
+
+@kernel
+def _closed_loop_step(c, x, delivered, f1a11, f1a21, f1a22, f1b1, f1b2, f1x1, f1x2, bis,
+                      f2a11, f2a21, f2a22, f2b1, f2b2, f2x1, f2x2, m11, m21, m22, mb1, mb2,
+                      inducing, induction_end_bis, e0, ce50, gamma, emax, ce_max, ce_target, s, w, max_rate):
+    """One sample of `ModelBasedController.step` with every BIS valid (seed Fig. 5): model advance, F1,
+    end of induction (F2 to its maintenance coefficients m, in place), inverse Hill (Eq. 5), innovation
+    (F2), corrected target, effect-site targeting. Built from the same kernels as the general path."""
+    n = x.shape[0]
+    xn = zoh_apply(c, x, delivered)
+    y = f1x2
+    n1, n2 = _lowpass2_step(f1a11, f1a21, f1a22, f1b1, f1b2, f1x1, y, bis)
+    ended = np.zeros(n, dtype=np.bool_)
+    raw = np.empty(n)
+    for i in range(n):
+        if inducing[i] and y[i] <= induction_end_bis:
+            ended[i] = True
+            inducing[i] = False
+            f2a11[i], f2a21[i], f2a22[i], f2b1[i], f2b2[i] = m11, m21, m22, mb1, mb2
+        raw[i] = inverse_hill_1(y[i], ce50, gamma, e0[i], emax, ce_max) - xn[i, 3]
+    m1, m2 = _lowpass2_step(f2a11, f2a21, f2a22, f2b1, f2b2, f2x1, f2x2, raw)
+    target = np.empty(n)
+    for i in range(n):
+        target[i] = np.minimum(np.maximum(ce_target[i] - f2x2[i], 0.0), ce_max)
+    return xn, n1, n2, m1, m2, target, _largest_rate(s, w, xn, target, max_rate), ended

@@ -48,8 +48,8 @@ class CaseSpec:
     record: bool = True
     rerun: bool = False
     extra: dict = field(default_factory=dict)
-    # where the processes run: "auto" puts a lockstep case's four loop processes on one CPU and the
-    # recorder and viewer on the others (see loop_cpus); "none" leaves placement to the OS; else a CPU list
+    # where the processes run: "auto" puts the four loop processes on one CPU and the recorder and viewer
+    # on the others (see loop_cpus); "none" leaves placement to the OS; else a CPU list for the loop
     cpus: str = "auto"
 
 
@@ -59,10 +59,10 @@ LOOP = ("patient", "monitor", "pump", "controller")
 def loop_cpus(spec: CaseSpec) -> tuple[str | None, str | None]:
     """(CPUs of the loop's processes, CPUs of the recorder and viewer), as `mcps --cpus` lists; None: any.
 
-    A lockstep step is a chain (patient -> monitor -> controller -> pump -> patient): one process runs at
-    a time, so the chain loses nothing on one CPU and saves a cross-CPU wake-up per hop, which on these
-    virtual machines costs far more than the hop itself (bench/bench_lockstep.py prints both placements).
-    A wall-clock case is left to the OS, as are machines with one CPU."""
+    The loop is a chain (patient -> monitor -> controller -> pump, and the pump's answer back): one of its
+    processes works at a time, so it loses nothing on one CPU and saves a cross-CPU wake-up per hop,
+    which on these virtual machines costs more than the hop itself (bench/bench_lockstep.py and
+    bench/bench_loop_latency.py print both placements). Machines with one CPU are left to the OS."""
     if spec.cpus == "none":
         return None, None
     if spec.cpus != "auto":
@@ -71,7 +71,7 @@ def loop_cpus(spec: CaseSpec) -> tuple[str | None, str | None]:
         avail = sorted(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         return None, None
-    if spec.clock != "sim" or len(avail) < 2:
+    if len(avail) < 2:
         return None, None
     return str(avail[-1]), ",".join(map(str, avail[:-1]))
 
@@ -291,7 +291,7 @@ def up(
     record: bool = typer.Option(True, "--record/--no-record"),
     rerun_live: bool = typer.Option(False, "--rerun", help="Stream the case to a Rerun viewer while it runs."),
     loop_cpus_opt: str = typer.Option("auto", "--loop-cpus", help="CPUs of patient, monitor, pump and controller: "
-                                      "auto (lockstep: one CPU, the recorder on the others), none (the OS decides) "
+                                      "auto (one CPU, the recorder on the others), none (the OS decides) "
                                       "or a list such as 1 or 0-1."),
 ) -> None:
     """Run a whole case: patient, monitor, pump, controller and recorder as separate processes."""

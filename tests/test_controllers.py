@@ -124,3 +124,35 @@ def test_lowpass_has_unit_dc_gain_and_bumpless_scheduling():
     y2 = f.step(np.array([1.0, 2.0]))
     np.testing.assert_allclose(y2, y, rtol=1e-9)
     assert f.tc_s.tolist() == [3.0, 10.0]
+
+
+def test_model_based_compiled_sample_equals_the_general_path_bit_for_bit():
+    """The one-call path of the usual sample (every BIS valid) and the general path give the same numbers
+    for all 13 patients in closed loop, through induction (F2 switching to its maintenance time constant),
+    noise, a step disturbance and a spell of invalid BIS on some patients (which takes the general path)."""
+    from devices.patient.model import PatientBatch
+    traits = tuple(patient_by_id(i) for i in range(1, 14))
+    setup = ControllerSetup(traits, 1.0, 6.0)
+    fast, ref = create("model-based", setup), create("model-based", setup)
+    ref._fused = False
+    assert fast._fused
+    pts = PatientBatch(traits, 1.0)
+    rng = np.random.default_rng(3)
+    delivered = np.zeros(13)
+    seen_fast = 0
+    for k in range(1500):
+        bis = np.clip(pts.bis() + rng.normal(0.0, 3.0, 13) + (10.0 if 600 <= k < 1200 else 0.0), 0.0, 100.0)
+        valid = np.ones(13, dtype=bool)
+        if 400 <= k < 420:
+            valid[::3] = False
+        obs = Observation(float(k), bis, valid, delivered)
+        seen_fast += valid.all() and fast.e0 is not None and not fast._prime
+        a, b = fast.step(obs), ref.step(obs)
+        for name in ("rate_mg_per_s", "target_ce_ug_per_ml", "model_ce_ug_per_ml", "innovation_ug_per_ml"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{name} at sample {k}")
+        assert a.mode == b.mode
+        np.testing.assert_array_equal(fast.f2.tc_s, ref.f2.tc_s)
+        np.testing.assert_array_equal(fast.inducing, ref.inducing)
+        delivered = a.rate_mg_per_s.copy()
+        pts.step(delivered)
+    assert seen_fast > 1400 and not fast._inducing_any  # the compiled path ran, and every induction ended

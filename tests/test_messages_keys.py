@@ -86,11 +86,11 @@ def test_cpu_lists_and_loop_placement():
         with pytest.raises(ValueError):
             parse_cpus(bad)
     cpus = sorted(os.sched_getaffinity(0))
-    sim = loop_cpus(CaseSpec(clock="sim"))
-    if len(cpus) > 1:
-        assert sim == (str(cpus[-1]), ",".join(map(str, cpus[:-1])))  # loop on one CPU, recorder on the rest
-    else:
-        assert sim == (None, None)
-    assert loop_cpus(CaseSpec(clock="wall")) == (None, None)  # wall clock: left to the OS
+    for clock in ("sim", "wall"):
+        placed = loop_cpus(CaseSpec(clock=clock))
+        if len(cpus) > 1:
+            assert placed == (str(cpus[-1]), ",".join(map(str, cpus[:-1])))  # loop on one CPU, recorder on the rest
+        else:
+            assert placed == (None, None)
     assert loop_cpus(CaseSpec(clock="sim", cpus="none")) == (None, None)
     assert loop_cpus(CaseSpec(clock="sim", cpus="0")) == ("0", None)

@@ -200,8 +200,9 @@ def hill_bis(ce_ug_per_ml, ce50, gamma, e0, emax):
     return np.minimum(np.maximum(e0 - emax * r / (1.0 + r), 0.0), 100.0)
 
 
-@ufunc("float64(float64, float64, float64, float64, float64, float64)")
-def _inverse_hill(bis, ce50, gamma, e0, emax, ce_max):
+@kernel
+def inverse_hill_1(bis, ce50, gamma, e0, emax, ce_max):
+    """Inverse Hill (seed Eq. 5) of one BIS value; `inverse_hill` applies it element-wise."""
     num = e0 - bis
     den = emax - e0 + bis
     if num > 0.0 and den > 0.0:
@@ -209,6 +210,11 @@ def _inverse_hill(bis, ce50, gamma, e0, emax, ce_max):
     if num > 0.0:  # at or below E0 - Emax: unreachable, the most the model allows
         return ce_max
     return np.minimum(0.0, ce_max)  # at or above E0 (or not a number): no drug
+
+
+@ufunc("float64(float64, float64, float64, float64, float64, float64)")
+def _inverse_hill(bis, ce50, gamma, e0, emax, ce_max):
+    return inverse_hill_1(bis, ce50, gamma, e0, emax, ce_max)
 
 
 def inverse_hill(bis: np.ndarray, ce50: np.ndarray, gamma: np.ndarray, e0: np.ndarray, emax: np.ndarray,

@@ -46,10 +46,10 @@ def run_raw_publisher(port: int, rate: float, count: int, cpus: str | None) -> N
     import msgspec
     import zenoh
 
-    from mcps.cli import parse_cpus
+    from mcps.cli import parse_cpus, pin_process
     from mcps.net import ZenohOptions, open_session
     if cpus:
-        os.sched_setaffinity(0, parse_cpus(cpus))  # before the session: its threads inherit it
+        pin_process(parse_cpus(cpus))  # before the session: its threads inherit it
     enc = msgspec.json.Encoder()
     session = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)))
     try:
@@ -221,15 +221,6 @@ def pct(a: np.ndarray) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def place_self(cpus: set[int]) -> None:
-    """Run every thread of this process (Zenoh's included) on `cpus`."""
-    for t in os.listdir("/proc/self/task"):
-        try:
-            os.sched_setaffinity(int(t), cpus)
-        except OSError:  # a thread that just ended
-            pass
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--role", default="bench", choices=("bench", "raw-pub"))
@@ -247,6 +238,7 @@ def main() -> None:
         run_raw_publisher(a.port, a.rate, a.raw, a.cpus)
         return
 
+    from mcps.cli import pin_process
     from mcps.net import ZenohOptions, open_session
     from mcps.up import CaseSpec, loop_cpus
     tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
@@ -261,7 +253,7 @@ def main() -> None:
             # the same placement for both figures: the raw pair (this process and the publisher) and the
             # loop's processes (this process observes the loop)
             cpus = loop_cpus(CaseSpec(cpus=placement))[0]
-            place_self({int(cpus)} if cpus else every)
+            pin_process({int(cpus)} if cpus else every)  # every thread, Zenoh's included
             (tmp / placement).mkdir()
             print(f"{labels[placement]}: CPUs {cpus or 'any'}")
             half = a.raw // 2

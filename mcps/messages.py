@@ -183,6 +183,7 @@ class DeliveryHistory(Message, tag=_tag("DeliveryHistory")):
     delivered_mg_per_s: Annotated[list[RateMgS], Meta(max_length=HISTORY_CHUNK_STEPS)]
     clock: Literal["wall", "sim"] = "wall"
     t_s: TimeS = 0.0
+    total_steps: Annotated[int, Meta(ge=-1)] = -1  # steps in the whole history (-1: not given), so a lost last chunk shows
 
 
 # Entries per ControllerHistory message: four numbers each (at most ~70 JSON bytes), well under MAX_PAYLOAD_BYTES
@@ -193,14 +194,15 @@ class ControllerHistory(Message, tag=_tag("ControllerHistory")):
     """What the controller took in at each of its control decisions from entry `first_index` on: the case
     time and step, the measured BIS and the delivery over the step before (answers history queries, in
     chunks of at most 500 entries). The series of a case run without a recording, fetched once at the end
-    instead of watched step by step. `first_stamp_ns`/`last_stamp_ns`: when the chunk's first and last
-    decisions were taken."""
+    instead of watched step by step. `total_entries`: entries in the whole history; `first_stamp_ns`/
+    `last_stamp_ns`: when its first and last decisions were taken (the same in every chunk)."""
 
     first_index: Annotated[int, Meta(ge=0)]
     t_s: Annotated[list[TimeS], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
     step: Annotated[list[Step], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
     input_bis: Annotated[list[Bis], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
     input_delivered_mg_per_s: Annotated[list[RateMgS], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
+    total_entries: Annotated[int, Meta(ge=0)] = 0
     first_stamp_ns: StampNs = 0
     last_stamp_ns: StampNs = 0
 
@@ -264,13 +266,16 @@ def history_chunks(source: str, dt_s: float, delivered_mg_per_s: list[float], cl
     """A delivery history as the replies of one history query: consecutive chunks (at least one)."""
     n = HISTORY_CHUNK_STEPS
     return [DeliveryHistory(source=source, seq=i // n, stamp_ns=stamp_ns, dt_s=dt_s, first_step=i,
-                            delivered_mg_per_s=delivered_mg_per_s[i:i + n], clock=clock, t_s=t_s)
+                            delivered_mg_per_s=delivered_mg_per_s[i:i + n], clock=clock, t_s=t_s,
+                            total_steps=len(delivered_mg_per_s))
             for i in range(0, max(len(delivered_mg_per_s), 1), n)]
 
 
-def _join(chunks: list, first: str, lists: tuple[str, ...]) -> tuple[object, dict[str, list]] | None:
-    """The chunks of the first replier in order, their lists concatenated: (last chunk, lists); None when
-    there are none, or when they do not cover entries 0.. without a gap or overlap."""
+def _join(chunks: list, first: str, lists: tuple[str, ...], total: str) -> tuple[list, dict[str, list]] | None:
+    """The chunks of the first replier in order and their lists concatenated: (chunks, lists); None when
+    there are none, or when they do not cover entries 0.. to the total they announce (`total` < 0: not
+    announced) without a gap or overlap. (The joined lists are for use here, not for sending: they may
+    exceed a message's length limit.)"""
     if not chunks:
         return None
     mine = sorted((c for c in chunks if c.source == chunks[0].source), key=lambda c: getattr(c, first))
@@ -280,18 +285,22 @@ def _join(chunks: list, first: str, lists: tuple[str, ...]) -> tuple[object, dic
             return None
         for f in lists:
             out[f].extend(getattr(c, f))
+    want = getattr(mine[-1], total)
+    if want >= 0 and (len(out[lists[0]]) != want or any(getattr(c, total) != want for c in mine)):
+        return None  # a chunk lost at the end
     return mine, out
 
 
 def join_history(chunks: list[DeliveryHistory]) -> DeliveryHistory | None:
     """The whole history from the replies to one query: the chunks of the first replying pump, in step
     order; None when there are none, or when they do not cover steps 0.. without a gap or overlap."""
-    joined = _join(chunks, "first_step", ("delivered_mg_per_s",))
+    joined = _join(chunks, "first_step", ("delivered_mg_per_s",), "total_steps")
     if joined is None or any(c.dt_s != joined[0][0].dt_s for c in joined[0]):
         return None
     last = joined[0][-1]
     return DeliveryHistory(source=last.source, seq=0, stamp_ns=last.stamp_ns, dt_s=last.dt_s, first_step=0,
-                           delivered_mg_per_s=joined[1]["delivered_mg_per_s"], clock=last.clock, t_s=last.t_s)
+                           delivered_mg_per_s=joined[1]["delivered_mg_per_s"], clock=last.clock, t_s=last.t_s,
+                           total_steps=len(joined[1]["delivered_mg_per_s"]))
 
 
 CONTROLLER_HISTORY_LISTS = ("t_s", "step", "input_bis", "input_delivered_mg_per_s")
@@ -308,19 +317,20 @@ def controller_history_chunks(source: str, rows: list[tuple[float, int, float, f
         cols = list(zip(*part)) if part else [(), (), (), ()]
         out.append(ControllerHistory(
             source=source, seq=i // n, stamp_ns=stamp_ns, first_index=i,
-            **{f: list(c) for f, c in zip(CONTROLLER_HISTORY_LISTS, cols)},
+            **{f: list(c) for f, c in zip(CONTROLLER_HISTORY_LISTS, cols)}, total_entries=len(rows),
             first_stamp_ns=stamps_ns[0], last_stamp_ns=stamps_ns[1]))
     return out
 
 
 def join_controller_history(chunks: list[ControllerHistory]) -> ControllerHistory | None:
     """The whole controller history from the replies to one query (see join_history)."""
-    joined = _join(chunks, "first_index", CONTROLLER_HISTORY_LISTS)
+    joined = _join(chunks, "first_index", CONTROLLER_HISTORY_LISTS, "total_entries")
     if joined is None:
         return None
     last = joined[0][-1]
     return ControllerHistory(source=last.source, seq=0, stamp_ns=last.stamp_ns, first_index=0,
-                             first_stamp_ns=last.first_stamp_ns, last_stamp_ns=last.last_stamp_ns, **joined[1])
+                             total_entries=last.total_entries, first_stamp_ns=last.first_stamp_ns,
+                             last_stamp_ns=last.last_stamp_ns, **joined[1])
 
 
 def json_schema(t: type[Message]) -> dict:

@@ -151,7 +151,9 @@ class Node:
     under it, and put on the network once the handler has returned, in publishing order per key, under
     that key's own send lock. A slow put (the low-latency transport writes to the link in the caller's
     thread) then holds up later messages of its own key only, never another handler's logic or keys:
-    the pump's answer to a command does not wait for its periodic status to finish sending."""
+    the pump's answer to a command does not wait for its periodic status to finish sending. The one
+    exception is `publish(now=True)`, for the message the loop waits on: it is put at once, still under
+    the node's lock."""
 
     kind: str
     dev_id: str
@@ -252,11 +254,11 @@ class Node:
                         data = q.popleft()
                         try:
                             pub.put(data)
-                        except zenoh.ZError:
+                        except zenoh.ZError as e:
                             if self.session.is_closed():  # closed under us (only after close() timed out)
                                 log.warning("session closed: %d message(s) on %s not sent", len(q) + 1, key)
                                 return
-                            raise
+                            log.error("put on %s failed, message not sent: %s", key, e)  # the rest still go
             finally:
                 with self.lock:
                     self._inflight -= 1
@@ -281,9 +283,10 @@ class Node:
         """When the message being handled on this thread had arrived and passed validation (wall clock, ns)."""
         return getattr(self._handling, "received_ns", 0)
 
-    def _handle(self, handler: Callable, *args) -> None:
+    def _handle(self, handler: Callable, *args, foreign_keys_ok: bool = False) -> None:
         """`handler(*args)` as `handling()` runs it (without a generator: the per-sample path); a failing
-        handler stops the node rather than kill the zenoh callback thread silently."""
+        handler stops the node rather than kill the zenoh callback thread silently (`foreign_keys_ok`:
+        a key that is not one of ours is only logged)."""
         h = self._handling
         depth = getattr(h, "depth", 0)
         h.depth = depth + 1
@@ -292,7 +295,11 @@ class Node:
                 if not self.stop.is_set():
                     handler(*args)
         except keys.InvalidKey:
-            log.warning("ignoring a foreign key in %s", args[:1])
+            if not foreign_keys_ok:
+                log.exception("handler failed on %s", args[:1])
+                self.stop.set()
+            else:
+                log.warning("ignoring a foreign key in %s", args[:1])
         except Exception:
             log.exception("handler failed on %s", args[:1])
             self.stop.set()
@@ -341,7 +348,7 @@ class Node:
     def watch_presence(self, key_expr: str, handler: Callable[[str, bool], None]) -> None:
         """handler(key, alive) for every liveliness token matching key_expr (existing ones too)."""
         def cb(sample: zenoh.Sample) -> None:
-            self._handle(handler, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            self._handle(handler, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, foreign_keys_ok=True)
         self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
 
     def serve(self, key: str, make_reply: Callable[[], Message | list[Message]]) -> None:
@@ -404,9 +411,13 @@ class Node:
         try:
             if not self.session.is_closed():
                 self._send()  # what handlers queued last (e.g. a final state) still goes out
-                with self._idle:  # and what another thread is putting right now (e.g. the last BIS sample)
-                    self._closing = True
-                    self._idle.wait_for(lambda: not self._inflight and not self._due, timeout=2.0)
+                # and what another thread is putting right now (e.g. the last BIS sample), for at most ~2 s
+                if self.lock.acquire(timeout=2.0):
+                    try:
+                        self._closing = True
+                        self._idle.wait_for(lambda: not self._inflight and not self._due, timeout=2.0)
+                    finally:
+                        self.lock.release()
             self.session.close()
         except zenoh.ZError:  # already closed
             pass

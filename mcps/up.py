@@ -54,6 +54,7 @@ class CaseSpec:
 
 
 LOOP = ("patient", "monitor", "pump", "controller")
+CONTROLLER_ID = "controller1"  # the controller this runner starts (and asks for progress and the series)
 
 
 def loop_cpus(spec: CaseSpec) -> tuple[str | None, str | None]:
@@ -131,7 +132,7 @@ class CaseRunner:
     def poll(self) -> None:
         """Ask the controller for its latest state (progress)."""
         self._last_poll = time.monotonic()
-        for m in self._replies(keys.controller_state(self.spec.room, "*"), ControllerState, 0.5):
+        for m in self._replies(keys.controller_state(self.spec.room, CONTROLLER_ID), ControllerState, 0.5):
             self._step = max(self._step, m.step if m.step >= 0 else int(round(m.t_s)))  # wall clock: 1 s samples
 
     @property
@@ -143,7 +144,7 @@ class CaseRunner:
 
     def fetch_history(self) -> ControllerHistory | None:
         """The controller's history (every decision's inputs), joined from its chunks; kept in self.history."""
-        chunks = self._replies(keys.controller_history(self.spec.room, "*"), ControllerHistory, 5.0)
+        chunks = self._replies(keys.controller_history(self.spec.room, CONTROLLER_ID), ControllerHistory, 5.0)
         self.history = join_controller_history(chunks) or self.history
         return self.history
 
@@ -194,8 +195,8 @@ class CaseRunner:
             mon += ["--noise-seed", str(s.noise_seed)]
         self.spawn("monitor", mon)
         self.spawn("pump", ["pump", *clock, "--speed", str(s.speed)])
-        self.spawn("controller", ["controller", *clock, "--algorithm", s.algorithm])
-        for kind, dev in (("monitor", "monitor1"), ("pump", "pump1"), ("controller", "controller1")):
+        self.spawn("controller", ["controller", *clock, "--algorithm", s.algorithm, "--id", CONTROLLER_ID])
+        for kind, dev in (("monitor", "monitor1"), ("pump", "pump1"), ("controller", CONTROLLER_ID)):
             self.wait_alive(kind, dev)
         self.spawn("patient", ["patient", *clock, "--speed", str(s.speed), "--patient", str(s.patient),
                                "--duration-min", str(s.duration_min)])
@@ -340,6 +341,9 @@ def up(
     finally:
         codes = runner.stop()
     t, bis, rate = runner.series()
+    if len(t) <= 10 and not interrupted:
+        console.print("[yellow]no metrics: the case's series could not be read "
+                      f"({'recording' if record else 'controller history'} missing or too short)[/yellow]")
     if len(t) > 10 and not interrupted:
         m = case_metrics(t, bis, rate, 1.0)
         console.print(metrics_table([(str(patient), m)], title=f"patient {patient}, {algorithm}, {clock} clock "

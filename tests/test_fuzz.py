@@ -39,6 +39,7 @@ from mcps import keys
 from mcps.messages import (HISTORY_CHUNK_STEPS, MAX_PAYLOAD_BYTES, MESSAGE_TYPES, BisMeasurement, ControllerState,
                            DeliveryHistory, FaultInjection, Message, MessageError, OperatorCommand, PatientState,
                            PumpAnswer, PumpCommand, PumpStatus, decode, encode, history_chunks, join_history,
+                           ControllerHistory, controller_history_chunks, join_controller_history,
                            json_schema, schema_name)
 from mcps.net import ZenohOptions, open_session, zenoh_config
 
@@ -371,8 +372,17 @@ def test_history_travels_in_chunks_under_the_payload_limit():
     assert joined is not None and joined.delivered_mg_per_s == rates and joined.first_step == 0
     assert join_history(back[:3] + back[4:]) is None  # a missing chunk: no history rather than a wrong one
     assert join_history(back + back[:1]) is None  # an overlap, too
+    assert join_history(back[:-1]) is None  # the last chunk lost: the announced total shows it
     assert join_history([]) is None
     assert history_chunks("pump1", 1.0, [], "sim", 0.0, 5)[0].delivered_mg_per_s == []
+    rows = [(float(k), k, 100.0 - 1e-14 * k, 0.12345678901234567 + 1e-17 * k) for k in range(1234)]
+    cchunks = controller_history_chunks("controller1", rows, (1, 2), 5)
+    cwire = [encode(c) for c in cchunks]
+    assert len(cwire) == 3 and max(len(w) for w in cwire) < MAX_PAYLOAD_BYTES
+    cback = [try_decode(w, ControllerHistory, "h") for w in cwire]
+    cj = join_controller_history(list(reversed(cback)))
+    assert cj is not None and list(zip(cj.t_s, cj.step, cj.input_bis, cj.input_delivered_mg_per_s)) == rows
+    assert join_controller_history(cback[:-1]) is None and join_controller_history(cback[1:]) is None
     too_long = DeliveryHistory(source="p", seq=0, stamp_ns=0, dt_s=1.0, first_step=0,
                                delivered_mg_per_s=[0.125] * (HISTORY_CHUNK_STEPS + 1))
     assert try_decode(encode(too_long), DeliveryHistory, "h") is None

@@ -78,19 +78,19 @@ def test_invalid_segments_are_refused(bad):
         keys.bis(bad, "m")
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="CPU placement is Linux-only")
 def test_cpu_lists_and_loop_placement():
     from mcps.cli import parse_cpus
     from mcps.up import CaseSpec, loop_cpus
-    assert parse_cpus("1") == {1} and parse_cpus("0,2-3") == {0, 2, 3}
-    for bad in ("", "x", "-1", "2-x"):
+    cpus = sorted(os.sched_getaffinity(0))
+    assert parse_cpus(str(cpus[0])) == {cpus[0]} and parse_cpus(f"{cpus[0]}-{cpus[-1]}") == set(cpus)
+    for bad in ("", "x", "-1", "2-x", "3-1", str(cpus[-1] + 1)):  # malformed, a reversed range, a CPU not here
         with pytest.raises(ValueError):
             parse_cpus(bad)
-    cpus = sorted(os.sched_getaffinity(0))
-    for clock in ("sim", "wall"):
-        placed = loop_cpus(CaseSpec(clock=clock))
-        if len(cpus) > 1:
-            assert placed == (str(cpus[-1]), ",".join(map(str, cpus[:-1])))  # loop on one CPU, recorder on the rest
-        else:
-            assert placed == (None, None)
+    placed = loop_cpus(CaseSpec())
+    if len(cpus) > 1:
+        assert placed == (str(cpus[-1]), ",".join(map(str, cpus[:-1])))  # loop on one CPU, recorder on the rest
+    else:
+        assert placed == (None, None)
     assert loop_cpus(CaseSpec(clock="sim", cpus="none")) == (None, None)
     assert loop_cpus(CaseSpec(clock="sim", cpus="0")) == ("0", None)

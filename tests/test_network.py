@@ -78,7 +78,8 @@ def test_case_without_recording_gets_whole_histories_over_zenoh(tmp_path):
         if len(cpus) > 1:  # a lockstep case's loop runs on one CPU (mcps up's default placement)
             for c in r.children:
                 if c.name in ("monitor", "pump", "controller"):  # up and announced: placed at their start
-                    assert os.sched_getaffinity(c.proc.pid) == {cpus[-1]}, c.name
+                    for tid in os.listdir(f"/proc/{c.proc.pid}/task"):  # every thread, Zenoh's included
+                        assert os.sched_getaffinity(int(tid)) == {cpus[-1]}, (c.name, tid)
         r.wait_end(timeout_s=240)
         node = Node("operator", "histcheck", "hist", ZenohOptions(connect=(f"tcp/127.0.0.1:{r.port}",)))
         try:

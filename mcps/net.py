@@ -134,6 +134,19 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
         return zenoh.open(zenoh_config(opts2))
 
 
+def replies(session: zenoh.Session, key: str, msg_type: type[Message], timeout_s: float):
+    """The valid replies of `msg_type` to a get on `key`, as they come (an invalid one is logged and skipped).
+
+    No consolidation: Zenoh's default keeps one reply per key, and a history comes as several chunks on
+    the same key."""
+    for r in session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is not None:
+            try:
+                yield decode(r.ok.payload.to_bytes(), msg_type, key)
+            except MessageError as e:
+                log.warning("%s", e)
+
+
 def install_stop_handlers(stop: threading.Event) -> None:
     """SIGINT/SIGTERM set `stop`, so the node closes its session and exits."""
     def handler(signum, frame):  # noqa: ARG001
@@ -382,14 +395,7 @@ class Node:
         return hist
 
     def _replies(self, key: str, msg_type: type[Message], timeout_s: float):
-        # no consolidation: Zenoh's default keeps one reply per key, and a history comes as several chunks
-        # on the same key
-        for r in self.session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
-            if r.ok is not None:
-                try:
-                    yield decode(r.ok.payload.to_bytes(), msg_type, key)
-                except MessageError as e:
-                    log.warning("%s", e)
+        return replies(self.session, key, msg_type, timeout_s)
 
     def query_info(self, room: str, kind: str, dev: str, timeout_s: float = 2.0) -> DeviceInfo | None:
         return self.query(keys.info(room, kind, dev), DeviceInfo, timeout_s)

@@ -24,8 +24,8 @@ import zenoh
 
 from mcps import keys
 from mcps.cli import app
-from mcps.messages import ControllerHistory, ControllerState, MessageError, decode, join_controller_history
-from mcps.net import ZenohOptions, open_session
+from mcps.messages import ControllerHistory, ControllerState, join_controller_history
+from mcps.net import ZenohOptions, open_session, replies
 
 
 def free_port() -> int:
@@ -77,6 +77,11 @@ def loop_cpus(spec: CaseSpec) -> tuple[str | None, str | None]:
     return str(avail[-1]), ",".join(map(str, avail[:-1]))
 
 
+def case_step(step: int, t_s: float) -> int:
+    """The case step of a controller decision: its lockstep step, or in wall clock (step -1) its second."""
+    return step if step >= 0 else int(round(t_s))
+
+
 @dataclass
 class Child:
     name: str
@@ -118,22 +123,11 @@ class CaseRunner:
             (self.alive.add if s.kind == zenoh.SampleKind.PUT else self.alive.discard)(k)
             self.cv.notify_all()
 
-    def _replies(self, key: str, msg_type, timeout_s: float) -> list:
-        """The valid replies of `msg_type` to a get on `key` (the devices log invalid ones)."""
-        out = []
-        for r in self.hub.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):  # see Node._replies
-            if r.ok is not None:
-                try:
-                    out.append(decode(r.ok.payload.to_bytes(), msg_type, str(r.ok.key_expr)))
-                except MessageError:
-                    pass
-        return out
-
     def poll(self) -> None:
         """Ask the controller for its latest state (progress)."""
         self._last_poll = time.monotonic()
-        for m in self._replies(keys.controller_state(self.spec.room, CONTROLLER_ID), ControllerState, 0.5):
-            self._step = max(self._step, m.step if m.step >= 0 else int(round(m.t_s)))  # wall clock: 1 s samples
+        for m in replies(self.hub, keys.controller_state(self.spec.room, CONTROLLER_ID), ControllerState, 0.5):
+            self._step = max(self._step, case_step(m.step, m.t_s))
 
     @property
     def step(self) -> int:
@@ -144,7 +138,7 @@ class CaseRunner:
 
     def fetch_history(self) -> ControllerHistory | None:
         """The controller's history (every decision's inputs), joined from its chunks; kept in self.history."""
-        chunks = self._replies(keys.controller_history(self.spec.room, CONTROLLER_ID), ControllerHistory, 5.0)
+        chunks = list(replies(self.hub, keys.controller_history(self.spec.room, CONTROLLER_ID), ControllerHistory, 5.0))
         self.history = join_controller_history(chunks) or self.history
         return self.history
 
@@ -225,7 +219,7 @@ class CaseRunner:
             until = time.monotonic() + 2.0
             while True:
                 h = self.fetch_history()
-                last = (h.step[-1] if h.step[-1] >= 0 else int(round(h.t_s[-1]))) if h is not None and h.step else -1
+                last = case_step(h.step[-1], h.t_s[-1]) if h is not None and h.step else -1
                 if last >= total or time.monotonic() > until:  # its last decision may still be on its way
                     break
                 time.sleep(0.05)
@@ -270,7 +264,7 @@ class CaseRunner:
         rate: dict[int, float] = {}
         h = self.history
         for t_s, step, b, d in zip(h.t_s, h.step, h.input_bis, h.input_delivered_mg_per_s) if h is not None else ():
-            k = step if step >= 0 else int(round(t_s))  # wall clock: 1 s samples
+            k = case_step(step, t_s)
             bis[k] = b
             if k >= 1:
                 rate[k - 1] = d  # what the pump delivered over the period before k

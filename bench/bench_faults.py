@@ -17,8 +17,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from conftest import Procs, free_port, wait_for  # noqa: E402
 
-from mcps import keys  # noqa: E402
-from mcps.net import ZenohOptions, open_session  # noqa: E402
+from mcps.core import keys  # noqa: E402
+from mcps.core.net import ZenohOptions, open_session  # noqa: E402
 
 SPEED = "5"
 

@@ -8,7 +8,7 @@ loopback with the low-latency transport (mcps/net.py), run twice per repeat: wit
 placement (the four loop processes on one CPU, `--loop-cpus auto`) and with placement left to the OS
 (`--loop-cpus none`). Timed from the controller's first decision to its last, by the stamps of those
 ControllerStates, which the runner reads from the controller's history after the case (nothing
-watches the case step by step). In-process: `mcps.sim.run_case(CaseConfig(patient_ids=(13,),
+watches the case step by step). In-process: `mcps.app.sim.run_case(CaseConfig(patient_ids=(13,),
 duration_s=7200))`. Prints medians, the speed-up over real time (target >= 1000x, i.e. < 7.2 s for
 2 h) and the Zenoh hops per simulated step.
 
@@ -42,7 +42,7 @@ HOPS = 4
 
 def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path | None = None,
                    cpus: str = "auto") -> dict:
-    from mcps.up import CaseRunner, CaseSpec
+    from mcps.app.up import CaseRunner, CaseSpec
     runner = CaseRunner(CaseSpec(room="lockbench", duration_min=duration_min, clock="sim", record=record, out_dir=tmp,
                                  cpus=cpus))
     spies = []
@@ -74,7 +74,7 @@ def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path |
 
 
 def inprocess_once(duration_s: float) -> float:
-    from mcps.sim import CaseConfig, run_case
+    from mcps.app.sim import CaseConfig, run_case
     t0 = time.perf_counter()
     run_case(CaseConfig(patient_ids=(13,), duration_s=duration_s))
     return time.perf_counter() - t0

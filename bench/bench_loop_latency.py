@@ -16,7 +16,7 @@ host clock). Half the raw samples are taken before the loop and half after, so b
 machine. Prints p50/p99 of each and loop/raw ratios (target: loop within 4x raw at p50 and p99).
 
 Both figures are taken for each placement, the same for both: `auto` (mcps up's default, see
-mcps.up.loop_cpus: the loop's processes on one CPU, and here the raw pair and this process too) and
+mcps.app.up.loop_cpus: the loop's processes on one CPU, and here the raw pair and this process too) and
 `none` (the OS places every process).
 """
 from __future__ import annotations
@@ -46,8 +46,8 @@ def run_raw_publisher(port: int, rate: float, count: int, cpus: str | None) -> N
     import msgspec
     import zenoh
 
-    from mcps.cli import parse_cpus, pin_process
-    from mcps.net import ZenohOptions, open_session
+    from mcps.app.cli import parse_cpus, pin_process
+    from mcps.core.net import ZenohOptions, open_session
     if cpus:
         pin_process(parse_cpus(cpus))  # before the session: its threads inherit it
     enc = msgspec.json.Encoder()
@@ -131,8 +131,8 @@ class Procs:
 
 def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp: Path,
                  breakdown: bool, cpus: str | None) -> tuple[np.ndarray, dict]:
-    from mcps import keys
-    from mcps.messages import BisMeasurement, ControllerState, PumpAnswer, PumpCommand, decode
+    from mcps.core import keys
+    from mcps.core.messages import BisMeasurement, ControllerState, PumpAnswer, PumpCommand, decode
     lat: list[int] = []
     states: list[tuple[int, int]] = []  # (step, loop_latency_us of the previous step)
     stamps: dict[str, dict[int, int]] = {"bis": {}, "cmd": {}, "ans": {}}
@@ -238,9 +238,9 @@ def main() -> None:
         run_raw_publisher(a.port, a.rate, a.raw, a.cpus)
         return
 
-    from mcps.cli import pin_process
-    from mcps.net import ZenohOptions, open_session
-    from mcps.up import CaseSpec, loop_cpus
+    from mcps.app.cli import pin_process
+    from mcps.core.net import ZenohOptions, open_session
+    from mcps.app.up import CaseSpec, loop_cpus
     tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
     port = free_port()
     every = os.sched_getaffinity(0)

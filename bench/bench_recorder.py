@@ -6,7 +6,7 @@
 (a) Throughput. A fresh recorder process (`python -m mcps record --room bench`) listens on a free
 loopback port; N publisher processes (this file with `--role pub`) connect to it, wait until the
 recorder's liveliness token is visible and their publisher matches it, then on "go" send
-BisMeasurements (mcps.messages.encode, seq from 0) on `mcps/bench/monitor/benchI/bis` as fast
+BisMeasurements (mcps.core.messages.encode, seq from 0) on `mcps/bench/monitor/benchI/bis` as fast
 as they can, RELIABLE + CongestionControl.BLOCK (nothing dropped silently). The bench then waits
 until the recorder is idle again (its CPU time stops growing: the writer thread has drained its
 queue), stops it with SIGINT and reads the file back: messages per key, sequence completeness and
@@ -52,7 +52,7 @@ def bench_key(i: int) -> str:
 
 
 def payload(i: int, seq: int) -> bytes:
-    from mcps.messages import BisMeasurement, encode
+    from mcps.core.messages import BisMeasurement, encode
     return encode(BisMeasurement(source=f"bench{i}", seq=seq, stamp_ns=time.time_ns(), t_s=seq * 0.01, step=seq,
                                  bis=50.0 + (seq % 37) * 0.5, signal_quality_pct=98.0, valid=True))
 
@@ -61,9 +61,9 @@ def payload(i: int, seq: int) -> bytes:
 def run_publisher(port: int, idx: int, express: bool) -> None:
     import zenoh
 
-    from mcps import keys
-    from mcps.messages import BisMeasurement, encode
-    from mcps.net import ZenohOptions, open_session
+    from mcps.core import keys
+    from mcps.core.messages import BisMeasurement, encode
+    from mcps.core.net import ZenohOptions, open_session
 
     session = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)))
     try:
@@ -100,7 +100,7 @@ def run_publisher(port: int, idx: int, express: bool) -> None:
 def run_alt_recorder(alt: str, port: int, out: str, compression: str) -> None:
     import importlib.util
 
-    from mcps.net import ZenohOptions
+    from mcps.core.net import ZenohOptions
     spec = importlib.util.spec_from_file_location("writer_alt", alt)
     mod = importlib.util.module_from_spec(spec)
     sys.modules["writer_alt"] = mod  # dataclasses look their module up

@@ -19,7 +19,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from conftest import Procs, free_port, wait_for  # noqa: E402
 
-from mcps.net import ZenohOptions, open_session  # noqa: E402
+from mcps.core.net import ZenohOptions, open_session  # noqa: E402
 
 
 def run(n_rooms: int, speed: str, seconds: float) -> np.ndarray:

@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_sim.py [--repeat 3]
 
 Ours: 13 Table 1 patients x 2 h at 1 s steps, seed model-based controller, BIS noise (seed 1)
-and the Struys et al. 2004 stimulation profile, through `mcps.sim.run_case` (patients, monitors,
+and the Struys et al. 2004 stimulation profile, through `mcps.app.sim.run_case` (patients, monitors,
 pumps and controller all stepped every second). Peer: the same 13 patients x 2 h open-loop
 schedule through python-anesthesia-simulator 1.0.0's `Patient.one_step`
 (bench/pas_peer_stepping.py under .venv-pas, created by tools/pas_env.sh if missing). Prints the
@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from mcps.sim import CaseConfig, run_case
+from mcps.app.sim import CaseConfig, run_case
 
 REPO = Path(__file__).resolve().parents[1]
 PAS_PY = REPO / ".venv-pas" / "bin" / "python"

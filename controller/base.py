@@ -10,7 +10,7 @@ from typing import Callable, ClassVar, NamedTuple, Protocol
 
 import numpy as np
 
-from devices.patient.model import PatientTraits
+from mcps.core.pkpd import PatientTraits
 
 
 class ControllerError(ValueError):

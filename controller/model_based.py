@@ -7,7 +7,7 @@ deviation d = (target - i) - model Ce becomes an infusion by effect-site targeti
 (`controller.targeting`, Shafer & Gregg 1992), saturated at the pump limit.
 
 **Time unit of Tf1 and Tf2: seconds.** The paper prints Tf1 = 0.1 and Tf2 = 9.7871 without a
-unit. `mcps.tuning.degradation_curve` repeats its Fig. 6 procedure (Eq. 8 worst case over the 13
+unit. `mcps.app.tuning.degradation_curve` repeats its Fig. 6 procedure (Eq. 8 worst case over the 13
 Table 1 patients; IAE of Eq. 7 over the whole 40 min case with a +10 BIS step from minute 10 to
 20; IAE_n without F1/F2 and without noise; IAE_n,filter with F1 = 0.1 and F2 = Tf2; the induction
 refinement below switched off). Noise-free IAE_n,filter: the worst-case degradation rises with Tf2
@@ -39,8 +39,8 @@ import numpy as np
 from controller.base import Command, ControllerError, ControllerSetup, Observation, register
 from controller.filters import SecondOrderLowPass, _lowpass2_step, lowpass2_coefficients
 from controller.targeting import EffectSiteTargeting, _largest_rate
-from devices.patient.model import inverse_hill, inverse_hill_1, zoh_apply
-from mcps.jit import kernel
+from mcps.core.pkpd import inverse_hill, inverse_hill_1, zoh_apply
+from mcps.core.jit import kernel
 
 # Table 2 of the seed paper (from its reference [18]).
 AVERAGE_PD = {"emax_bis": 87.5, "gamma": 2.69, "ce50_ug_per_ml": 4.92}

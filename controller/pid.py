@@ -7,8 +7,8 @@ starts at the first valid BIS (the patient's E0) and relaxes to the target with 
 `ref_tau_s` (a setpoint prefilter, Astrom & Hagglund 2006 sec. 3.4): a PID fed the full 50-BIS
 step at once overdoses and undershoots at induction, whatever its gains.
 
-Defaults tuned by a grid search (tools/tune_pid.py, `mcps.tuning.pid_grid_search`) on the 13
-Table 1 patients. Objective (`mcps.tuning.PidScore.objective`): the mean over the patients of the
+Defaults tuned by a grid search (tools/tune_pid.py, `mcps.app.tuning.pid_grid_search`) on the 13
+Table 1 patients. Objective (`mcps.app.tuning.PidScore.objective`): the mean over the patients of the
 IAE (seed Eq. 7, BIS min) of a noise-free 20 min induction + maintenance at the default pump limit
 (1200 mL/h of 10 mg/mL) + the mean IAE of a 30 min case with BIS noise (std 3, seed 1) and the +10
 BIS step, + 100 per BIS of nadir below 45, per minute of TT (first BIS < 55) beyond 4 min and per

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from devices.patient.model import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply, zoh_stack
-from mcps.jit import kernel
+from mcps.core.pkpd import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply, zoh_stack
+from mcps.core.jit import kernel
 
 
 @dataclass
@@ -73,7 +73,7 @@ class EffectSiteTargeting:
     def rate_for(self, target_ce_ug_per_ml: np.ndarray) -> np.ndarray:
         """Largest rate (mg/s) whose predicted Ce peak does not exceed the target.
 
-        Element-wise per patient (a compiled loop, see `mcps.jit`); the minimum over the horizon is exact.
+        Element-wise per patient (a compiled loop, see `mcps.core.jit`); the minimum over the horizon is exact.
         """
         return _largest_rate(self._s, self._w, self.x, np.asarray(target_ce_ug_per_ml, dtype=float),
                              self.max_rate_mg_per_s)

@@ -1,3 +1,3 @@
-from mcps.cli import app
+from mcps.app.cli import app
 
 app(prog_name="mcps")

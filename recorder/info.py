@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mcps.metrics import CaseMetrics, case_metrics
+from mcps.core.metrics import CaseMetrics, case_metrics
 from recorder.reading import Recording
 
 

@@ -150,7 +150,7 @@ def rewrite(rec: Recording, dst: str | Path, transform=None, schema_data: dict[s
 def _schema_data_from_code() -> dict[str, bytes]:
     import json
 
-    from mcps.messages import MESSAGE_TYPES, json_schema, schema_name
+    from mcps.core.messages import MESSAGE_TYPES, json_schema, schema_name
     return {schema_name(t): json.dumps(json_schema(t)).encode() for t in MESSAGE_TYPES}
 
 

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import zenoh
 
-from mcps import keys
-from mcps.messages import DeviceInfo, encode
-from mcps.net import ZenohOptions, open_session
+from mcps.core import keys
+from mcps.core.messages import DeviceInfo, encode
+from mcps.core.net import ZenohOptions, open_session
 from recorder.reading import Recording
 
 

@@ -43,9 +43,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 import zenoh
 
-from mcps import keys
-from mcps.messages import MESSAGE_TYPES, MessageError, decode
-from mcps.net import ZenohOptions, install_stop_handlers, open_session
+from mcps.core import keys
+from mcps.core.messages import MESSAGE_TYPES, MessageError, decode
+from mcps.core.net import ZenohOptions, install_stop_handlers, open_session
 from recorder.reading import Recording, load
 
 log = logging.getLogger("mcps.view")
@@ -519,7 +519,7 @@ class LiveView:
     """A Zenoh subscriber process feeding a Rerun viewer with a room's traffic as it happens.
 
     Zenoh callbacks only enqueue `(key, payload, receive ns)`; the main thread decodes with
-    `mcps.messages.decode` (a refused message is logged and dropped) and sends each drain's rows
+    `mcps.core.messages.decode` (a refused message is logged and dropped) and sends each drain's rows
     with `send_columns`, so a lockstep case at ~300 Hz per signal keeps up. Presence comes from the
     room's liveliness tokens directly (the recorder's joined/left events would only repeat them).
     """

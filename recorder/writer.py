@@ -25,10 +25,10 @@ import zenoh
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
-from mcps import __version__, keys
-from mcps.messages import (MESSAGE_TYPES, DeviceInfo, MessageError, RecorderEvent, decode, encode, json_schema,
+from mcps.core import __version__, keys
+from mcps.core.messages import (MESSAGE_TYPES, DeviceInfo, MessageError, RecorderEvent, decode, encode, json_schema,
                            schema_name)
-from mcps.net import Node, ZenohOptions, install_stop_handlers
+from mcps.core.net import Node, ZenohOptions, install_stop_handlers
 
 log = logging.getLogger("mcps.recorder")
 

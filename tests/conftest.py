@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from mcps.net import ZenohOptions
+from mcps.core.net import ZenohOptions
 
 
 def free_port() -> int:
@@ -98,7 +98,7 @@ class Procs:
 @pytest.fixture
 def hub(tmp_path):
     """A Zenoh peer listening on a free loopback port that device processes connect to."""
-    from mcps.net import open_session
+    from mcps.core.net import open_session
     port = free_port()
     s = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
     yield port, s

@@ -7,7 +7,7 @@ import pytest
 from controller.base import ControllerError, ControllerSetup, Observation, UnknownController, available, create
 from controller.filters import SecondOrderLowPass
 from devices.patient.model import patient_by_id
-from mcps.sim import CaseConfig, run_case
+from mcps.app.sim import CaseConfig, run_case
 
 ALL = tuple(range(1, 14))
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from conftest import wait_for
-from mcps import keys
-from mcps.messages import PumpCommand, encode
+from mcps.core import keys
+from mcps.core.messages import PumpCommand, encode
 from recorder.reading import load
 
 pytestmark = pytest.mark.faults

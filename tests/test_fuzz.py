@@ -35,13 +35,13 @@ from hypothesis import HealthCheck, Phase, assume, given, note, settings
 from hypothesis import strategies as st
 
 from conftest import free_port, wait_for
-from mcps import keys
-from mcps.messages import (HISTORY_CHUNK_STEPS, MAX_PAYLOAD_BYTES, MESSAGE_TYPES, BisMeasurement, ControllerState,
+from mcps.core import keys
+from mcps.core.messages import (HISTORY_CHUNK_STEPS, MAX_PAYLOAD_BYTES, MESSAGE_TYPES, BisMeasurement, ControllerState,
                            DeliveryHistory, FaultInjection, Message, MessageError, OperatorCommand, PatientState,
                            PumpAnswer, PumpCommand, PumpStatus, decode, encode, history_chunks, join_history,
                            ControllerHistory, controller_history_chunks, join_controller_history,
                            json_schema, schema_name)
-from mcps.net import ZenohOptions, open_session, zenoh_config
+from mcps.core.net import ZenohOptions, open_session, zenoh_config
 
 pytestmark = pytest.mark.fuzz
 
@@ -600,7 +600,7 @@ class RecorderHarness:
         self.rec._handle_msg = counting
 
     def type_of(self, key: str):
-        from mcps.keys import message_type_name
+        from mcps.core.keys import message_type_name
         name = message_type_name(key)
         return self.types.get(name) if name else None
 
@@ -757,7 +757,7 @@ def corrupted(draw, src: bytes) -> bytes:
 
 def _read_everything(path: Path) -> None:
     """What `mcps info`, `mcps audit` and `mcps replay` do with a file before any output or network."""
-    from recorder.audit import audit
+    from mcps.app.audit import audit
     from recorder.info import summarise
     from recorder.reading import Recording, RecordingError, load
     from recorder.replay import ReplayOptions, _selected

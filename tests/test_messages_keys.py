@@ -9,9 +9,9 @@ import jsonschema
 import pytest
 import zenoh
 
-from mcps import keys
-from mcps.messages import MESSAGE_TYPES, BisMeasurement, PumpCommand, decode, encode, schema_name
-from mcps.schema_files import check_files
+from mcps.core import keys
+from mcps.core.messages import MESSAGE_TYPES, BisMeasurement, PumpCommand, decode, encode, schema_name
+from mcps.core.schema_files import check_files
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -80,8 +80,8 @@ def test_invalid_segments_are_refused(bad):
 
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="CPU placement is Linux-only")
 def test_cpu_lists_and_loop_placement():
-    from mcps.cli import parse_cpus
-    from mcps.up import CaseSpec, loop_cpus
+    from mcps.app.cli import parse_cpus
+    from mcps.app.up import CaseSpec, loop_cpus
     cpus = sorted(os.sched_getaffinity(0))
     assert parse_cpus(str(cpus[0])) == {cpus[0]} and parse_cpus(f"{cpus[0]}-{cpus[-1]}") == set(cpus)
     for bad in ("", "x", "-1", "2-x", "3-1", str(cpus[-1] + 1)):  # malformed, a reversed range, a CPU not here

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from mcps.cli import app
-from mcps.metrics import case_metrics
-from mcps.sim import CaseConfig, run_case
-from mcps.tuning import degradation_curve, first_crossing
+from mcps.app.cli import app
+from mcps.core.metrics import case_metrics
+from mcps.app.sim import CaseConfig, run_case
+from mcps.app.tuning import degradation_curve, first_crossing
 
 runner = CliRunner()
 
@@ -88,7 +88,7 @@ def test_simulate_refuses_bad_input_without_traceback(args, hint):
 
 
 def test_figures_command_writes_the_pngs(tmp_path):
-    from mcps.figures import FigureConfig, figures_main
+    from mcps.app.figures import FigureConfig, figures_main
 
     written, curves = figures_main(FigureConfig(out=tmp_path, tf2_values=(4.0, 16.0), show_progress=False))
     names = {p.name for p in written}
@@ -100,7 +100,7 @@ def test_figures_command_writes_the_pngs(tmp_path):
 
 
 def test_figures_cli_entry(tmp_path, monkeypatch):
-    import mcps.figures as figs
+    import mcps.app.figures as figs
 
     monkeypatch.setattr(figs, "default_tf2_grid", lambda unit="s": np.array([9.7871]))
     res = runner.invoke(app, ["figures", "--out", str(tmp_path)])

@@ -9,7 +9,7 @@ from devices.monitor.model import (
     measured_bis,
 )
 from devices.pump.model import DrugLibraryEntry, PumpCore, PumpError, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
-from mcps.sim import noise_rng
+from devices.monitor.model import noise_rng
 
 
 def test_noise_has_std_3_and_is_correlated():

@@ -14,10 +14,10 @@ import pytest
 import zenoh
 
 from conftest import wait_for
-from mcps import keys
-from mcps.messages import BisMeasurement, PumpCommand, encode
-from mcps.sim import CaseConfig, run_case
-from mcps.up import CaseRunner, CaseSpec
+from mcps.core import keys
+from mcps.core.messages import BisMeasurement, PumpCommand, encode
+from mcps.app.sim import CaseConfig, run_case
+from mcps.app.up import CaseRunner, CaseSpec
 from recorder.reading import load
 
 
@@ -69,7 +69,7 @@ def test_case_without_recording_gets_whole_histories_over_zenoh(tmp_path):
     """A 40-minute lockstep case without a recorder: its series come from the controller's history and
     equal the in-process run; the pump's delivery history (2401 steps, two chunks) and the controller's
     (five chunks) arrive whole over Zenoh (its default consolidation would keep one chunk per key)."""
-    from mcps.net import Node, ZenohOptions
+    from mcps.core.net import Node, ZenohOptions
     minutes = 40.0
     r = CaseRunner(CaseSpec(room="hist", duration_min=minutes, record=False, out_dir=tmp_path))
     try:

@@ -14,10 +14,10 @@ import pytest
 from mcap.reader import make_reader
 
 from conftest import wait_for
-from mcps import keys
-from mcps.net import ZenohOptions
-from mcps.up import CaseRunner, CaseSpec
-from recorder.audit import audit
+from mcps.core import keys
+from mcps.core.net import ZenohOptions
+from mcps.app.up import CaseRunner, CaseSpec
+from mcps.app.audit import audit
 from recorder.reading import RecordingError, load, recover, rewrite
 from recorder.replay import ReplayOptions, replay
 
@@ -189,7 +189,7 @@ def test_truncated_recording_is_read_up_to_its_last_complete_chunk(lockstep_reco
 
 def test_split_by_size_writes_a_series_of_complete_files(tmp_path):
     """--split-mb: each part is a finished MCAP with the session metadata; together they hold every message."""
-    from mcps.messages import BisMeasurement, encode
+    from mcps.core.messages import BisMeasurement, encode
     from recorder.writer import McapSession, RecorderConfig
     cfg = RecorderConfig(out=tmp_path / "s.mcap", split_bytes=30_000, chunk_size=4096, case_config='{"patient": 13}')
     s = McapSession(cfg)

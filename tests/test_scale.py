@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import free_port, wait_for
-from mcps import keys
-from mcps.sim import CaseConfig, run_case
+from mcps.core import keys
+from mcps.app.sim import CaseConfig, run_case
 from recorder.reading import load
 
 pytestmark = pytest.mark.scale

@@ -1,6 +1,6 @@
 """Secured mode: authentication, TLS and access control on real Zenoh sessions and processes.
 
-A router-mode session runs the configuration rendered by mcps.secure (default deny, rules per
+A router-mode session runs the configuration rendered by mcps.app.secure (default deny, rules per
 identity); every participant is a client with its own certificate (CN = identity) and/or user name
 and password, on TLS links to 127.0.0.1. Refusals by the network are silent, so a refusal is shown
 by a subscriber that receives nothing within a bounded wait while a legitimate sample sent on the
@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from mcps import keys, secure
-from mcps.messages import BisMeasurement, OperatorCommand, PumpAnswer, PumpCommand, RecorderEvent, decode, encode
-from mcps.net import NetError, ZenohOptions, open_session
+from mcps.core import keys, secure
+from mcps.core.messages import BisMeasurement, OperatorCommand, PumpAnswer, PumpCommand, RecorderEvent, decode, encode
+from mcps.core.net import NetError, ZenohOptions, open_session
 from conftest import free_port, wait_for
 
 pytestmark = pytest.mark.security
@@ -83,7 +83,7 @@ class Secured:
         edit(conf)
         p = self.tmp / f"forged-{name}-{len(self.sessions)}.json5"
         p.write_text(json.dumps(conf))
-        # straight zenoh.open: a rogue does not use mcps.net's retry-until-the-router-is-up loop
+        # straight zenoh.open: a rogue does not use mcps.core.net's retry-until-the-router-is-up loop
         try:
             s = zenoh.open(zenoh.Config.from_file(str(p)))
         except zenoh.ZError as e:

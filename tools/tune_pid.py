@@ -2,7 +2,7 @@
 
     .venv/bin/python tools/tune_pid.py [--coarse]
 
-Objective (also in controller/pid.py, mcps.tuning.PidScore): the mean over the 13 patients of
+Objective (also in controller/pid.py, mcps.app.tuning.PidScore): the mean over the 13 patients of
 the IAE (seed Eq. 7, BIS min) of a noise-free 20 min induction + maintenance at the default pump
 limit, plus the mean IAE of a 30 min case with BIS noise (std 3, seed 1) and the +10 BIS step,
 plus 100 per BIS of nadir below 45, per minute of TT beyond 4 min and per BIS of steady-state
@@ -17,7 +17,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from mcps.tuning import pid_grid_search
+from mcps.app.tuning import pid_grid_search
 
 
 def main(coarse: bool = False) -> int:

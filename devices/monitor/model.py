@@ -5,7 +5,7 @@ from dataclasses import dataclass
 from typing import Protocol, Sequence
 
 import numpy as np
-from mcps.jit import ufunc
+from mcps.core.jit import ufunc
 
 
 class MonitorError(ValueError):
@@ -185,3 +185,8 @@ class BisMonitor:
         if self.artefact:
             return Reading(value, 30.0, False)
         return Reading(value, 95.0, True)
+
+
+def noise_rng(seed: int, stream: int) -> np.random.Generator:
+    """The monitor's noise generator: one independent stream per patient (its Table 1 id)."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(stream,)))

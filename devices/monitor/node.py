@@ -6,11 +6,10 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-from devices.monitor.model import BandLimitedNoise, BisMonitor, ZeroNoise, disturbance_by_name
-from mcps import keys
-from mcps.messages import BisMeasurement, FaultInjection, PatientState
-from mcps.net import Node, ZenohOptions
-from mcps.sim import noise_rng
+from devices.monitor.model import BandLimitedNoise, BisMonitor, ZeroNoise, disturbance_by_name, noise_rng
+from mcps.core import keys
+from mcps.core.messages import BisMeasurement, FaultInjection, PatientState
+from mcps.core.net import Node, ZenohOptions
 
 log = logging.getLogger("mcps.monitor")
 

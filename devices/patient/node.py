@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from devices.patient.model import PatientBatch, PatientTraits
-from mcps import keys
-from mcps.messages import PatientState, PumpStatus
-from mcps.net import Node, ZenohOptions
+from mcps.core import keys
+from mcps.core.messages import PatientState, PumpStatus
+from mcps.core.net import Node, ZenohOptions
 
 log = logging.getLogger("mcps.patient")
 

@@ -10,8 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mcps.core.errors import McpsError
+from mcps.core.pkpd import mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s  # noqa: F401
 
-class PumpError(ValueError):
+
+class PumpError(McpsError, ValueError):
     """A pump configuration that cannot be used."""
 
 
@@ -38,16 +41,6 @@ class DrugLibraryEntry:
     @property
     def max_rate_mg_per_s(self) -> float:
         return ml_per_h_to_mg_per_s(self.max_rate_ml_per_h, self.concentration_mg_per_ml)
-
-
-def ml_per_h_to_mg_per_s(rate_ml_per_h, concentration_mg_per_ml):
-    """mL/h of a mg/mL solution to mg/s."""
-    return rate_ml_per_h * concentration_mg_per_ml / 3600.0
-
-
-def mg_per_s_to_ml_per_h(rate_mg_per_s, concentration_mg_per_ml):
-    """mg/s to mL/h of a mg/mL solution."""
-    return rate_mg_per_s * 3600.0 / concentration_mg_per_ml
 
 
 @dataclass

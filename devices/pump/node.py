@@ -15,9 +15,9 @@ import numpy as np
 
 from devices.pump.model import DrugLibraryEntry, PumpCore, ml_per_h_to_mg_per_s
 from devices.pump.safety import CommandGate, SafetyConfig, Watchdog
-from mcps import keys
-from mcps.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, history_chunks
-from mcps.net import Node, ZenohOptions
+from mcps.core import keys
+from mcps.core.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, history_chunks
+from mcps.core.net import Node, ZenohOptions
 
 log = logging.getLogger("mcps.pump")
 

@@ -9,8 +9,8 @@ from typing import Optional
 
 import typer
 
-from mcps.cli import app
-from mcps.net import NetError, ZenohOptions
+from mcps.app.cli import app
+from mcps.core.net import NetError, ZenohOptions
 
 log = logging.getLogger("mcps")
 
@@ -161,7 +161,7 @@ def cmd(
     config: Optional[str] = ConfigOpt,
 ) -> None:
     """The anaesthetist's hand: send one operator command to the room's controller."""
-    from mcps.operator import OperatorError, send
+    from mcps.app.operator import OperatorError, send
     try:
         send(action, list(args or []), room, dev_id, net_options(mode, connect, listen, config))
     except (OperatorError, NetError) as e:
@@ -171,8 +171,8 @@ def cmd(
 @app.command()
 def schemas(check: bool = typer.Option(False, "--check", help="Only check that schemas/ is current."),
             out: str = typer.Option("schemas", "--out")) -> None:
-    """Write the JSON Schema files of every message type (generated from mcps.messages)."""
-    from mcps.schema_files import check_files, write_files
+    """Write the JSON Schema files of every message type (generated from mcps.core.messages)."""
+    from mcps.core.schema_files import check_files, write_files
     if check:
         stale = check_files(out)
         if stale:
@@ -183,7 +183,7 @@ def schemas(check: bool = typer.Option(False, "--check", help="Only check that s
             typer.echo(p)
 
 
-from mcps import up as _up  # noqa: E402,F401  (registers `mcps up`)
+from mcps.app import up as _up  # noqa: E402,F401  (registers `mcps up`)
 
 
 @app.command()
@@ -197,7 +197,7 @@ def router(
     router mode routes for peers and clients the same way."""
     import threading
 
-    from mcps.net import install_stop_handlers, open_session
+    from mcps.core.net import install_stop_handlers, open_session
     setup_logging(verbose)
     opts = net_options("router", connect, listen or ([] if config else ["tcp/0.0.0.0:7447"]), config)
     # the ordinary (batching) transport on a router's links: with the low-latency one, a Python router

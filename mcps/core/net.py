@@ -22,8 +22,8 @@ from typing import Callable
 
 import zenoh
 
-from mcps import __version__, keys
-from mcps.messages import (Alarm, DeliveryHistory, DeviceInfo, Message, MessageError, decode, encode, join_history,
+from mcps.core import __version__, keys
+from mcps.core.messages import (Alarm, DeliveryHistory, DeviceInfo, Message, MessageError, decode, encode, join_history,
                            schema_versions)
 
 log = logging.getLogger("mcps")
@@ -197,7 +197,7 @@ class Node:
         self._token = None
         self.alarms: dict[str, dict] = {}
         if self.kind != "operator":
-            from mcps.messages import OperatorCommand
+            from mcps.core.messages import OperatorCommand
             self.subscribe(keys.operator_command(self.room, "*"), OperatorCommand, self._on_ack)
 
     # -- presence -------------------------------------------------------------------------------

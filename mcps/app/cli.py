@@ -54,7 +54,7 @@ def main(cpus: Optional[str] = typer.Option(
 
 def _register() -> None:
     # Each module adds its subcommands to `app`.
-    from mcps import cli_net, cli_rec, cli_sim, cli_view  # noqa: F401
+    from mcps.app import cli_net, cli_rec, cli_sim, cli_view  # noqa: F401
 
 
 _register()

@@ -5,7 +5,7 @@ import math
 
 from rich.table import Table
 
-from mcps.metrics import CaseMetrics
+from mcps.core.metrics import CaseMetrics
 
 COLUMNS = (("TT<55 min", "tt_min"), ("TT50 min", "tt50_min"), ("nadir", "nadir_bis"), ("US", "undershoot_bis"),
            ("ST10 min", "st10_min"), ("ST20 min", "st20_min"), ("IAE BIS·min", "iae_bis_min"),

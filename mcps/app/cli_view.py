@@ -6,9 +6,9 @@ from typing import Optional
 
 import typer
 
-from mcps.cli import app
-from mcps.cli_net import ConfigOpt, ConnectOpt, ListenOpt, ModeOpt, VerboseOpt, fail, net_options, setup_logging
-from mcps.net import NetError
+from mcps.app.cli import app
+from mcps.app.cli_net import ConfigOpt, ConnectOpt, ListenOpt, ModeOpt, VerboseOpt, fail, net_options, setup_logging
+from mcps.core.net import NetError
 from recorder.reading import RecordingError
 
 
@@ -41,7 +41,7 @@ def view_live(
     config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
 ) -> None:
     """Stream a room to a Rerun viewer as it happens (a subscriber: never part of the loop)."""
-    from mcps.keys import InvalidKey
+    from mcps.core.keys import InvalidKey
     from recorder.view import LiveViewConfig, ViewError, main_live
     setup_logging(verbose)
     if connect_viewer and save:

@@ -22,10 +22,10 @@ import numpy as np
 import typer
 import zenoh
 
-from mcps import keys
-from mcps.cli import app
-from mcps.messages import ControllerHistory, ControllerState, join_controller_history
-from mcps.net import ZenohOptions, open_session, replies
+from mcps.core import keys
+from mcps.app.cli import app
+from mcps.core.messages import ControllerHistory, ControllerState, join_controller_history
+from mcps.core.net import ZenohOptions, open_session, replies
 
 
 def free_port() -> int:
@@ -295,8 +295,8 @@ def up(
 
     from controller.base import available
     from devices.monitor.model import MonitorError, disturbance_by_name
-    from mcps.report import metrics_table
-    from mcps.metrics import case_metrics
+    from mcps.app.report import metrics_table
+    from mcps.core.metrics import case_metrics
 
     console = Console()
     if algorithm not in available():
@@ -310,7 +310,7 @@ def up(
     except MonitorError as e:
         raise typer.BadParameter(str(e)) from None
     if loop_cpus_opt not in ("auto", "none"):
-        from mcps.cli import parse_cpus
+        from mcps.app.cli import parse_cpus
         try:
             parse_cpus(loop_cpus_opt)
         except ValueError as e:

@@ -21,15 +21,15 @@ import numpy as np  # noqa: E402
 from rich.progress import Progress  # noqa: E402
 
 from devices.patient.model import hill_bis, table1  # noqa: E402
-from mcps.sim import CaseConfig, CaseResult, run_case  # noqa: E402
-from mcps.tuning import DegradationCurve, default_tf2_grid, degradation_curve  # noqa: E402
+from mcps.app.sim import CaseConfig, CaseResult, run_case  # noqa: E402
+from mcps.app.tuning import DegradationCurve, default_tf2_grid, degradation_curve  # noqa: E402
 
 
 @dataclass(frozen=True)
 class FigureConfig:
     out: Path
     noise_seed: int = 1
-    tf2_values: tuple[float, ...] | None = None  # None: mcps.tuning.default_tf2_grid()
+    tf2_values: tuple[float, ...] | None = None  # None: mcps.app.tuning.default_tf2_grid()
     show_progress: bool = True
 
 

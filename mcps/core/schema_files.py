@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from mcps.messages import MESSAGE_TYPES, json_schema
+from mcps.core.messages import MESSAGE_TYPES, json_schema
 
 
 def render(t) -> str:

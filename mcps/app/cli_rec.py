@@ -6,8 +6,8 @@ from typing import Optional
 
 import typer
 
-from mcps.cli import app
-from mcps.cli_net import ConfigOpt, ConnectOpt, ListenOpt, ModeOpt, VerboseOpt, fail, net_options, setup_logging
+from mcps.app.cli import app
+from mcps.app.cli_net import ConfigOpt, ConnectOpt, ListenOpt, ModeOpt, VerboseOpt, fail, net_options, setup_logging
 from recorder.reading import RecordingError
 
 
@@ -41,7 +41,7 @@ def info(file: Path = typer.Argument(..., help="MCAP recording.")) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from mcps.report import metrics_table
+    from mcps.app.report import metrics_table
     from recorder.info import summarise
     from recorder.reading import load
     try:
@@ -98,13 +98,13 @@ def replay(
     """Republish a recording on Zenoh with its original timing."""
     import threading
 
-    from mcps.net import install_stop_handlers
+    from mcps.core.net import install_stop_handlers
     from recorder.reading import load
     from recorder.replay import ReplayOptions, replay as do_replay
     if not speed > 0:
         fail("--speed must be positive")
     if room is not None:
-        from mcps import keys
+        from mcps.core import keys
         try:
             keys.info(room, "pump", "x")
         except keys.InvalidKey as e:
@@ -126,7 +126,7 @@ def replay(
 @app.command()
 def audit(file: Path = typer.Argument(...), controller_id: Optional[str] = typer.Option(None, "--controller")) -> None:
     """Re-run the recorded controller on the recorded inputs; 'verified' or the first divergence."""
-    from recorder.audit import audit as do_audit
+    from mcps.app.audit import audit as do_audit
     from recorder.reading import load
     try:
         res = do_audit(load(file), controller_id)

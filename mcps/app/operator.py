@@ -5,9 +5,9 @@ import time
 
 import zenoh
 
-from mcps import keys
-from mcps.messages import FaultInjection, OperatorCommand, encode
-from mcps.net import ZenohOptions, open_session
+from mcps.core import keys
+from mcps.core.messages import FaultInjection, OperatorCommand, encode
+from mcps.core.net import ZenohOptions, open_session
 
 ACTIONS = ("set-target-bis", "set-target-ce", "bolus", "pause", "resume", "switch-algorithm", "ack-alarm", "fault")
 

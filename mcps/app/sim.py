@@ -10,15 +10,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.base import ControllerSetup, Observation, create
-from devices.monitor.model import BandLimitedNoise, disturbance_by_name, measured_bis
+from devices.monitor.model import BandLimitedNoise, disturbance_by_name, measured_bis, noise_rng
 from devices.patient.model import PatientBatch, PatientTraits, patient_by_id
 from devices.pump.model import DrugLibraryEntry, PumpCore, mg_per_s_to_ml_per_h
-from mcps.metrics import CaseMetrics, case_metrics
-
-
-def noise_rng(seed: int, stream: int) -> np.random.Generator:
-    """The monitor's noise generator: one independent stream per patient (its Table 1 id)."""
-    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(stream,)))
+from mcps.core.metrics import CaseMetrics, case_metrics
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@
   integrated, only its effect on the loop), over the whole case, in BIS min;
 - IAE_n: the model-based controller without filters (Tf1 = Tf2 = 0) and without noise;
 - IAE_n,filter: with F1 (Tf1 = 0.1 in the unit under test) and F2 = Tf2, and either with BIS
-  noise (`noise_seed` given: band-limited noise, std 3 BIS, `mcps.sim.noise_rng(seed, patient)`)
+  noise (`noise_seed` given: band-limited noise, std 3 BIS, `devices.monitor.model.noise_rng(seed, patient)`)
   or without (`noise_seed=None`);
 - d(Tf2) = max_n (IAE_n,filter - IAE_n) / IAE_n (Eq. 8).
 
@@ -25,7 +25,7 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from mcps.sim import CaseConfig, CaseResult, run_case
+from mcps.app.sim import CaseConfig, CaseResult, run_case
 
 TABLE1_IDS = tuple(range(1, 14))
 UNIT_S = {"s": 1.0, "min": 60.0}

@@ -1,6 +1,6 @@
 """`mcps simulate` and `mcps figures`: the in-process system from the command line.
 
-Argument parsing only; the work is in `simulate_main(SimulateConfig)` and `mcps.figures`, which
+Argument parsing only; the work is in `simulate_main(SimulateConfig)` and `mcps.app.figures`, which
 tests call directly.
 """
 from __future__ import annotations
@@ -17,9 +17,9 @@ from rich.table import Table
 from controller.base import available
 from devices.monitor.model import disturbance_by_name
 from devices.patient.model import PatientBatch, PatientError, draw_population, patient_by_id
-from mcps.cli import app
-from mcps.metrics import CaseMetrics
-from mcps.sim import CaseConfig, CaseResult, run_case
+from mcps.app.cli import app
+from mcps.core.metrics import CaseMetrics
+from mcps.app.sim import CaseConfig, CaseResult, run_case
 
 SIM_DISTURBANCES = ("none", "step", "struys")
 TIMESERIES_COLUMNS = ("t_s", "bis_true", "bis_measured", "bis_observed", "rate_mg_per_s", "cp_ug_per_ml",
@@ -161,7 +161,7 @@ def figures(
     noise_seed: int = typer.Option(1, help="Noise seed of the noisy runs (Fig. 6, Fig. 10)."),
 ) -> None:
     """Reproduce the seed paper's Fig. 4 and 6-10 as PNGs (and print the Fig. 6 30 % crossing)."""
-    from mcps.figures import FigureConfig, figures_main
+    from mcps.app.figures import FigureConfig, figures_main
 
     written, curves = figures_main(FigureConfig(out=out, noise_seed=noise_seed))
     con = _console()

@@ -239,8 +239,8 @@ def main() -> None:
         return
 
     from mcps.app.cli import pin_process
-    from mcps.core.net import ZenohOptions, open_session
     from mcps.app.up import CaseSpec, loop_cpus
+    from mcps.core.net import ZenohOptions, open_session
     tmp = Path(tempfile.mkdtemp(prefix="bench-loop-"))
     port = free_port()
     every = os.sched_getaffinity(0)

@@ -5,8 +5,9 @@ drives many patients; the controller process uses N = 1) and is chosen by name.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Callable, ClassVar, NamedTuple, Protocol
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import ClassVar, NamedTuple, Protocol
 
 import numpy as np
 

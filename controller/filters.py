@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mcps.core.pkpd import zoh
 from mcps.core.jit import kernel
+from mcps.core.pkpd import zoh
 
 
 def lowpass2_coefficients(time_constant_s: float, dt_s: float) -> tuple[float, float, float, float, float]:

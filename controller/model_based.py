@@ -39,8 +39,8 @@ import numpy as np
 from controller.base import Command, ControllerError, ControllerSetup, Observation, register
 from controller.filters import SecondOrderLowPass, _lowpass2_step, lowpass2_coefficients
 from controller.targeting import EffectSiteTargeting, _largest_rate
-from mcps.core.pkpd import inverse_hill, inverse_hill_1, zoh_apply
 from mcps.core.jit import kernel
+from mcps.core.pkpd import inverse_hill, inverse_hill_1, zoh_apply
 
 # Table 2 of the seed paper (from its reference [18]).
 AVERAGE_PD = {"emax_bis": 87.5, "gamma": 2.69, "ce50_ug_per_ml": 4.92}

@@ -17,12 +17,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.base import ControllerSetup, Observation, create
-from mcps.core.pkpd import PatientTraits
-from mcps.core.pkpd import mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
 from mcps.core import keys
-from mcps.core.messages import (BisMeasurement, ControllerHistory, ControllerState, DeviceInfo, OperatorCommand, PumpAnswer,
-                           PumpCommand, PumpStatus, controller_history_chunks, schema_versions)
+from mcps.core.messages import (
+    BisMeasurement,
+    ControllerHistory,
+    ControllerState,
+    DeviceInfo,
+    OperatorCommand,
+    PumpAnswer,
+    PumpCommand,
+    PumpStatus,
+    controller_history_chunks,
+    schema_versions,
+)
 from mcps.core.net import Node, ZenohOptions
+from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
 
 log = logging.getLogger("mcps.controller")
 

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mcps.core.pkpd import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply, zoh_stack
 from mcps.core.jit import kernel
+from mcps.core.pkpd import PatientTraits, schnider_parameters, state_space, zoh, zoh_apply, zoh_stack
 
 
 @dataclass

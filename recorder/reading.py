@@ -1,9 +1,9 @@
 """Reading recordings: tolerant of a missing summary (crash), with clear errors for bad files."""
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema

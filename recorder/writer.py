@@ -16,7 +16,6 @@ import io
 import json
 import logging
 import struct
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,8 +25,16 @@ from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from mcps.core import __version__, keys
-from mcps.core.messages import (MESSAGE_TYPES, DeviceInfo, MessageError, RecorderEvent, decode, encode, json_schema,
-                           schema_name)
+from mcps.core.messages import (
+    MESSAGE_TYPES,
+    DeviceInfo,
+    MessageError,
+    RecorderEvent,
+    decode,
+    encode,
+    json_schema,
+    schema_name,
+)
 from mcps.core.net import Node, ZenohOptions, install_stop_handlers
 
 log = logging.getLogger("mcps.recorder")

@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import wait_for
+
 from mcps.core import keys
 from mcps.core.messages import PumpCommand, encode
 from recorder.reading import load

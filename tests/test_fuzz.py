@@ -28,19 +28,39 @@ from collections import Counter
 from pathlib import Path
 
 import msgspec
-import zenoh
 import msgspec.inspect as mi
 import pytest
+import zenoh
+from conftest import free_port, wait_for
 from hypothesis import HealthCheck, Phase, assume, given, note, settings
 from hypothesis import strategies as st
 
-from conftest import free_port, wait_for
 from mcps.core import keys
-from mcps.core.messages import (HISTORY_CHUNK_STEPS, MAX_PAYLOAD_BYTES, MESSAGE_TYPES, BisMeasurement, ControllerState,
-                           DeliveryHistory, FaultInjection, Message, MessageError, OperatorCommand, PatientState,
-                           PumpAnswer, PumpCommand, PumpStatus, decode, encode, history_chunks, join_history,
-                           ControllerHistory, controller_history_chunks, join_controller_history,
-                           json_schema, schema_name)
+from mcps.core.messages import (
+    HISTORY_CHUNK_STEPS,
+    MAX_PAYLOAD_BYTES,
+    MESSAGE_TYPES,
+    BisMeasurement,
+    ControllerHistory,
+    ControllerState,
+    DeliveryHistory,
+    FaultInjection,
+    Message,
+    MessageError,
+    OperatorCommand,
+    PatientState,
+    PumpAnswer,
+    PumpCommand,
+    PumpStatus,
+    controller_history_chunks,
+    decode,
+    encode,
+    history_chunks,
+    join_controller_history,
+    join_history,
+    json_schema,
+    schema_name,
+)
 from mcps.core.net import ZenohOptions, open_session, zenoh_config
 
 pytestmark = pytest.mark.fuzz

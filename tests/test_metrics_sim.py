@@ -8,9 +8,9 @@ import pytest
 from typer.testing import CliRunner
 
 from mcps.app.cli import app
-from mcps.core.metrics import case_metrics
 from mcps.app.sim import CaseConfig, run_case
 from mcps.app.tuning import degradation_curve, first_crossing
+from mcps.core.metrics import case_metrics
 
 runner = CliRunner()
 

@@ -5,11 +5,17 @@ import numpy as np
 import pytest
 
 from devices.monitor.model import (
-    BandLimitedNoise, BisMonitor, Disturbance, MonitorError, ReplayedNoise, ZeroNoise, disturbance_by_name,
+    BandLimitedNoise,
+    BisMonitor,
+    Disturbance,
+    MonitorError,
+    ReplayedNoise,
+    ZeroNoise,
+    disturbance_by_name,
     measured_bis,
+    noise_rng,
 )
 from devices.pump.model import DrugLibraryEntry, PumpCore, PumpError, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
-from devices.monitor.model import noise_rng
 
 
 def test_noise_has_std_3_and_is_correlated():

@@ -15,8 +15,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from conftest import stop_groups, wait_for
+
 from recorder.reading import load
 
 pytestmark = [pytest.mark.netns,

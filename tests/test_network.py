@@ -11,13 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
-
 from conftest import wait_for
-from mcps.core import keys
-from mcps.core.messages import BisMeasurement, PumpCommand, encode
+
 from mcps.app.sim import CaseConfig, run_case
 from mcps.app.up import CaseRunner, CaseSpec
+from mcps.core import keys
+from mcps.core.messages import BisMeasurement, encode
 from recorder.reading import load
 
 

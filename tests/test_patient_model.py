@@ -8,8 +8,19 @@ import numpy as np
 import pytest
 
 from devices.patient.model import (
-    OMEGA, InvalidDemographics, PatientBatch, PatientError, PatientTraits, draw_population, hill_bis,
-    inverse_hill, patient_by_id, schnider_parameters, state_space, table1, zoh,
+    OMEGA,
+    InvalidDemographics,
+    PatientBatch,
+    PatientError,
+    PatientTraits,
+    draw_population,
+    hill_bis,
+    inverse_hill,
+    patient_by_id,
+    schnider_parameters,
+    state_space,
+    table1,
+    zoh,
 )
 
 GOLDEN = Path(__file__).parent / "golden" / "pas_schnider_propofol.json"

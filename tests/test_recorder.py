@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import threading
@@ -11,14 +10,14 @@ import time
 import jsonschema
 import numpy as np
 import pytest
+from conftest import wait_for
 from mcap.reader import make_reader
 
-from conftest import wait_for
+from mcps.app.audit import audit
+from mcps.app.up import CaseRunner, CaseSpec
 from mcps.core import keys
 from mcps.core.net import ZenohOptions
-from mcps.app.up import CaseRunner, CaseSpec
-from mcps.app.audit import audit
-from recorder.reading import RecordingError, load, recover, rewrite
+from recorder.reading import RecordingError, load, rewrite
 from recorder.replay import ReplayOptions, replay
 
 

@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import free_port, wait_for
-from mcps.core import keys
+
 from mcps.app.sim import CaseConfig, run_case
+from mcps.core import keys
 from recorder.reading import load
 
 pytestmark = pytest.mark.scale

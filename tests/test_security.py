@@ -21,11 +21,11 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import free_port, wait_for
 
 from mcps.core import keys, secure
 from mcps.core.messages import BisMeasurement, OperatorCommand, PumpAnswer, PumpCommand, RecorderEvent, decode, encode
 from mcps.core.net import NetError, ZenohOptions, open_session
-from conftest import free_port, wait_for
 
 pytestmark = pytest.mark.security
 

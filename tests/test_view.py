@@ -17,10 +17,10 @@ import pytest
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
+from mcps.app.up import free_port
 from mcps.core import keys
 from mcps.core.messages import Alarm, BisMeasurement, encode
 from mcps.core.net import ZenohOptions, open_session
-from mcps.app.up import free_port
 from recorder.view import APP_ID, CASE, WALL, CaseClock
 
 MCPS = [sys.executable, "-m", "mcps"]

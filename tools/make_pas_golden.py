@@ -20,11 +20,10 @@ from __future__ import annotations
 import json
 import pathlib
 import sys
+from importlib.metadata import version
 
 import numpy as np
-
 import python_anesthesia_simulator as pas
-from importlib.metadata import version
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 PATIENTS_JSON = REPO / "devices" / "patient" / "table1_patients.json"
@@ -47,7 +46,7 @@ def schedule_mg_per_s() -> list[float]:
     return u
 
 
-def make_patient(p: dict) -> "pas.Patient":
+def make_patient(p: dict) -> pas.Patient:
     sex = p["sex"].upper()
     if sex not in ("F", "M"):
         raise ValueError(f"patient {p['id']}: bad sex {p['sex']!r}")

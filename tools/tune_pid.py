@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table

@@ -1,10 +1,12 @@
 """Pure BIS-monitor core: measurement noise, nociceptive disturbance profiles, clamping. No I/O."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
+
 from mcps.core.jit import ufunc
 
 

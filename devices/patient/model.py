@@ -14,9 +14,20 @@ from importlib import resources
 
 import numpy as np
 
-from mcps.core.pkpd import (DiscretePK, InvalidDemographics, PatientError, PatientTraits, PKParameters,  # noqa: F401
-                            hill_bis, inverse_hill, lean_body_mass_kg, schnider_parameters, state_space, zoh,
-                            zoh_apply)
+from mcps.core.pkpd import (  # noqa: F401
+    DiscretePK,
+    InvalidDemographics,
+    PatientError,
+    PatientTraits,
+    PKParameters,
+    hill_bis,
+    inverse_hill,
+    lean_body_mass_kg,
+    schnider_parameters,
+    state_space,
+    zoh,
+    zoh_apply,
+)
 
 
 @dataclass
@@ -29,7 +40,7 @@ class PatientBatch:
     x: np.ndarray = field(init=False)  # (N, 4) ug/mL
 
     @classmethod
-    def from_population(cls, patients: list[VariedPatient], dt_s: float) -> "PatientBatch":
+    def from_population(cls, patients: list[VariedPatient], dt_s: float) -> PatientBatch:
         return cls(tuple(p.traits for p in patients), dt_s, tuple(p.pk for p in patients))
 
     def __post_init__(self) -> None:

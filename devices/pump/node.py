@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from devices.pump.model import DrugLibraryEntry, PumpCore, ml_per_h_to_mg_per_s
+from devices.pump.model import DrugLibraryEntry, PumpCore
 from devices.pump.safety import CommandGate, SafetyConfig, Watchdog
 from mcps.core import keys
 from mcps.core.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, history_chunks

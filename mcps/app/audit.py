@@ -14,9 +14,8 @@ import numpy as np
 
 from controller.base import ControllerSetup, Observation, create
 from controller.node import switch_algorithm
-from mcps.core.pkpd import PatientTraits
-from mcps.core.pkpd import mg_per_s_to_ml_per_h
 from mcps.core import keys
+from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h
 from recorder.reading import Recording
 
 

@@ -100,7 +100,8 @@ def replay(
 
     from mcps.core.net import install_stop_handlers
     from recorder.reading import load
-    from recorder.replay import ReplayOptions, replay as do_replay
+    from recorder.replay import ReplayOptions
+    from recorder.replay import replay as do_replay
     if not speed > 0:
         fail("--speed must be positive")
     if room is not None:

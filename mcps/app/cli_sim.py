@@ -18,8 +18,8 @@ from controller.base import available
 from devices.monitor.model import disturbance_by_name
 from devices.patient.model import PatientBatch, PatientError, draw_population, patient_by_id
 from mcps.app.cli import app
-from mcps.core.metrics import CaseMetrics
 from mcps.app.sim import CaseConfig, CaseResult, run_case
+from mcps.core.metrics import CaseMetrics
 
 SIM_DISTURBANCES = ("none", "step", "struys")
 TIMESERIES_COLUMNS = ("t_s", "bis_true", "bis_measured", "bis_observed", "rate_mg_per_s", "cp_ug_per_ml",

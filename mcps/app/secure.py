@@ -90,7 +90,7 @@ class Identity:
         return self.dev_id or self.name
 
     @classmethod
-    def parse(cls, spec: str) -> "Identity":
+    def parse(cls, spec: str) -> Identity:
         """`role:name[@room[,room...]]`, e.g. `controller:controller1@or1`."""
         role, sep, rest = spec.partition(":")
         if not sep or not rest:

@@ -20,8 +20,8 @@ how Tf1 and Tf2 are read: "s" or "min" (times 60 s).
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 

@@ -22,8 +22,8 @@ import numpy as np
 import typer
 import zenoh
 
-from mcps.core import keys
 from mcps.app.cli import app
+from mcps.core import keys
 from mcps.core.messages import ControllerHistory, ControllerState, join_controller_history
 from mcps.core.net import ZenohOptions, open_session, replies
 

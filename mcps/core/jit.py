@@ -18,7 +18,8 @@ import os
 
 os.environ.setdefault("NUMBA_DISABLE_INTEL_SVML", "1")
 
-from numba import njit as _njit, vectorize as _vectorize  # noqa: E402
+from numba import njit as _njit  # noqa: E402
+from numba import vectorize as _vectorize
 
 
 def kernel(fn):

@@ -15,16 +15,25 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import zenoh
 
 from mcps.core import __version__, keys
-from mcps.core.messages import (Alarm, DeliveryHistory, DeviceInfo, Message, MessageError, decode, encode, join_history,
-                           schema_versions)
+from mcps.core.messages import (
+    Alarm,
+    DeliveryHistory,
+    DeviceInfo,
+    Message,
+    MessageError,
+    decode,
+    encode,
+    join_history,
+    schema_versions,
+)
 
 log = logging.getLogger("mcps")
 

@@ -156,7 +156,7 @@ class DiscretePK:
     bd: np.ndarray  # (N, 4)
 
     @classmethod
-    def build(cls, pks: list[PKParameters], dt_s: float) -> "DiscretePK":
+    def build(cls, pks: list[PKParameters], dt_s: float) -> DiscretePK:
         if not (dt_s > 0 and np.isfinite(dt_s)):
             raise PatientError(f"sample time must be positive, got {dt_s!r}")
         mats = [zoh(*state_space(pk), dt_s) for pk in pks]

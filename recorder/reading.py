@@ -1,13 +1,18 @@
 """Reading recordings: tolerant of a missing summary (crash), with clear errors for bad files."""
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Generic, TypeVar
 
+from mcap.decoder import DecoderFactory as _McapDecoderFactory
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
+
+from mcps.core.messages import MESSAGE_TYPES, MessageError, decode, schema_name
+from mcps.core.messages import Message as McpsMessage
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -31,6 +36,33 @@ class Rec:
     channel_metadata: dict
 
 
+M = TypeVar("M", bound=McpsMessage)
+
+_BY_SCHEMA: dict[str, type[McpsMessage]] = {schema_name(t): t for t in MESSAGE_TYPES}
+
+
+class McpsDecoderFactory(_McapDecoderFactory):
+    """mcap's decoder-factory pattern for this project's channels: JSON payloads whose schema is one of
+    our message types decode to the typed, validated message (`mcps.core.messages.decode`)."""
+
+    def decoder_for(self, message_encoding: str, schema: Schema | None) -> Callable[[bytes], McpsMessage] | None:
+        if message_encoding != "json" or schema is None or schema.name not in _BY_SCHEMA:
+            return None
+        t = _BY_SCHEMA[schema.name]
+        return lambda data: decode(data, t, schema.name)
+
+
+_FACTORY = McpsDecoderFactory()
+
+
+@dataclass(frozen=True)
+class Decoded(Generic[M]):
+    """A recorded message and its typed, validated decoding."""
+
+    rec: Rec
+    msg: M
+
+
 @dataclass
 class Recording:
     path: Path
@@ -41,6 +73,33 @@ class Recording:
 
     def of_type(self, type_name: str) -> list[Rec]:
         return [m for m in self.messages if m.channel_metadata.get("type") == type_name and m.encoding == "json"]
+
+    def typed(self, msg_type: type[M]) -> list[Decoded[M]]:
+        """Every recorded message of `msg_type`, decoded and validated by the one decoder of the project
+        (`McpsDecoderFactory`); a payload that does not validate is skipped (it is counted by `invalid`)."""
+        dec = _FACTORY.decoder_for("json", Schema(0, schema_name(msg_type), "jsonschema", b""))
+        assert dec is not None
+        out: list[Decoded[M]] = []
+        for m in self.messages:
+            if m.schema_name == schema_name(msg_type) and m.encoding == "json":
+                try:
+                    out.append(Decoded(m, dec(m.data)))  # type: ignore[arg-type]
+                except MessageError:
+                    pass
+        return out
+
+    def invalid(self) -> list[Rec]:
+        """Recorded payloads that do not decode as the message type their channel names."""
+        bad = []
+        for m in self.messages:
+            dec = _FACTORY.decoder_for(m.encoding, Schema(0, m.schema_name, "jsonschema", b""))
+            if dec is None:
+                continue
+            try:
+                dec(m.data)
+            except MessageError:
+                bad.append(m)
+        return bad
 
     def meta(self, name: str) -> dict:
         for n, d in self.metadata:
@@ -62,8 +121,7 @@ def stream_records(path: Path) -> Iterator[object]:
     """Every complete record, in file order; stops quietly at a truncated tail."""
     with open(path, "rb") as f:
         try:
-            for rec in StreamReader(f, skip_magic=False, validate_crcs=True).records:
-                yield rec
+            yield from StreamReader(f, skip_magic=False, validate_crcs=True).records
         except Exception:  # noqa: BLE001 - McapError, struct, zstd/lz4, OSError, Overflow/MemoryError from lengths
             return
 

@@ -77,7 +77,7 @@ class Recording:
     def typed(self, msg_type: type[M]) -> list[Decoded[M]]:
         """Every recorded message of `msg_type`, decoded and validated by the one decoder of the project
         (`McpsDecoderFactory`); a payload that does not validate is skipped (it is counted by `invalid`)."""
-        dec = _FACTORY.decoder_for("json", Schema(0, schema_name(msg_type), "jsonschema", b""))
+        dec = _FACTORY.decoder_for("json", Schema(id=0, name=schema_name(msg_type), encoding="jsonschema", data=b""))
         assert dec is not None
         out: list[Decoded[M]] = []
         for m in self.messages:
@@ -92,7 +92,7 @@ class Recording:
         """Recorded payloads that do not decode as the message type their channel names."""
         bad = []
         for m in self.messages:
-            dec = _FACTORY.decoder_for(m.encoding, Schema(0, m.schema_name, "jsonschema", b""))
+            dec = _FACTORY.decoder_for(m.encoding, Schema(id=0, name=m.schema_name, encoding="jsonschema", data=b""))
             if dec is None:
                 continue
             try:

@@ -1,4 +1,11 @@
-"""Shared helpers for the integration and system tests: real processes, real Zenoh, real files."""
+"""Shared helpers for the integration and system tests: real processes, real Zenoh, real files.
+
+Process hygiene: every process a test starts (through `Procs`, `popen` or `mcps up`'s runner) runs in
+a session of its own and gets SIGTERM from Linux when the test process dies (mcps.core.procs), and a
+SIGTERM to pytest itself becomes a KeyboardInterrupt, so pytest tears the fixtures down and their
+finalizers stop every process group they started. At the end of the session whatever is still
+registered here is stopped too.
+"""
 from __future__ import annotations
 
 import os
@@ -7,20 +14,28 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import pytest
 
 from mcps.core.net import ZenohOptions
+from mcps.core.procs import popen_guarded, reap_groups
+
+T = TypeVar("T")
+
+# every process started through this module and not yet reaped (stopped at the end of the session)
+_LIVE: set[subprocess.Popen] = set()
 
 
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        return int(s.getsockname()[1])
 
 
-def wait_for(cond, timeout_s: float = 20.0, what: str = "condition", interval_s: float = 0.02):
+def wait_for(cond: Callable[[], T], timeout_s: float = 20.0, what: str = "condition", interval_s: float = 0.02) -> T:
     """Poll `cond()` until truthy or the deadline; returns its value."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -31,25 +46,23 @@ def wait_for(cond, timeout_s: float = 20.0, what: str = "condition", interval_s:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-def stop_groups(procs, timeout_s: float = 10.0) -> None:
+def popen(cmd: list[str], **kw: Any) -> subprocess.Popen:
+    """subprocess.Popen in its own process group, dying with the test process, reaped at session end."""
+    p = popen_guarded(cmd, **kw)
+    _LIVE.add(p)
+    return p
+
+
+def stop_groups(procs: Iterable[subprocess.Popen], timeout_s: float = 10.0) -> None:
     """SIGINT every still-running process group at once, wait, SIGKILL (and reap) stragglers."""
     procs = list(procs)
-    for p in procs:
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGINT)
-            except ProcessLookupError:
-                pass
-    for p in procs:
-        try:
-            p.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+    reap_groups(procs, signal.SIGINT, timeout_s)
+    _LIVE.difference_update(procs)
 
 
 class Procs:
-    """Device processes started with start_new_session=True and stopped with SIGINT to the group."""
+    """Device processes started in a session of their own with the parent-death signal, stopped with
+    SIGINT to the group."""
 
     def __init__(self, tmp: Path, hub_port: int) -> None:
         self.tmp, self.hub_port = tmp, hub_port
@@ -60,10 +73,10 @@ class Procs:
 
     def start(self, name: str, *args: str, net: list[str] | None = None) -> subprocess.Popen:
         """Start `python -m mcps ARGS`; `net` overrides the default (a peer of the test's hub)."""
-        log = open(self.tmp / f"{name}.log", "ab")
         net_args = self.net_args() if net is None else net
-        p = subprocess.Popen([sys.executable, "-m", "mcps", *args, *net_args], stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        with open(self.tmp / f"{name}.log", "ab") as log:
+            p = popen([sys.executable, "-m", "mcps", *args, *net_args], stdout=log, stderr=subprocess.STDOUT,
+                      stdin=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self.procs[name] = p
         return p
 
@@ -74,25 +87,41 @@ class Procs:
         p = self.procs[name]
         os.killpg(p.pid, signal.SIGKILL)
         p.wait(10)
+        _LIVE.discard(p)
 
     def stop(self, name: str, timeout_s: float = 10.0) -> int:
+        """SIGINT to the process's group; a process that does not stop in time is killed and fails the test."""
         p = self.procs[name]
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
-            try:
-                p.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-                raise AssertionError(f"{name} did not stop on SIGINT")
-        return p.returncode
+        stopped_in_time = p.poll() is not None
+        if not stopped_in_time:
+            code = reap_groups([p], signal.SIGINT, timeout_s)[0]
+            stopped_in_time = code != -signal.SIGKILL
+        else:
+            reap_groups([p], signal.SIGINT, 0.0)  # anything its group left behind
+        _LIVE.discard(p)
+        if not stopped_in_time:
+            raise AssertionError(f"{name} did not stop on SIGINT")
+        return int(p.returncode)
 
     def stop_all(self) -> None:
-        for name in list(self.procs):
-            try:
-                self.stop(name)
-            except (AssertionError, ProcessLookupError):
-                pass
+        """Every group at once (SIGINT, then SIGKILL after 10 s): a finalizer that always completes."""
+        stop_groups(self.procs.values())
+
+
+def _sigterm_to_interrupt(signum: int, frame: object) -> None:  # noqa: ARG001
+    """The first SIGTERM interrupts the run like Ctrl-C (pytest then finalizes every fixture);
+    further ones are ignored so the teardown can finish."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise KeyboardInterrupt("SIGTERM")
+
+
+def pytest_configure(config: pytest.Config) -> None:  # noqa: ARG001
+    signal.signal(signal.SIGTERM, _sigterm_to_interrupt)
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:  # noqa: ARG001
+    """Whatever a test or fixture left running is stopped before pytest exits."""
+    stop_groups(list(_LIVE), timeout_s=5.0)
 
 
 @pytest.fixture
@@ -108,5 +137,7 @@ def hub(tmp_path):
 @pytest.fixture
 def procs(tmp_path, hub):
     p = Procs(tmp_path, hub[0])
-    yield p
-    p.stop_all()
+    try:
+        yield p
+    finally:
+        p.stop_all()

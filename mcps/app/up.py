@@ -26,6 +26,7 @@ from mcps.app.cli import app
 from mcps.core import keys
 from mcps.core.messages import ControllerHistory, ControllerState, join_controller_history
 from mcps.core.net import ZenohOptions, open_session, replies
+from mcps.core.procs import popen_guarded
 
 
 def free_port() -> int:
@@ -170,8 +171,8 @@ class CaseRunner:
             cmd.append("--await-recorder")
         # one thread for numpy's BLAS: its idle workers would only spin on the loop's CPU
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-        p = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             start_new_session=True, env=env)
+        # its own process group, and SIGTERM from Linux if this process dies (even by SIGKILL)
+        p = popen_guarded(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
         c = Child(name, p)
         self.children.append(c)
         return c

@@ -1,0 +1,152 @@
+"""Process hygiene: nothing a test run or `mcps up` started outlives it, however it ends.
+
+A parent (a pytest run of tests/hygiene_child.py that starts real device processes through the
+`procs` fixture, or `mcps up` running a long case) is killed with SIGTERM or SIGKILL; every process
+it started must then be gone (exited, or a zombie waiting for its reaper: it runs nothing), within
+a deadline. SIGTERM to pytest must also run the fixtures' finalizers (the devices stop cleanly).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import popen, stop_groups, wait_for
+
+from mcps.core.procs import child_preexec, parent_death_signal, parent_death_signal_supported
+from recorder.reading import load
+
+pytestmark = pytest.mark.skipif(not parent_death_signal_supported(), reason="the parent-death signal is Linux's")
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _stat(pid: int) -> tuple[str, int, int] | None:
+    """(state, parent pid, start time) of `pid` from /proc, None if it does not exist."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2:].split()
+    return fields[0], int(fields[1]), int(fields[19])
+
+
+def _identity(pid: int) -> tuple[int, int]:
+    st = _stat(pid)
+    assert st is not None, f"process {pid} is not running"
+    return pid, st[2]
+
+
+def _running(ident: tuple[int, int]) -> bool:
+    """The process (pid, start time) still exists and is not a zombie."""
+    st = _stat(ident[0])
+    return st is not None and st[2] == ident[1] and st[0] != "Z"
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            st = _stat(int(d))
+            if st is not None and st[1] == pid and st[0] != "Z":
+                out.append(int(d))
+    return out
+
+
+def _child_pytest(tmp_path: Path) -> tuple[subprocess.Popen, Path]:
+    out = tmp_path / "child-out"
+    out.mkdir()
+    log = open(tmp_path / "child-pytest.log", "wb")
+    p = popen([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-s",
+               "--basetemp", str(tmp_path / "child-tmp"), str(ROOT / "tests" / "hygiene_child.py")],
+              cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+              env={**os.environ, "MCPS_HYGIENE_OUT": str(out), "PYTHONUNBUFFERED": "1"})
+    return p, out
+
+
+def _devices_of(p: subprocess.Popen, out: Path, tmp_path: Path) -> dict[str, tuple[int, int]]:
+    wait_for(lambda: (out / "pids").exists() or p.poll() is not None, what="the child run's devices", timeout_s=120)
+    assert p.poll() is None, (tmp_path / "child-pytest.log").read_text(errors="replace")
+    pids = out / "pids"
+    devices = {name: _identity(pid) for name, pid in json.loads(pids.read_text()).items()}
+    assert set(devices) == {"pump", "monitor"}
+    for name, ident in devices.items():
+        st = _stat(ident[0])
+        assert st is not None and st[1] == p.pid, name  # started by the child pytest, still running
+    return devices
+
+
+def test_sigterm_to_a_test_run_finalizes_its_fixtures_and_stops_every_device(tmp_path):
+    p, out = _child_pytest(tmp_path)
+    try:
+        devices = _devices_of(p, out, tmp_path)
+        p.send_signal(signal.SIGTERM)
+        p.wait(60)
+        wait_for(lambda: not any(_running(i) for i in devices.values()), what="every device to exit", timeout_s=30)
+        log = (tmp_path / "child-pytest.log").read_text(errors="replace")
+        assert p.returncode == pytest.ExitCode.INTERRUPTED, log
+        codes = json.loads((out / "finalized").read_text())  # the fixture's finalizer ran
+        assert codes == {"pump": 0, "monitor": 0}, log  # each device stopped on its SIGINT, cleanly
+    finally:
+        stop_groups([p])
+
+
+def test_sigkill_of_a_test_run_still_stops_every_device(tmp_path):
+    p, out = _child_pytest(tmp_path)
+    try:
+        devices = _devices_of(p, out, tmp_path)
+        p.send_signal(signal.SIGKILL)
+        p.wait(30)
+        wait_for(lambda: not any(_running(i) for i in devices.values()), what="every device to exit", timeout_s=30)
+        assert not (out / "finalized").exists()  # no finalizer could run: the parent-death signal did it
+    finally:
+        stop_groups([p])
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_mcps_up_killed_leaves_no_process_and_a_finished_recording(tmp_path, sig):
+    out, room = tmp_path / "runs", f"hyg{os.getpid()}{int(sig)}"
+    p = popen([sys.executable, "-m", "mcps", "up", "--duration-min", "600", "--clock", "wall", "--speed", "5",
+               "--out", str(out), "--room", room], cwd=tmp_path, stdout=open(tmp_path / "up.log", "wb"),
+              stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: len(_children(p.pid)) >= 5, what="the case's five processes", timeout_s=120)
+        idents = [_identity(pid) for pid in _children(p.pid)]
+        mcap = wait_for(lambda: next(out.glob("*/session.mcap"), None), what="the recording", timeout_s=60)
+        assert mcap is not None
+        wait_for(lambda: mcap.stat().st_size > 4096, what="recorded messages", timeout_s=60)
+        os.kill(p.pid, sig)  # the runner alone: its children are in sessions of their own
+        p.wait(30)
+        assert p.returncode == -sig
+        wait_for(lambda: not any(_running(i) for i in idents), what="every child of mcps up to exit", timeout_s=30)
+        assert load(mcap).complete  # the recorder got SIGTERM from Linux and finished its file
+    finally:
+        stop_groups([p])
+
+
+def test_preexec_gives_the_child_the_parent_death_signal(tmp_path):
+    """The flag set between fork and exec survives the exec (prctl(2)); the child reads its own."""
+    probe = "from mcps.core.procs import parent_death_signal; print(parent_death_signal())"
+    got = subprocess.run([sys.executable, "-c", probe], preexec_fn=child_preexec(), capture_output=True, text=True,
+                         cwd=ROOT, timeout=60, check=True)
+    assert int(got.stdout) == signal.SIGTERM
+    plain = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=ROOT, timeout=60,
+                           check=True)
+    assert int(plain.stdout) == 0
+    assert parent_death_signal() == 0  # pytest itself asked for nothing
+
+
+def test_a_child_whose_parent_is_already_gone_exits_at_once(tmp_path):
+    """The race between fork and prctl: a parent pid that is not ours means the parent died first."""
+    code = ("import os, sys; from mcps.core.procs import die_with_parent; "
+            "die_with_parent(os.getppid() + 1 if os.getppid() != 1 else 2); print('survived')")
+    got = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert got.returncode == 1 and "survived" not in got.stdout, got.stderr
+    ok = subprocess.run([sys.executable, "-c", code.replace("os.getppid() + 1 if os.getppid() != 1 else 2",
+                                                             "os.getppid()")],
+                        capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert ok.returncode == 0 and "survived" in ok.stdout, ok.stderr

@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -20,6 +21,7 @@ from typing import Any, TypeVar
 
 import pytest
 
+from mcps.core.messages import Message, decode
 from mcps.core.net import ZenohOptions
 from mcps.core.procs import popen_guarded, reap_groups
 
@@ -106,6 +108,60 @@ class Procs:
     def stop_all(self) -> None:
         """Every group at once (SIGINT, then SIGKILL after 10 s): a finalizer that always completes."""
         stop_groups(self.procs.values())
+
+
+M = TypeVar("M", bound=Message)
+
+
+class Inbox:
+    """Every message of one type arriving on a key expression of a test's session, decoded and validated
+    (an invalid one fails the test at the next wait); waits wake on arrival, not on a polling period."""
+
+    def __init__(self, session: Any, key_expr: str, msg_type: type[Message]) -> None:
+        self.msg_type = msg_type
+        self.items: list[Any] = []
+        self.errors: list[str] = []
+        self._cv = threading.Condition()
+        self._sub = session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            m = decode(sample.payload.to_bytes(), self.msg_type, str(sample.key_expr))
+        except Exception as e:  # noqa: BLE001 - reported by the waiting test
+            with self._cv:
+                self.errors.append(repr(e))
+                self._cv.notify_all()
+            return
+        with self._cv:
+            self.items.append(m)
+            self._cv.notify_all()
+
+    def wait(self, pred: Callable[[Any], bool], since: int = 0, timeout_s: float = 20.0, what: str = "a message") -> Any:
+        """The first message from index `since` on that satisfies `pred`, waiting for it up to `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while True:
+                assert not self.errors, self.errors
+                for m in self.items[since:]:
+                    if pred(m):
+                        return m
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+                self._cv.wait(left)
+
+    def __len__(self) -> int:
+        with self._cv:
+            return len(self.items)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def wait_alive(session: Any, key_expr: str, n: int = 1, timeout_s: float = 60.0) -> None:
+    """Wait until `n` liveliness tokens match `key_expr` (a device declares its token once it is ready)."""
+    wait_for(lambda: sum(r.ok is not None for r in session.liveliness().get(key_expr, timeout=1.0)) >= n,
+             what=f"{n} token(s) on {key_expr}", timeout_s=timeout_s)
 
 
 def _sigterm_to_interrupt(signum: int, frame: object) -> None:  # noqa: ARG001

@@ -19,6 +19,8 @@ import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import TracebackType
+from typing import Literal
 
 import zenoh
 from mcap.records import MessageIndex
@@ -40,6 +42,7 @@ from mcps.core.net import Node, ZenohOptions, install_stop_handlers
 log = logging.getLogger("mcps.recorder")
 
 TYPES = {t.__name__: t for t in MESSAGE_TYPES}
+EventKind = Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started"]  # RecorderEvent.kind
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode 5, length, channel, sequence, log, publish
 
@@ -101,7 +104,7 @@ def _fast_path_self_test() -> bool:
             w.start(profile="", library="self-test")
             sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
             cids = [w.register_channel(topic=f"t{i}", message_encoding="json", schema_id=sid) for i in range(2)]
-            add = _fast_add_message(w) if fast else None
+            add = _fast_add_message(w)
             for n, t in enumerate((5, 3, 9, 9, 1, 20, 7, 30, 2, 40)):
                 args = (cids[n % 2], t * 1000, b'{"x":%d}' % n * (n + 1), t * 999, n)
                 if fast:
@@ -122,10 +125,12 @@ _FAST_OK = True
 _FAST_OK = _fast_path_self_test()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RecorderConfig:
-    out: Path
-    room: str = "or1"           # "*" records every room
+    """What a recorder process records (`out`, the one positional field: the MCAP file) and how."""
+
+    out: Path = field(kw_only=False)
+    room: str = keys.DEFAULT_ROOM  # "*" records every room
     dev_id: str = "recorder1"
     flush_s: float = 0.5
     chunk_size: int = 1 << 20
@@ -232,6 +237,9 @@ class McapSession:
 
 
 class Recorder:
+    """Subscribes to a room and writes what arrives into MCAP; a context manager that finishes the file and
+    closes its node."""
+
     DRAIN_BATCH = 2048  # samples per drain between flush checks
 
     def __init__(self, cfg: RecorderConfig) -> None:
@@ -242,9 +250,13 @@ class Recorder:
         self.mcap = McapSession(cfg)
         # the ordinary (batching) transport for the recorder's links: it takes every message of the room
         net = dataclasses.replace(cfg.net, low_latency=False)
-        self.node = Node("recorder", cfg.dev_id, cfg.room if cfg.room != "*" else "all", net)
+        try:
+            self.node = Node("recorder", cfg.dev_id, cfg.room if cfg.room != "*" else "all", net)
+        except BaseException:
+            self.mcap.finish()
+            raise
         self.next_seq: dict[tuple[str, str], int] = {}
-        self.counts = collections.Counter()
+        self.counts: collections.Counter = collections.Counter()
         self.pending_info: list[tuple[str, str, str]] = []
         self.event_key = keys.recorder_event(self.node.room, cfg.dev_id)
         self.event_seq = 0
@@ -255,17 +267,37 @@ class Recorder:
             # zenoh's thread: only stamp and queue (the writer thread decodes and writes)
             append(("msg", str(smp.key_expr), smp.payload.to_bytes(), now_ns()))
 
-        self._subs = [
-            s.declare_subscriber(keys.room_all(cfg.room), on_sample),
-            s.liveliness().declare_subscriber(
-                keys.any_alive(cfg.room),
-                lambda smp: q.append(("alive", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT, time.time_ns())),
-                history=True),
-        ]
-        self.event("recorder-started", keys.room_all(cfg.room), f"session {self.mcap.session_id}")
-        self.node.announce()
+        with self.node.closing_on_error():
+            try:
+                self._subs = [
+                    s.declare_subscriber(keys.room_all(cfg.room), on_sample),
+                    s.liveliness().declare_subscriber(
+                        keys.any_alive(cfg.room),
+                        lambda smp: q.append(("alive", str(smp.key_expr), smp.kind == zenoh.SampleKind.PUT,
+                                              time.time_ns())),
+                        history=True),
+                ]
+                self.event("recorder-started", keys.room_all(cfg.room), f"session {self.mcap.session_id}")
+                self.node.announce()
+            except BaseException:
+                self.mcap.finish()
+                raise
 
-    def event(self, kind: str, key: str, detail: str = "", missing_from: int = -1, missing: int = 0) -> None:
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Finish the file (idempotent) and close the node."""
+        try:
+            self.mcap.finish()
+        finally:
+            self.node.close()
+
+    def event(self, kind: EventKind, key: str, detail: str = "", missing_from: int = -1, missing: int = 0) -> None:
         now = time.time_ns()
         ev = RecorderEvent(source=self.cfg.dev_id, seq=self.event_seq, stamp_ns=now, kind=kind, key=key[:512],
                            detail=detail[:2000], missing_from_seq=missing_from, missing_count=missing)
@@ -309,7 +341,7 @@ class Recorder:
         self.next_seq[stream] = seq + 1
         self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, seq)
         self._n_messages += 1
-        if type_name == "DeviceInfo":  # a configuration change (controller algorithm and parameters)
+        if isinstance(msg, DeviceInfo):  # a configuration change (controller algorithm and parameters)
             self.mcap.add_metadata(f"config/{key}/{seq}", device_metadata(msg))
 
     def _handle_alive(self, key: str, alive: bool) -> None:
@@ -375,7 +407,6 @@ class Recorder:
                     pass
             finally:
                 self.mcap.finish()  # the summary is written whatever happened above
-                self.node.close()
             log.info("recorded %s into %s", dict(self.counts), ", ".join(map(str, self.mcap.paths)))
 
 
@@ -388,4 +419,5 @@ def device_metadata(info: DeviceInfo) -> dict[str, str]:
 
 
 def main(cfg: RecorderConfig) -> None:
-    Recorder(cfg).run()
+    with Recorder(cfg) as recorder:
+        recorder.run()

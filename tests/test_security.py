@@ -23,7 +23,8 @@ import pytest
 import zenoh
 from conftest import free_port, wait_for
 
-from mcps.core import keys, secure
+from mcps.app import secure
+from mcps.core import keys
 from mcps.core.messages import BisMeasurement, OperatorCommand, PumpAnswer, PumpCommand, RecorderEvent, decode, encode
 from mcps.core.net import NetError, ZenohOptions, open_session
 

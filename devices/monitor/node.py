@@ -4,44 +4,57 @@ measurement again (noise is drawn once per step), so lockstep runs stay determin
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from types import TracebackType
 
 from devices.monitor.model import BandLimitedNoise, BisMonitor, ZeroNoise, disturbance_by_name, noise_rng
 from mcps.core import keys
 from mcps.core.messages import BisMeasurement, FaultInjection, PatientState
-from mcps.core.net import Node, ZenohOptions
+from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 
 log = logging.getLogger("mcps.monitor")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class MonitorNodeConfig:
-    room: str = "or1"
+    """What a monitor process runs: where, how often, and its noise and disturbance (none by default)."""
+
+    room: str = keys.DEFAULT_ROOM
     dev_id: str = "monitor1"
-    dt_s: float = 1.0
+    dt_s: float = DEFAULT_DT_S
     decimate: int = 1
     clock: str = "wall"
     noise_seed: int | None = None
     noise_stream: int = 0
     noise_std_bis: float = 3.0
     disturbance: str = "none"
-    net: ZenohOptions = ZenohOptions()
+    net: ZenohOptions = field(default_factory=ZenohOptions)
     await_recorder: bool = False
 
 
 class MonitorNode:
+    """The BIS monitor core on Zenoh; a context manager that closes its node."""
+
     def __init__(self, cfg: MonitorNodeConfig) -> None:
         self.cfg = cfg
         noise = (ZeroNoise() if cfg.noise_seed is None else
                  BandLimitedNoise(noise_rng(cfg.noise_seed, cfg.noise_stream), cfg.dt_s, cfg.noise_std_bis))
         self.core = BisMonitor(noise, disturbance_by_name(cfg.disturbance))
-        self.node = Node("monitor", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s * cfg.decimate, {"detail": {}})
         self.last: tuple[int, dict] | None = None
         self.key = keys.bis(cfg.room, cfg.dev_id)
-        self.node.subscribe(keys.any_of(cfg.room, "patient", "state"), PatientState, self._on_state)
-        self.node.subscribe(keys.fault(cfg.room, "monitor", cfg.dev_id), FaultInjection, self._on_fault)
-        self.node.await_recorder = cfg.await_recorder
-        self.node.announce()
+        self.node = Node("monitor", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s * cfg.decimate,
+                         await_recorder=cfg.await_recorder)
+        with self.node.closing_on_error():
+            self.node.subscribe(keys.any_of(cfg.room, "patient", "state"), PatientState, self._on_state)
+            self.node.subscribe(keys.fault(cfg.room, "monitor", cfg.dev_id), FaultInjection, self._on_fault)
+            self.node.announce()
+
+    def __enter__(self) -> MonitorNode:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.node.close()
 
     def _on_fault(self, key: str, f: FaultInjection) -> None:
         if f.fault == "electrode-off":
@@ -59,9 +72,9 @@ class MonitorNode:
             return  # an old state re-sent late
         else:
             r = self.core.measure(st.bis_true, st.t_s)
-            if r.valid and "baseline_bis" not in self.node.info_fields["detail"]:
+            if r.valid and "baseline_bis" not in self.node.detail:
                 # the awake baseline (E0) a controller joining mid-case needs for its inverse Hill
-                self.node.info_fields["detail"]["baseline_bis"] = repr(r.bis)
+                self.node.set_detail(baseline_bis=repr(r.bis))
             fields = dict(t_s=st.t_s, step=st.step, bis=r.bis, signal_quality_pct=r.signal_quality_pct, valid=r.valid)
             self.last = (st.step, fields)
         self.node.publish(self.key, BisMeasurement, **fields)
@@ -69,11 +82,10 @@ class MonitorNode:
             self.node.stop.set()
 
     def run(self) -> None:
-        try:
-            self.node.run_until_stopped()
-        finally:
-            self.node.close()
+        """Measure until the case ends or SIGINT/SIGTERM (the caller closes the node: `with MonitorNode(...)`)."""
+        self.node.run_until_stopped()
 
 
 def main(cfg: MonitorNodeConfig) -> None:
-    MonitorNode(cfg).run()
+    with MonitorNode(cfg) as monitor:
+        monitor.run()

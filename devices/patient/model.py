@@ -29,6 +29,8 @@ from mcps.core.pkpd import (  # noqa: F401
     zoh_apply,
 )
 
+DEFAULT_PATIENT_ID = 13  # the seed paper's Table 1 patient of every case unless told otherwise (Fig. 7-9)
+
 
 @dataclass
 class PatientBatch:

@@ -9,28 +9,33 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from types import TracebackType
 
 import numpy as np
 
 from devices.patient.model import PatientBatch, PatientTraits
 from mcps.core import keys
 from mcps.core.messages import PatientState, PumpStatus
-from mcps.core.net import Node, ZenohOptions
+from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 
 log = logging.getLogger("mcps.patient")
 
+DEFAULT_DURATION_S = 1200.0  # a case's length unless told otherwise: the seed paper's 20 minutes
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, kw_only=True)
 class PatientNodeConfig:
-    traits: PatientTraits
-    room: str = "or1"
+    """What a patient process runs: whom (`traits`, the one positional field), where and how fast."""
+
+    traits: PatientTraits = field(kw_only=False)
+    room: str = keys.DEFAULT_ROOM
     dev_id: str = "patient1"
-    dt_s: float = 1.0
+    dt_s: float = DEFAULT_DT_S
     clock: str = "wall"
     speed: float = 1.0
-    duration_s: float = 1200.0
-    net: ZenohOptions = ZenohOptions()
+    duration_s: float = DEFAULT_DURATION_S
+    net: ZenohOptions = field(default_factory=ZenohOptions)
     await_recorder: bool = False
     resend_s: float = 0.2
 
@@ -42,11 +47,11 @@ def demographics(t: PatientTraits) -> dict[str, str]:
 
 
 class PatientNode:
+    """The patient core on Zenoh; a context manager that closes its node."""
+
     def __init__(self, cfg: PatientNodeConfig) -> None:
         self.cfg = cfg
         self.core = PatientBatch((cfg.traits,), cfg.dt_s)
-        self.node = Node("patient", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s,
-                         {"detail": demographics(cfg.traits)})
         self.k = 0
         self.k0 = 0  # first step of this process (a restarted patient resumes mid-case)
         self.steps = int(round(cfg.duration_s / cfg.dt_s))
@@ -55,12 +60,21 @@ class PatientNode:
         self.pumps_alive: set[str] = set()
         self.t0 = time.monotonic()
         self.last_sent = 0.0
-        self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_pump)
-        self.node.watch_presence(keys.alive(cfg.room, "pump", "*"), self._on_presence)
-        self.node.await_recorder = cfg.await_recorder
-        if cfg.clock == "wall":
-            self._rebuild_from_pump()
-        self.node.announce()
+        self.node = Node("patient", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s,
+                         detail=demographics(cfg.traits), await_recorder=cfg.await_recorder)
+        with self.node.closing_on_error():
+            self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_pump)
+            self.node.watch_presence(keys.alive(cfg.room, "pump", "*"), self._on_presence)
+            if cfg.clock == "wall":
+                self._rebuild_from_pump()
+            self.node.announce()
+
+    def __enter__(self) -> PatientNode:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.node.close()
 
     def _rebuild_from_pump(self) -> None:
         """A restarted patient process resumes the case: its drug state follows from what the pump delivered."""
@@ -123,17 +137,16 @@ class PatientNode:
         return due - now
 
     def run(self) -> None:
-        try:
-            with self.node.lock:
-                self.t0 = time.monotonic()
-                if self.cfg.clock == "sim":
-                    self._publish()
-            self.node.run_until_stopped(self.tick)
-            if self.k >= self.steps:
-                time.sleep(0.2)  # let the last state reach its subscribers before closing
-        finally:
-            self.node.close()
+        """Step the case until its end or SIGINT/SIGTERM (the caller closes the node: `with PatientNode(...)`)."""
+        with self.node.lock:
+            self.t0 = time.monotonic()
+            if self.cfg.clock == "sim":
+                self._publish()
+        self.node.run_until_stopped(self.tick)
+        if self.k >= self.steps:
+            time.sleep(0.2)  # let the last state reach its subscribers before closing
 
 
 def main(cfg: PatientNodeConfig) -> None:
-    PatientNode(cfg).run()
+    with PatientNode(cfg) as patient:
+        patient.run()

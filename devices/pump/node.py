@@ -10,14 +10,15 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from types import TracebackType
 
 import numpy as np
 
-from devices.pump.model import DrugLibraryEntry, PumpCore
+from devices.pump.model import DrugLibraryEntry, PumpCore, PumpError
 from devices.pump.safety import CommandGate, SafetyConfig, Watchdog
 from mcps.core import keys
 from mcps.core.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, history_chunks
-from mcps.core.net import Node, ZenohOptions
+from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 
 log = logging.getLogger("mcps.pump")
 
@@ -26,14 +27,16 @@ ALARM_PRIORITY = {"rate-limit": "medium", "bolus-limit": "medium", "dose-limit":
                   "controller-silent": "high", "syringe-empty": "high", "occlusion": "high"}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PumpNodeConfig:
-    room: str = "or1"
+    """What a pump process runs: where, its drug library entry, safety settings and syringe."""
+
+    room: str = keys.DEFAULT_ROOM
     dev_id: str = "pump1"
-    drug: DrugLibraryEntry = DrugLibraryEntry()
-    safety: SafetyConfig = SafetyConfig()
+    drug: DrugLibraryEntry = field(default_factory=DrugLibraryEntry)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     syringe_ml: float = 500.0
-    dt_s: float = 1.0
+    dt_s: float = DEFAULT_DT_S
     clock: str = "wall"
     speed: float = 1.0
     net: ZenohOptions = field(default_factory=ZenohOptions)
@@ -41,20 +44,16 @@ class PumpNodeConfig:
 
 
 class PumpNode:
+    """The pump core behind its command gate on Zenoh; a context manager that closes its node."""
+
     def __init__(self, cfg: PumpNodeConfig) -> None:
         if cfg.safety.fallback_rate_ml_per_h > cfg.drug.max_rate_ml_per_h:
-            raise ValueError(f"fallback rate {cfg.safety.fallback_rate_ml_per_h} mL/h exceeds the drug library "
-                             f"maximum {cfg.drug.max_rate_ml_per_h} mL/h")
+            raise PumpError(f"fallback rate {cfg.safety.fallback_rate_ml_per_h} mL/h exceeds the drug library "
+                            f"maximum {cfg.drug.max_rate_ml_per_h} mL/h")
         self.cfg = cfg
         self.core = PumpCore(cfg.drug, 1, cfg.syringe_ml)
         self.gate = CommandGate(cfg.drug, cfg.safety)
         self.watchdog = Watchdog(cfg.safety)
-        d = cfg.drug
-        self.node = Node("pump", cfg.dev_id, cfg.room, cfg.net, cfg.clock, cfg.dt_s, {
-            "drug": d.drug, "concentration_mg_per_ml": d.concentration_mg_per_ml,
-            "max_rate_ml_per_h": d.max_rate_ml_per_h, "max_bolus_ml": d.max_bolus_ml,
-            "detail": {"max_dose_mg_per_h": repr(d.max_dose_mg_per_h), "lease_s": repr(cfg.safety.lease_s),
-                       "watchdog_s": repr(cfg.safety.watchdog_s)}})
         self.k = 0
         self.t0 = time.monotonic()
         self.last_status: dict | None = None
@@ -67,14 +66,27 @@ class PumpNode:
         self.held_rate = 0.0
         self.status_key = keys.pump_status(cfg.room, cfg.dev_id)
         self.answer_key = keys.pump_answer(cfg.room, cfg.dev_id)
-        self.node.subscribe(keys.pump_command(cfg.room, cfg.dev_id), PumpCommand, self._on_command)
-        self.node.subscribe(keys.fault(cfg.room, "pump", cfg.dev_id), FaultInjection, self._on_fault)
-        self.node.watch_presence(keys.alive(cfg.room, "controller", "*"), self._on_controller)
-        self.node.serve(keys.pump_history(cfg.room, cfg.dev_id), self._history)
-        self.node.await_recorder = cfg.await_recorder
-        self.node.announce()
+        d = cfg.drug
+        self.node = Node("pump", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s, fields={
+            "drug": d.drug, "concentration_mg_per_ml": d.concentration_mg_per_ml,
+            "max_rate_ml_per_h": d.max_rate_ml_per_h, "max_bolus_ml": d.max_bolus_ml,
+        }, detail={"max_dose_mg_per_h": repr(d.max_dose_mg_per_h), "lease_s": repr(cfg.safety.lease_s),
+                   "watchdog_s": repr(cfg.safety.watchdog_s)}, await_recorder=cfg.await_recorder)
+        with self.node.closing_on_error():
+            self.node.subscribe(keys.pump_command(cfg.room, cfg.dev_id), PumpCommand, self._on_command)
+            self.node.subscribe(keys.fault(cfg.room, "pump", cfg.dev_id), FaultInjection, self._on_fault)
+            self.node.watch_presence(keys.alive(cfg.room, "controller", "*"), self._on_controller)
+            self.node.serve(keys.pump_history(cfg.room, cfg.dev_id), self._history)
+            self.node.announce()
         with self.node.lock:  # the case clock starts when others can see the pump (announce may wait)
             self.t0 = time.monotonic()
+
+    def __enter__(self) -> PumpNode:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.node.close()
 
     # -- time -----------------------------------------------------------------------------------
     def now_s(self) -> float:
@@ -215,11 +227,10 @@ class PumpNode:
         return max(0.0, self.t0 + self.k * period - time.monotonic())
 
     def run(self) -> None:
-        try:
-            self.node.run_until_stopped(self.tick)  # t0 was set before anything was declared
-        finally:
-            self.node.close()
+        """Deliver until SIGINT/SIGTERM (the caller closes the node: `with PumpNode(...)`)."""
+        self.node.run_until_stopped(self.tick)
 
 
 def main(cfg: PumpNodeConfig) -> None:
-    PumpNode(cfg).run()
+    with PumpNode(cfg) as pump:
+        pump.run()

@@ -7,13 +7,29 @@ from __future__ import annotations
 
 import re
 
+from mcps.core.errors import McpsError
+
 PREFIX = "mcps"
 KINDS = ("patient", "monitor", "pump", "controller", "recorder", "operator")
+DEFAULT_ROOM = "or1"  # the room every process joins unless told otherwise
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
+# The queryables each kind of process serves on its own key space (`mcps/<room>/<kind>/<id>/<name>`): the one
+# list the nodes declare from (`Node.serve` refuses any other) and the secured deployment's access control
+# allows (`mcps.app.secure`). `info` answers DeviceInfo; the pump's `history` its DeliveryHistory; the
+# controller's `history` its ControllerHistory and `state` its latest ControllerState.
+QUERYABLES: dict[str, tuple[str, ...]] = {
+    "patient": ("info",),
+    "monitor": ("info",),
+    "pump": ("info", "history"),
+    "controller": ("info", "history", "state"),
+    "recorder": ("info",),
+    "operator": ("info",),
+}
 
-class InvalidKey(ValueError):
-    """A room, kind or id that cannot be a key segment."""
+
+class InvalidKey(McpsError, ValueError):
+    """A room, kind, id or signal that cannot be part of a key of ours."""
 
 
 def _seg(what: str, value: str) -> str:
@@ -76,9 +92,17 @@ def device_config(room: str, kind: str, dev: str) -> str:
     return _key(room, kind, dev, "config")
 
 
+def queryable(room: str, kind: str, dev: str, name: str) -> str:
+    """Key of queryable `name` of a device; InvalidKey unless QUERYABLES lists it for `kind`."""
+    key = _key(room, kind, dev, name)  # checks room, kind and id first
+    if kind != "*" and name not in QUERYABLES[kind]:
+        raise InvalidKey(f"a {kind} serves no {name!r} queryable (it serves {', '.join(QUERYABLES[kind])})")
+    return key
+
+
 def info(room: str, kind: str, dev: str) -> str:
     """Queryable that answers with the device's DeviceInfo."""
-    return _key(room, kind, dev, "info")
+    return queryable(room, kind, dev, "info")
 
 
 def alive(room: str, kind: str, dev: str) -> str:
@@ -88,12 +112,12 @@ def alive(room: str, kind: str, dev: str) -> str:
 
 def pump_history(room: str, pump: str) -> str:
     """Queryable answering the pump's delivered-infusion history (for controller takeover)."""
-    return _key(room, "pump", pump, "history")
+    return queryable(room, "pump", pump, "history")
 
 
 def controller_history(room: str, dev: str) -> str:
     """Queryable answering what the controller took in at each decision (a case's series without a recording)."""
-    return _key(room, "controller", dev, "history")
+    return queryable(room, "controller", dev, "history")
 
 
 # Subscriber-side wildcards

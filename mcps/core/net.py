@@ -8,27 +8,31 @@ own examples for deployments across hosts.
 from __future__ import annotations
 
 import collections
-import dataclasses
+import contextlib
 import gc
 import json
 import logging
+import re
 import signal
 import threading
 import time
-from collections.abc import Callable
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
+from types import MappingProxyType, TracebackType
+from typing import Any, TypeVar, cast
 
 import zenoh
 
 from mcps.core import __version__, keys
+from mcps.core.errors import McpsError
 from mcps.core.messages import (
     Alarm,
     DeliveryHistory,
     DeviceInfo,
     Message,
     MessageError,
+    OperatorCommand,
     decode,
     encode,
     join_history,
@@ -36,35 +40,90 @@ from mcps.core.messages import (
 )
 
 log = logging.getLogger("mcps")
+M = TypeVar("M", bound=Message)
 
 DEFAULT_PORT = 7447
 CONNECT_WAIT_S = 30.0
+DEFAULT_DT_S = 1.0  # the system's sample period (s): what every device steps and announces unless told otherwise
+ZENOH_MODES = ("peer", "client", "router")
 
 
-class NetError(RuntimeError):
+class NetError(McpsError, RuntimeError):
     """A Zenoh configuration or session that cannot be used."""
 
 
-@dataclass(frozen=True)
+class ZenohConfigError(NetError, ValueError):
+    """A `--cfg KEY:VALUE` entry that is malformed or that Zenoh's configuration refuses."""
+
+    def __init__(self, entry: str, reason: str) -> None:
+        self.entry, self.reason = entry, reason
+        super().__init__(f"invalid zenoh option --cfg {entry!r}: {reason}")
+
+
+class UndeclaredQueryable(McpsError, ValueError):
+    """A queryable a node may not serve: not on its own key space, or not listed in `keys.QUERYABLES`."""
+
+    def __init__(self, key: str, kind: str, why: str) -> None:
+        self.key, self.kind = key, kind
+        super().__init__(f"a {kind} node cannot serve {key}: {why}")
+
+
+def zenoh_reason(e: Exception) -> str:
+    """Zenoh's error text without its Rust wrapping (`Str("unknown key") at .../config.rs:86.` -> `unknown key`)."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?\s*$", "", str(e))
+    m = re.search(r'(?:Str\(|msg: )"((?:[^"\\]|\\.)*)"', text)
+    return " ".join((m.group(1) if m else text).replace("\\n", " ").split())
+
+
+def parse_cfg(entries: Iterable[str]) -> tuple[tuple[str, str], ...]:
+    """`KEY:VALUE` strings (zenoh's examples' `--cfg`; VALUE is JSON5) -> (key, value) pairs."""
+    out = []
+    for entry in entries:
+        key, sep, value = entry.partition(":")
+        if not sep or not key.strip() or not value.strip():
+            raise ZenohConfigError(entry, "use KEY:VALUE with a JSON5 value, e.g. transport/link/tx/lease:1000")
+        out.append((key.strip(), value.strip()))
+    return tuple(out)
+
+
+@dataclass(frozen=True, kw_only=True)
 class ZenohOptions:
-    """How a process joins the Zenoh network (zenoh's usual options)."""
+    """How a process joins the Zenoh network: zenoh's usual options, checked when built.
+
+    `cfg`: (key, JSON5 value) pairs inserted into the configuration last, over everything else, as
+    zenoh-python's examples' `--cfg KEY:VALUE` (e.g. `transport/link/tx/lease:1000`)."""
 
     mode: str | None = None  # None: the config file's mode, else peer
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     config_file: str | None = None
-    multicast: bool = False
-    lease_ms: int | None = None
+    cfg: tuple[tuple[str, str], ...] = ()
     # Zenoh's low-latency transport (see zenoh_config); off for a session that takes bulk traffic rather
-    # than the loop's (the recorder: batching keeps its throughput), its peers then talk to it batched
+    # than the loop's (the recorder: batching keeps its throughput), its peers then talk to it batched.
+    # Chosen by the process, not by its user: no command-line form.
     low_latency: bool = True
 
     def __post_init__(self) -> None:
-        if self.mode not in (None, "peer", "client", "router"):
+        if self.mode not in (None, *ZENOH_MODES):
             raise NetError(f"unknown zenoh mode {self.mode!r}: use peer, client or router")
+        if self.config_file and not Path(self.config_file).exists():
+            raise NetError(f"zenoh config file not found: {self.config_file}")
+        probe = zenoh.Config()
+        for key, value in self.cfg:
+            try:
+                probe.insert_json5(key, value)
+            except zenoh.ZError as e:
+                raise ZenohConfigError(f"{key}:{value}", zenoh_reason(e)) from None
+
+    @classmethod
+    def from_cli(cls, *, mode: str | None = None, connect: Iterable[str] = (), listen: Iterable[str] = (),
+                 config_file: str | None = None, cfg: Iterable[str] = ()) -> ZenohOptions:
+        """The options as the command line gives them (`--cfg` entries as `KEY:VALUE` strings)."""
+        return cls(mode=mode, connect=tuple(connect), listen=tuple(listen), config_file=config_file,
+                   cfg=parse_cfg(cfg))
 
     def to_args(self) -> list[str]:
-        """Command-line form, to hand the same network to a child process."""
+        """Command-line form, to hand the same network to a child process (`from_cli` reads it back)."""
         out = ["--mode", self.mode] if self.mode else []
         for c in self.connect:
             out += ["--connect", c]
@@ -72,10 +131,13 @@ class ZenohOptions:
             out += ["--listen", lst]
         if self.config_file:
             out += ["--config", self.config_file]
+        for key, value in self.cfg:
+            out += ["--cfg", f"{key}:{value}"]
         return out
 
 
 def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -> zenoh.Config:
+    """The session configuration of `opts` (the embedded loopback defaults unless a config file is given)."""
     if opts.config_file:
         path = Path(opts.config_file)
         if not path.exists():
@@ -83,14 +145,14 @@ def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -
         try:
             conf = zenoh.Config.from_file(str(path))
         except zenoh.ZError as e:
-            raise NetError(f"invalid zenoh config {path}: {e}") from None
+            raise NetError(f"invalid zenoh config {path}: {zenoh_reason(e)}") from None
     else:
         conf = zenoh.Config()
     try:
         if opts.mode or not opts.config_file:
             conf.insert_json5("mode", json.dumps(opts.mode or "peer"))
         if not opts.config_file:
-            conf.insert_json5("scouting/multicast/enabled", json.dumps(opts.multicast))
+            conf.insert_json5("scouting/multicast/enabled", "false")
             conf.insert_json5("scouting/delay", "0")
             conf.insert_json5("connect/retry", "{period_init_ms: 100, period_max_ms: 1000, period_increase_factor: 2}")
             # Zenoh's low-latency unicast transport: a put is written to the link from the caller's thread,
@@ -112,16 +174,19 @@ def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -
             conf.insert_json5("listen/endpoints", json.dumps(listen))
         if opts.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
-        if opts.lease_ms:
-            conf.insert_json5("transport/link/tx/lease", str(int(opts.lease_ms)))
     except zenoh.ZError as e:
-        raise NetError(f"invalid zenoh option: {e}") from None
+        raise NetError(f"invalid zenoh option: {zenoh_reason(e)}") from None
+    for key, value in opts.cfg:  # the user's own entries, over everything above
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as e:
+            raise ZenohConfigError(f"{key}:{value}", zenoh_reason(e)) from None
     return conf
 
 
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open a session; with no endpoints given, the embedded loopback default (see module doc)."""
-    if opts.connect or opts.listen or opts.config_file or opts.multicast:
+    if opts.connect or opts.listen or opts.config_file:
         conf = zenoh_config(opts)
         deadline = time.monotonic() + CONNECT_WAIT_S
         while True:
@@ -130,20 +195,21 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
             except zenoh.ZError as e:
                 # a client whose router is not up yet: retry for a while, then fail clearly
                 if "Unable to connect" not in str(e) or time.monotonic() > deadline:
-                    raise NetError(f"cannot open zenoh session: {e}") from None
+                    raise NetError(f"cannot open zenoh session: {zenoh_reason(e)}") from None
                 log.info("waiting for %s", ", ".join(opts.connect))
                 time.sleep(0.2)
                 conf = zenoh_config(opts)
     hub = f"tcp/127.0.0.1:{DEFAULT_PORT}"
     try:
         return zenoh.open(zenoh_config(opts, [hub]))
-    except zenoh.ZError:
-        opts2 = dataclasses.replace(opts, connect=(hub,), listen=("tcp/127.0.0.1:0",), config_file=None,
-                                    multicast=False)
-        return zenoh.open(zenoh_config(opts2))
+    except zenoh.ZError:  # 7447 is taken: the first process listens there, the others connect to it
+        try:
+            return zenoh.open(zenoh_config(replace(opts, connect=(hub,), listen=("tcp/127.0.0.1:0",))))
+        except zenoh.ZError as e:
+            raise NetError(f"cannot open zenoh session: {zenoh_reason(e)}") from None
 
 
-def replies(session: zenoh.Session, key: str, msg_type: type[Message], timeout_s: float):
+def replies(session: zenoh.Session, key: str, msg_type: type[M], timeout_s: float) -> Iterator[M]:
     """The valid replies of `msg_type` to a get on `key`, as they come (an invalid one is logged and skipped).
 
     No consolidation: Zenoh's default keeps one reply per key, and a history comes as several chunks on
@@ -151,7 +217,7 @@ def replies(session: zenoh.Session, key: str, msg_type: type[Message], timeout_s
     for r in session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
         if r.ok is not None:
             try:
-                yield decode(r.ok.payload.to_bytes(), msg_type, key)
+                yield cast(M, decode(r.ok.payload.to_bytes(), msg_type, key))  # decode checked its type
             except MessageError as e:
                 log.warning("%s", e)
 
@@ -164,12 +230,22 @@ def install_stop_handlers(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-@dataclass
+# DeviceInfo fields a node fills in itself; a device adds others (a pump's drug and limits) through `fields`
+_MANAGED_INFO = frozenset({"source", "seq", "stamp_ns", "kind", "room", "software_version", "clock", "dt_s",
+                           "schema_versions", "detail"})
+
+
 class Node:
     """One device's presence on Zenoh: session, liveliness token, info queryable, numbered publishers,
-    validating subscribers and alarms. Handlers run under one lock, so a node's logic is sequential.
+    validating subscribers, queryables and alarms. Handlers run under one lock, so a node's logic is
+    sequential. A context manager: `with Node(...) as node:` closes its session on the way out.
 
-    Sending is not under that lock: a message published by a handler (or a tick) is numbered and queued
+    Who it is: `kind`, `dev_id`, `room`; `net` how it joins the network. What it tells others in its
+    DeviceInfo: `clock`, `dt_s`, device `fields` (e.g. a pump's drug, concentration and limits) and
+    `detail` (free key/value strings, e.g. a patient's demographics; changed later with `set_detail`).
+    `await_recorder`: `announce` first waits until the room's recorder is visible.
+
+    Sending is not under the lock: a message published by a handler (or a tick) is numbered and queued
     under it, and put on the network once the handler has returned, in publishing order per key, under
     that key's own send lock. A slow put (the low-latency transport writes to the link in the caller's
     thread) then holds up later messages of its own key only, never another handler's logic or keys:
@@ -177,18 +253,21 @@ class Node:
     exception is `publish(now=True)`, for the message the loop waits on: it is put at once, still under
     the node's lock."""
 
-    kind: str
-    dev_id: str
-    room: str
-    net: ZenohOptions
-    clock: str = "wall"
-    dt_s: float = 1.0
-    info_fields: dict = field(default_factory=dict)
-    await_recorder: bool = False
-
-    def __post_init__(self) -> None:
+    def __init__(self, kind: str, dev_id: str, room: str = keys.DEFAULT_ROOM, net: ZenohOptions | None = None, *,
+                 clock: str = "wall", dt_s: float = DEFAULT_DT_S, fields: Mapping[str, object] | None = None,
+                 detail: Mapping[str, str] | None = None, await_recorder: bool = False) -> None:
+        self.kind, self.dev_id, self.room = kind, dev_id, room
+        self.net = net if net is not None else ZenohOptions()
+        self.clock, self.dt_s = clock, dt_s
+        self.await_recorder = await_recorder
+        unknown = set(fields or ()) - (set(DeviceInfo.__struct_fields__) - _MANAGED_INFO)
+        if unknown:
+            raise NetError(f"not device information fields of a {kind}: {', '.join(sorted(unknown))}")
+        self._fields = dict(fields or {})
         keys.info(self.room, self.kind, self.dev_id)  # validates room and id
         self.lock = threading.RLock()
+        self._detail: dict[str, str] = {}
+        self.set_detail(detail or {})
         self.stop = threading.Event()
         self.session = open_session(self.net)
         self._seq: dict[str, int] = {}
@@ -201,13 +280,31 @@ class Node:
         self._closing = False
         self._idle = threading.Condition(self.lock)
         self._subs: list = []
+        self._served: list[str] = []  # keys of the queryables this node declared, in order
         self.refused = 0
-        self._info_q = self.session.declare_queryable(keys.info(self.room, self.kind, self.dev_id), self._on_info)
-        self._token = None
+        self._token: zenoh.LivelinessToken | None = None
         self.alarms: dict[str, dict] = {}
-        if self.kind != "operator":
-            from mcps.core.messages import OperatorCommand
-            self.subscribe(keys.operator_command(self.room, "*"), OperatorCommand, self._on_ack)
+        with self.closing_on_error():
+            self.serve(keys.info(self.room, self.kind, self.dev_id), self.info, locked=False)
+            if self.kind != "operator":
+                self.subscribe(keys.operator_command(self.room, "*"), OperatorCommand, self._on_ack)
+
+    # -- life cycle -----------------------------------------------------------------------------
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    @contextlib.contextmanager
+    def closing_on_error(self) -> Iterator[Node]:
+        """Close the node if what is being built on it fails: a session left open keeps the process alive."""
+        try:
+            yield self
+        except BaseException:
+            self.close()
+            raise
 
     # -- presence -------------------------------------------------------------------------------
     def announce(self) -> None:
@@ -230,13 +327,29 @@ class Node:
         gc.freeze()
         self._token = self.session.liveliness().declare_token(keys.alive(self.room, self.kind, self.dev_id))
 
-    def info(self) -> DeviceInfo:
-        return DeviceInfo(source=self.dev_id, seq=0, stamp_ns=time.time_ns(), kind=self.kind, room=self.room,
-                          software_version=__version__, clock=self.clock, dt_s=self.dt_s,
-                          schema_versions=schema_versions(), **self.info_fields)
+    @property
+    def detail(self) -> Mapping[str, str]:
+        """The device detail its DeviceInfo carries now (read-only; change it with `set_detail`)."""
+        return MappingProxyType(self._detail)
 
-    def _on_info(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, encode(self.info()))
+    def set_detail(self, items: Mapping[str, str] | None = None, /, *, replace: bool = False, **more: str) -> None:
+        """Add (or with `replace`, set exactly) the detail strings of the device's DeviceInfo."""
+        new = {**(items or {}), **more}
+        bad = [k for k, v in new.items() if not isinstance(k, str) or not isinstance(v, str)]
+        if bad:
+            raise NetError(f"device detail is text: {', '.join(map(repr, bad))} not a string")
+        self._detail = new if replace else {**self._detail, **new}  # swapped whole: `info` reads it unlocked
+
+    @property
+    def queryables(self) -> tuple[str, ...]:
+        """Keys of the queryables this node declared (its info first)."""
+        return tuple(self._served)
+
+    def info(self) -> DeviceInfo:
+        fields: dict[str, Any] = dict(kind=self.kind, room=self.room, software_version=__version__, clock=self.clock,
+                                      dt_s=self.dt_s, schema_versions=schema_versions(), detail=dict(self._detail),
+                                      **self._fields)
+        return DeviceInfo(source=self.dev_id, seq=0, stamp_ns=time.time_ns(), **fields)
 
     # -- publishing -----------------------------------------------------------------------------
     def publish(self, key: str, msg_type: type[Message], now: bool = False, **fields) -> Message:
@@ -287,7 +400,7 @@ class Node:
                     if self._closing:
                         self._idle.notify_all()
 
-    @contextmanager
+    @contextlib.contextmanager
     def handling(self):
         """Run a handler: under the node's lock, its messages put after it returns."""
         h = self._handling
@@ -349,7 +462,7 @@ class Node:
                          acknowledged=True, **a)
 
     # -- subscribing ----------------------------------------------------------------------------
-    def subscribe(self, key_expr: str, msg_type: type[Message], handler: Callable[[str, Message], None],
+    def subscribe(self, key_expr: str, msg_type: type[M], handler: Callable[[str, M], None],
                   remote_only: bool = False) -> None:
         """Decode and validate every sample; a bad one is logged with its key and reason, never handled.
 
@@ -373,25 +486,43 @@ class Node:
             self._handle(handler, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, foreign_keys_ok=True)
         self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
 
-    def serve(self, key: str, make_reply: Callable[[], Message | list[Message]]) -> None:
-        """A queryable answering with a freshly built message, or several (taken under the node's lock)."""
+    def serve(self, key: str, make_reply: Callable[[], Message | Sequence[Message]], locked: bool = True) -> None:
+        """A queryable answering with a freshly built message, or several (taken under the node's lock, unless
+        not `locked`: the info queryable, which reads nothing a handler changes in place).
+
+        Only on the node's own key space and only what `keys.QUERYABLES` lists for its kind (what the
+        secured deployment's access control allows): anything else raises UndeclaredQueryable."""
+        try:
+            room, kind, dev, name = keys.parse(key)
+        except keys.InvalidKey as e:
+            raise UndeclaredQueryable(key, self.kind, str(e)) from None
+        if (room, kind, dev) != (self.room, self.kind, self.dev_id):
+            raise UndeclaredQueryable(key, self.kind, f"not its own key space {keys.PREFIX}/{self.room}/{self.kind}/"
+                                                      f"{self.dev_id}/")
+        if name not in keys.QUERYABLES[self.kind]:
+            raise UndeclaredQueryable(key, self.kind, f"keys.QUERYABLES lists {', '.join(keys.QUERYABLES[self.kind])}")
+
         def cb(query: zenoh.Query) -> None:
             try:
-                with self.lock:
+                if locked:
+                    with self.lock:
+                        msgs = make_reply()
+                else:
                     msgs = make_reply()
-                for msg in msgs if isinstance(msgs, list) else [msgs]:
+                for msg in [msgs] if isinstance(msgs, Message) else msgs:
                     query.reply(query.key_expr, encode(msg))
             except Exception:  # answer nothing rather than kill the zenoh thread; the asker times out
                 log.exception("queryable %s failed", key)
         self._subs.append(self.session.declare_queryable(key, cb))
+        self._served.append(key)
 
-    def query(self, key: str, msg_type: type[Message], timeout_s: float = 2.0) -> Message | None:
+    def query(self, key: str, msg_type: type[M], timeout_s: float = 2.0) -> M | None:
         """First valid reply of `msg_type` to a get on `key`, or None."""
         for m in self._replies(key, msg_type, timeout_s):
             return m
         return None
 
-    def query_all(self, key: str, msg_type: type[Message], timeout_s: float = 2.0) -> list[Message]:
+    def query_all(self, key: str, msg_type: type[M], timeout_s: float = 2.0) -> list[M]:
         """Every valid reply of `msg_type` to a get on `key` (e.g. the chunks of a history)."""
         return list(self._replies(key, msg_type, timeout_s))
 
@@ -403,7 +534,7 @@ class Node:
             log.warning("delivery history on %s came with gaps or overlaps: not used", key)
         return hist
 
-    def _replies(self, key: str, msg_type: type[Message], timeout_s: float):
+    def _replies(self, key: str, msg_type: type[M], timeout_s: float) -> Iterator[M]:
         return replies(self.session, key, msg_type, timeout_s)
 
     def query_info(self, room: str, kind: str, dev: str, timeout_s: float = 2.0) -> DeviceInfo | None:

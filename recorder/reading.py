@@ -1,23 +1,30 @@
-"""Reading recordings: tolerant of a missing summary (crash), with clear errors for bad files."""
+"""Reading recordings: tolerant of a missing summary (crash), with clear errors for bad files.
+
+`Recording.typed(MsgType)` is the one way the project reads recorded messages: every payload goes
+through `McpsDecoderFactory` (mcap's decoder-factory pattern), i.e. the same validating decoder the
+devices use on the wire.
+"""
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Generic, TypeVar
+from typing import Generic, TypeVar, cast
 
 from mcap.decoder import DecoderFactory as _McapDecoderFactory
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from mcps.core.messages import MESSAGE_TYPES, MessageError, decode, schema_name
+from mcps.core.errors import McpsError
+from mcps.core.messages import MESSAGE_TYPES, MessageError, decode, json_schema, schema_name
 from mcps.core.messages import Message as McpsMessage
 
 MAGIC = b"\x89MCAP0\r\n"
 
 
-class RecordingError(ValueError):
+class RecordingError(McpsError, ValueError):
     """A file that is not a readable MCAP recording."""
 
     def __init__(self, path: Path, why: str) -> None:
@@ -55,6 +62,11 @@ class McpsDecoderFactory(_McapDecoderFactory):
 _FACTORY = McpsDecoderFactory()
 
 
+def _schema(name: str) -> Schema:
+    """A schema record naming one of our message types (the decoder needs only its name)."""
+    return Schema(id=0, name=name, encoding="jsonschema", data=b"")
+
+
 @dataclass(frozen=True)
 class Decoded(Generic[M]):
     """A recorded message and its typed, validated decoding."""
@@ -72,27 +84,31 @@ class Recording:
     complete: bool  # False: summary missing (recovered from a crash) or truncated
 
     def of_type(self, type_name: str) -> list[Rec]:
+        """The raw records of one message type (by the channel's `type`), valid or not; `typed` decodes."""
         return [m for m in self.messages if m.channel_metadata.get("type") == type_name and m.encoding == "json"]
 
     def typed(self, msg_type: type[M]) -> list[Decoded[M]]:
-        """Every recorded message of `msg_type`, decoded and validated by the one decoder of the project
-        (`McpsDecoderFactory`); a payload that does not validate is skipped (it is counted by `invalid`)."""
-        dec = _FACTORY.decoder_for("json", Schema(id=0, name=schema_name(msg_type), encoding="jsonschema", data=b""))
-        assert dec is not None
+        """Every recorded message of `msg_type` in receive order, decoded and validated by the one decoder
+        of the project (`McpsDecoderFactory`); a payload that does not validate is skipped (`invalid`
+        lists it)."""
+        name = schema_name(msg_type)
+        dec = _FACTORY.decoder_for("json", _schema(name))
+        assert dec is not None, name  # every message type has a decoder
         out: list[Decoded[M]] = []
         for m in self.messages:
-            if m.schema_name == schema_name(msg_type) and m.encoding == "json":
+            if m.schema_name == name and m.encoding == "json":
                 try:
-                    out.append(Decoded(m, dec(m.data)))  # type: ignore[arg-type]
+                    out.append(Decoded(m, cast(M, dec(m.data))))
                 except MessageError:
                     pass
         return out
 
     def invalid(self) -> list[Rec]:
-        """Recorded payloads that do not decode as the message type their channel names."""
+        """Recorded payloads that do not decode as the message type their channel's schema names."""
         bad = []
+        decoders = {n: _FACTORY.decoder_for("json", _schema(n)) for n in _BY_SCHEMA}
         for m in self.messages:
-            dec = _FACTORY.decoder_for(m.encoding, Schema(id=0, name=m.schema_name, encoding="jsonschema", data=b""))
+            dec = decoders.get(m.schema_name) if m.encoding == "json" else None
             if dec is None:
                 continue
             try:
@@ -176,40 +192,35 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, bool]:
     return rewrite(rec, dst, schema_data={s.name: s.data for s in _schemas(Path(src))}), rec.complete
 
 
-def rewrite(rec: Recording, dst: str | Path, transform=None, schema_data: dict[str, bytes] | None = None) -> int:
+def rewrite(rec: Recording, dst: str | Path, transform: Callable[[Rec], bytes] | None = None,
+            schema_data: dict[str, bytes] | None = None) -> int:
     """Write `rec` as a finished MCAP file; `transform(Rec) -> bytes` may change payloads (tests, redaction)."""
     from mcap.writer import CompressionType, Writer
-    schema_data = schema_data if schema_data is not None else _schema_data_from_code()
+    if schema_data is None:
+        schema_data = {schema_name(t): json.dumps(json_schema(t)).encode() for t in MESSAGE_TYPES}
     with open(dst, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="", library="anesthesia-mcps")
         schema_ids: dict[str, int] = {}
-        chan_ids: dict[tuple, int] = {}
-        for name, data in rec.metadata:
-            w.add_metadata(name, data)
-        for name, media, data in rec.attachments:
-            w.add_attachment(create_time=0, log_time=0, name=name, media_type=media, data=data)
+        chan_ids: dict[tuple[str, str, str], int] = {}
+        for name, meta in rec.metadata:
+            w.add_metadata(name, meta)
+        for name, media, blob in rec.attachments:
+            w.add_attachment(create_time=0, log_time=0, name=name, media_type=media, data=blob)
         for m in rec.messages:
             ck = (m.topic, m.encoding, m.schema_name)
             cid = chan_ids.get(ck)
             if cid is None:
                 sid = 0
                 if m.schema_name:
-                    sid = schema_ids.get(m.schema_name)
-                    if sid is None:
-                        sid = schema_ids[m.schema_name] = w.register_schema(m.schema_name, "jsonschema",
-                                                                              schema_data.get(m.schema_name, b"{}"))
+                    if m.schema_name not in schema_ids:
+                        schema_ids[m.schema_name] = w.register_schema(m.schema_name, "jsonschema",
+                                                                      schema_data.get(m.schema_name, b"{}"))
+                    sid = schema_ids[m.schema_name]
                 cid = chan_ids[ck] = w.register_channel(m.topic, m.encoding, sid, m.channel_metadata)
             w.add_message(cid, m.log_time, transform(m) if transform else m.data, m.publish_time, m.sequence)
         w.finish()
     return len(rec.messages)
-
-
-def _schema_data_from_code() -> dict[str, bytes]:
-    import json
-
-    from mcps.core.messages import MESSAGE_TYPES, json_schema, schema_name
-    return {schema_name(t): json.dumps(json_schema(t)).encode() for t in MESSAGE_TYPES}
 
 
 def _schemas(path: Path) -> list[Schema]:

@@ -57,15 +57,15 @@ def info(file: Path = typer.Argument(..., help="MCAP recording.")) -> None:
     for topic, typ, n, hz in s.channels:
         t.add_row(topic, typ, str(n), f"{hz:.2f}")
     c.print(t)
-    c.print(f"gaps: {len(s.gaps)}" + "".join(f"\n  {g['t_s']:.1f} s {g['key']}: {g['detail']}" for g in s.gaps))
-    c.print(f"invalid messages: {s.invalid}")
+    c.print(f"gaps: {len(s.gaps)}" + "".join(f"\n  {g.t_s:.1f} s {g.key}: {g.detail}" for g in s.gaps))
+    c.print(f"invalid messages: {s.invalid} refused by the recorder, {s.undecodable} undecodable in the file")
     c.print(f"alarms: {len(s.alarms)}" + "".join(
-        f"\n  {a['t_s']:.1f} s [{a['priority']}] {a['source']} {a['condition']}: {a['text']}"
-        f"{'' if a['active'] else ' (cleared)'}" for a in s.alarms[:50]))
+        f"\n  {a.t_s:.1f} s [{a.priority}] {a.source} {a.condition}: {a.text}"
+        f"{'' if a.active else ' (cleared)'}" for a in s.alarms[:50]))
     c.print("devices: " + ", ".join(f"{k} ({d.get('detail.algorithm') or d.get('drug') or d.get('detail.patient') or ''})"
                                      for k, d in sorted(s.devices.items())))
-    for ts, ev, key in s.presence:
-        c.print(f"  {ts:8.2f} s {ev:13s} {key}")
+    for p in s.presence:
+        c.print(f"  {p.t_s:8.2f} s {p.event:13s} {p.key}")
     if s.metrics is not None:
         c.print(metrics_table([("case", s.metrics)], title="case metrics (measured BIS)"))
 

@@ -1,0 +1,122 @@
+"""A recorded session converted to a Rerun recording (`mcps view FILE [--save out.rrd]`).
+
+Every message comes through the project's one typed decoder (`Recording.typed`); each channel goes
+through its type's column function (`columns.py`, shared with the live view) and the whole case is
+sent with `send_columns`, so a 2-hour case converts in about the time mcap takes to read it.
+"""
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from mcps.core.messages import PatientState, RecorderEvent
+from recorder.reading import Decoded, Recording, load
+from recorder.view.columns import (
+    COLUMNS,
+    PRESENCE_CHANGES,
+    Batch,
+    CaseClock,
+    Channel,
+    Context,
+    PresenceChange,
+    add_channel,
+    band_columns,
+    presence_columns,
+)
+from recorder.view.layout import APP_ID, Device, blueprint
+from recorder.view.stream import VIEWER_PORT, ViewError, send, spawn_viewer, viewer_url
+
+log = logging.getLogger("mcps.view")
+
+
+def _by_topic(items: list[Decoded]) -> dict[str, list[Decoded]]:
+    out: dict[str, list[Decoded]] = defaultdict(list)
+    for d in items:
+        out[d.rec.topic].append(d)
+    return out
+
+
+def _channel(topic: str, items: list[Decoded]) -> Channel | None:
+    device = Device.of_key(topic)
+    if device is None:
+        log.warning("skipping %d messages on %s: not a key of this system", len(items), topic)
+        return None
+    return Channel(device, [d.msg for d in items], np.fromiter((d.rec.log_time for d in items), np.int64, len(items)))
+
+
+def several_rooms(rec: Recording) -> bool:
+    """Whether the recording holds devices of more than one room (the recorder itself aside)."""
+    rooms = {d.room for d in map(Device.of_key, {m.topic for m in rec.messages}) if d is not None and d.kind != "recorder"}
+    return len(rooms) > 1
+
+
+def build(rec: Recording) -> Batch:
+    """Every column of a recording (no rerun I/O)."""
+    w_lo = rec.messages[0].log_time if rec.messages else 0
+    w_hi = rec.messages[-1].log_time if rec.messages else 0
+    decoded = {t: _by_topic(rec.typed(t)) for t in COLUMNS}
+    patients = sorted(decoded[PatientState])
+    if patients:
+        first = decoded[PatientState][patients[0]]
+        clock = CaseClock(np.fromiter((d.rec.log_time for d in first), np.int64, len(first)),
+                          np.fromiter((d.msg.t_s for d in first), np.float64, len(first)), w_lo)
+    else:
+        clock = CaseClock(np.zeros(0, np.int64), np.zeros(0), w_lo)
+    ctx = Context(several_rooms(rec), clock)
+    batch = Batch()
+    for msg_type, topics in decoded.items():
+        for topic in sorted(topics):
+            ch = _channel(topic, topics[topic])
+            if ch is not None:
+                add_channel(batch, msg_type, ch, ctx)
+    band_columns(batch)
+    changes = []
+    for d in (d for ds in decoded[RecorderEvent].values() for d in ds):
+        device = Device.of_key(d.msg.key)
+        if d.msg.kind in PRESENCE_CHANGES and device is not None:
+            changes.append(PresenceChange(d.msg.key, device, d.msg.kind == PRESENCE_CHANGES[0], d.rec.log_time))
+    changes.sort(key=lambda c: (c.key, c.wall_ns))
+    presence_columns(batch, changes, ctx, close_ns=w_hi)
+    return batch
+
+
+def _recording_id(rec: Recording) -> str:
+    return rec.meta("session").get("session_id") or rec.path.stem
+
+
+def _send_properties(stream: rr.RecordingStream, rec: Recording) -> None:
+    session, case = rec.meta("session"), rec.meta("case")
+    stream.send_recording_name(f"{session.get('room', '?')} patient {case.get('patient', '?')} "
+                               f"{case.get('algorithm', '')} ({rec.path.name})".strip())
+    values = {f"session.{k}": v for k, v in session.items()} | {f"case.{k}": v for k, v in case.items()}
+    if values:
+        stream.send_property("mcps", rr.AnyValues(**{k.replace(".", "_"): v for k, v in values.items()}))
+
+
+def convert(recording_or_path: Recording | str | Path, rrd_path: str | Path | None = None,
+            spawn: bool = False) -> dict[str, int]:
+    """Convert a session to a Rerun recording; write it to `rrd_path` and/or stream it to a freshly
+    spawned viewer. Returns the number of temporal rows per entity. Raises `ViewError` when there is
+    nothing to do, `recorder.reading.RecordingError` for a missing or non-MCAP file."""
+    if rrd_path is None and not spawn:
+        raise ViewError("nothing to do", "give an .rrd path to write, or spawn=True")
+    rec = recording_or_path if isinstance(recording_or_path, Recording) else load(recording_or_path)
+    batch = build(rec)
+    stream = rr.RecordingStream(APP_ID, recording_id=_recording_id(rec))
+    bp = blueprint()
+    if rrd_path is not None and spawn:
+        spawn_viewer(stream, bp, connect=False)
+        stream.set_sinks(rr.FileSink(str(rrd_path)), rr.GrpcSink(viewer_url(VIEWER_PORT)), default_blueprint=bp)
+    elif rrd_path is not None:
+        stream.save(rrd_path, default_blueprint=bp)
+    else:
+        spawn_viewer(stream, bp)
+    _send_properties(stream, rec)
+    send(stream, batch, set())
+    stream.flush()
+    stream.disconnect()
+    return batch.rows()

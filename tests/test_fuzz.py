@@ -129,7 +129,16 @@ def valid_value(t) -> st.SearchStrategy:
         return st.lists(valid_value(t.item_type), min_size=t.min_length or 0, max_size=min(t.max_length or 20, 20))
     if isinstance(t, mi.DictType):
         return st.dictionaries(valid_value(t.key_type), valid_value(t.value_type), max_size=5)
+    if isinstance(t, mi.AnyType):  # any JSON value (e.g. an algorithm's named internal state)
+        return JSON_VALUE
     raise NotImplementedError(f"no strategy for {t!r}: extend tests/test_fuzz.py")
+
+
+JSON_VALUE: st.SearchStrategy = st.recursive(
+    st.none() | st.booleans() | st.integers(-(1 << 53), 1 << 53) | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
+    max_leaves=10)
 
 
 VALID = {t: st.builds(t, **{f.name: valid_value(f.type) for f in INFO[t].fields}) for t in MESSAGE_TYPES}
@@ -182,8 +191,25 @@ def check_value(v, t, path: str) -> None:
         for k, x in v.items():
             check_value(k, t.key_type, f"{path} key")
             check_value(x, t.value_type, f"{path}[{k!r}]")
+    elif isinstance(t, mi.AnyType):
+        _check_json_value(v, path)
     else:
         raise NotImplementedError(repr(t))
+
+
+def _check_json_value(v, path: str) -> None:
+    """An untyped field holds plain JSON: null, bool, int, finite float, str, lists and str-keyed objects."""
+    if isinstance(v, float):
+        assert math.isfinite(v), f"{path} = {v!r} is not finite"
+    elif isinstance(v, list):
+        for i, x in enumerate(v):
+            _check_json_value(x, f"{path}[{i}]")
+    elif isinstance(v, dict):
+        for k, x in v.items():
+            assert isinstance(k, str), f"{path} key {k!r} is not a string"
+            _check_json_value(x, f"{path}[{k!r}]")
+    else:
+        assert v is None or isinstance(v, (bool, int, str)), f"{path} = {v!r} is not JSON"
 
 
 def check_accepted(msg: Message, expected: type[Message] | None) -> None:
@@ -555,8 +581,9 @@ def observable(d: dict) -> dict:
                  dict(pump.gate.last_seq), sorted(pump.active_alarms), list(pump.history), pump.last_status),
         "monitor": (mon.core.electrode_off, mon.core.artefact, mon.last),
         "patient": (pat.core.x.tolist(), pat.k, dict(pat.delivered), pat.latest_rate),
-        "controller": (ctl.k_next, ctl.last_cmd, sorted(ctl.bis_wait), dict(ctl.delivered), ctl.paused_rate,
-                       ctl.algorithm, dict(ctl.params), ctl.mode, ctl.last_delivered, ctl.lease_holder, ctl.last_bis),
+        "controller": (ctl.pairing.k_next, ctl.last_cmd, sorted(ctl.pairing.bis_wait), dict(ctl.pairing.delivered),
+                       ctl.paused_rate, ctl.algorithm, dict(ctl.params), ctl.mode, ctl.last_delivered, ctl.lease.holder,
+                       ctl.last_bis),
         "published": {n: dict(x.node._seq) for n, x in d.items()},  # no answer, status or alarm went out
         "alarms": {n: dict(x.node.alarms) for n, x in d.items()},
     }
@@ -816,13 +843,15 @@ NOT_MCAP = [b"", b"\x89MCAP0\r\n", b"\x89MCAP0\r\n" + b"\x00" * 64, b"\x89MCAP0\
 @given(data=st.sampled_from(NOT_MCAP) | st.binary(max_size=300)
        | st.builds(lambda b: b"\x89MCAP0\r\n" + b, st.binary(max_size=300)))
 def test_load_of_non_mcap_files_raises_recording_error(data, tmp_path_factory):
-    from recorder.reading import Recording, RecordingError, load
+    """No magic bytes, or magic bytes and no complete record after them: a RecordingError naming the
+    file and why, never a Recording (and never another exception)."""
+    from recorder.reading import RecordingError, load
     f = tmp_path_factory.mktemp("nm") / "x.mcap"
     f.write_bytes(data)
-    try:
-        assert isinstance(load(f), Recording)
-    except RecordingError:
-        pass
+    why = "bad magic bytes" if not data.startswith(b"\x89MCAP0\r\n") else "no readable records"
+    with pytest.raises(RecordingError, match=why) as e:
+        load(f)
+    assert str(f) in str(e.value)
 
 
 def test_load_of_a_directory_or_missing_file_raises_recording_error(tmp_path):

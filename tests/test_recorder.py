@@ -10,12 +10,14 @@ import time
 import jsonschema
 import numpy as np
 import pytest
-from conftest import wait_for
+from conftest import Inbox, wait_for
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from mcps.app.audit import audit
 from mcps.app.up import CaseRunner, CaseSpec
 from mcps.core import keys
+from mcps.core.messages import BisMeasurement, PumpAnswer
 from mcps.core.net import ZenohOptions
 from recorder.reading import RecordingError, load, rewrite
 from recorder.replay import ReplayOptions, replay
@@ -105,17 +107,23 @@ def test_recorder_killed_keeps_everything_older_than_one_second(procs, hub, tmp_
                        ("controller", ["controller", *wall]),
                        ("patient", ["patient", *wall, "--speed", "10", "--duration-min", "60"])):
         procs.start(name, *args)
-    wait_for(lambda: "commanding" in procs.log("controller") or victim.exists() and victim.stat().st_size > 20000,
-             what="the case to run", timeout_s=60)
-    time.sleep(2.0)
+    # the loop closed (the pump accepts the controller's commands), then enough of the case to be recorded
+    answers = Inbox(hub[1], keys.pump_answer("or1", "pump1"), PumpAnswer)
+    bis = Inbox(hub[1], keys.bis("or1", "monitor1"), BisMeasurement)
+    first = answers.wait(lambda a: a.accepted and a.command_source == "controller1", what="an accepted command",
+                         timeout_s=60)
+    n = len(bis)
+    bis.wait(lambda m: m.t_s >= first.t_s + 40.0, since=n, what="40 s of case after the loop closed", timeout_s=60)
+    answers.close()
+    bis.close()
+    wait_for(lambda: victim.exists() and victim.stat().st_size > 20000, what="flushed chunks", timeout_s=60)
     kill_ns = time.time_ns()
     procs.kill9("victim")
-    time.sleep(1.0)
     for name in ("patient", "controller", "monitor", "pump", "ref"):
         procs.stop(name)
-    with pytest.raises(Exception):
+    with pytest.raises(McapError):
         with open(victim, "rb") as f:
-            make_reader(f).get_summary().statistics  # no summary: the writer never finished
+            make_reader(f).get_summary()  # no summary: the writer never finished
     got = load(victim)
     assert not got.complete
     have = {(m.topic, m.sequence) for m in got.messages}

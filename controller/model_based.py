@@ -34,11 +34,24 @@ tests/test_controllers.py): worst nadir 47.4 (patient 9, was 44.3), worst TT 2.9
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-from controller.base import Command, ControllerError, ControllerSetup, Observation, register
+from controller.base import (
+    BaseController,
+    Command,
+    ControllerError,
+    ControllerSetup,
+    Handover,
+    Mode,
+    Modes,
+    Observation,
+    State,
+    register,
+)
 from controller.filters import SecondOrderLowPass, _lowpass2_step, lowpass2_coefficients
-from controller.targeting import EffectSiteTargeting, _largest_rate
+from controller.targeting import _largest_rate
 from mcps.core.jit import kernel
 from mcps.core.pkpd import inverse_hill, inverse_hill_1, zoh_apply
 
@@ -46,9 +59,27 @@ from mcps.core.pkpd import inverse_hill, inverse_hill_1, zoh_apply
 AVERAGE_PD = {"emax_bis": 87.5, "gamma": 2.69, "ce50_ug_per_ml": 4.92}
 
 
+class ModelBasedState(State, frozen=True, tag="model-based/1"):
+    """One patient's state of the model-based controller after a sample: the internal Schnider model
+    (ug/mL, Ce last), the second-order filters F1 (BIS) and F2 (ug/mL), the innovation, E0 and whether
+    the induction F2 schedule is still on. `e0_bis` is None before the first valid BIS."""
+
+    model_x_ug_per_ml: tuple[float, float, float, float]
+    f1_x1: float
+    f1_x2: float
+    f2_x1: float
+    f2_x2: float
+    innovation_ug_per_ml: float
+    e0_bis: float | None
+    inducing: bool
+
+
 @register("model-based")
-class ModelBasedController:
+class ModelBasedController(BaseController):
     """Model-based propofol controller; filter time constants in seconds (see module docstring)."""
+
+    state_type = ModelBasedState
+    target_bis: float
 
     def __init__(self, setup: ControllerSetup, target_bis: float = 50.0, tf1_s: float = 0.1,
                  tf2_s: float = 9.7871, tf2_induction_s: float | None = 20.0,
@@ -61,22 +92,19 @@ class ModelBasedController:
             raise ControllerError("tf2_induction_s needs a filtered F2 (tf2_s > 0); pass tf2_induction_s=None")
         if not (ce_max_ug_per_ml > 0):
             raise ControllerError(f"ce_max_ug_per_ml must be positive, got {ce_max_ug_per_ml!r}")
-        self.setup = setup
+        super().__init__(setup)
         n = len(setup.patients)
         self.target_bis = float(target_bis)
         self.tf1_s, self.tf2_s, self.ce_max = float(tf1_s), float(tf2_s), float(ce_max_ug_per_ml)
         self.tf2_induction_s = None if tf2_induction_s is None else float(tf2_induction_s)
         self.induction_band = float(induction_band_bis)
-        self.law = EffectSiteTargeting(setup.patients, setup.dt_s, setup.max_rate_mg_per_s)
         self.f1 = SecondOrderLowPass(self.tf1_s, setup.dt_s, n)
         self.f2 = SecondOrderLowPass(self.tf2_s, setup.dt_s, n)
         self.inducing = np.full(n, self.tf2_induction_s is not None)
         self._inducing_any = self.tf2_induction_s is not None
         if self.tf2_induction_s is not None:
             self.f2.schedule(self.inducing, self.tf2_induction_s)
-        self.e0: np.ndarray | None = None  # measured baseline, from the first valid BIS
         self._prime = False  # after a warm start or takeover: start F1/F2 at the current signals
-        self.last_rate = np.zeros(n)
         self.innovation = np.zeros(n)
         self._ce_target = np.zeros(n)
         self._last_target = np.zeros(n)
@@ -84,11 +112,10 @@ class ModelBasedController:
         self._fused = not self.f1.passthrough and not self.f2.passthrough
         self._f2_maintenance = lowpass2_coefficients(self.tf2_s, setup.dt_s) if self.tf2_s > 0 else None
 
-    def parameters(self) -> dict[str, float | str]:
-        return {"algorithm": self.name, "target_bis": self.target_bis, "tf1_s": self.tf1_s,
-                "tf2_s": self.tf2_s,
-                "tf2_induction_s": self.tf2_induction_s if self.tf2_induction_s is not None else 0.0,
-                "induction_band_bis": self.induction_band, "ce_max_ug_per_ml": self.ce_max, **AVERAGE_PD}
+    def parameters(self) -> dict[str, Any]:
+        return {"target_bis": self.target_bis, "tf1_s": self.tf1_s, "tf2_s": self.tf2_s,
+                "tf2_induction_s": self.tf2_induction_s, "induction_band_bis": self.induction_band,
+                "ce_max_ug_per_ml": self.ce_max}
 
     def set_target_bis(self, bis: float) -> None:
         if not (0 < bis < 100):
@@ -98,8 +125,9 @@ class ModelBasedController:
             self._ce_target = self._inv(np.full(len(self.e0), self.target_bis))
 
     def _inv(self, bis: np.ndarray) -> np.ndarray:
-        return inverse_hill(bis, AVERAGE_PD["ce50_ug_per_ml"], AVERAGE_PD["gamma"], self.e0,
-                            AVERAGE_PD["emax_bis"], self.ce_max)
+        assert self.e0 is not None
+        pd: Any = AVERAGE_PD  # scalars: inverse_hill broadcasts them over the patients
+        return inverse_hill(bis, pd["ce50_ug_per_ml"], pd["gamma"], self.e0, pd["emax_bis"], self.ce_max)
 
     def step(self, obs: Observation) -> Command:
         valid = np.asarray(obs.bis_valid, dtype=bool)
@@ -109,7 +137,7 @@ class ModelBasedController:
         self.law.advance(obs.delivered_mg_per_s)
         if self.e0 is None:
             if not all_valid:
-                return self._hold(obs, "waiting-for-bis")
+                return self._hold(obs, Modes.WAITING_FOR_BIS)
             self.e0 = np.array(obs.bis, dtype=float)
             self.f1.reset(self.e0)
             self._ce_target = self._inv(np.full(len(self.e0), self.target_bis))
@@ -136,7 +164,7 @@ class ModelBasedController:
         self._last_target = target
         rate = self.law.rate_for(target)
         self.last_rate = rate
-        mode = "closed-loop" if all_valid else "open-loop-fallback"
+        mode: Mode = Modes.CLOSED_LOOP if all_valid else Modes.FALLBACK
         # law.x is replaced, never written in place, so its Ce column can be handed out as is
         return Command(rate, target, self.law.ce_ug_per_ml, self.innovation, mode)
 
@@ -145,6 +173,7 @@ class ModelBasedController:
         same order as the general path, in one compiled call (a sample's work then costs one dispatch,
         which matters most right after the process wakes up; tested equal bit for bit)."""
         f1, f2, law = self.f1, self.f2, self.law
+        assert self._f2_maintenance is not None  # fused only with a filtering F2
         x, f1x1, f1x2, f2x1, f2x2, target, rate, ended = _closed_loop_step(
             law._c, law.x, np.asarray(obs.delivered_mg_per_s, dtype=float),
             f1.a11, f1.a21, f1.a22, f1.b1, f1.b2, f1.x1, f1.x2, np.asarray(obs.bis, dtype=float),
@@ -160,7 +189,7 @@ class ModelBasedController:
             self._inducing_any = bool(self.inducing.any())
         self._last_target = target
         self.last_rate = rate
-        return Command(rate, target, law.ce_ug_per_ml, self.innovation, "closed-loop")
+        return Command(rate, target, law.ce_ug_per_ml, self.innovation, Modes.CLOSED_LOOP)
 
     def warm_start(self, delivered_mg_per_s: np.ndarray, e0_bis: float | None = None) -> None:
         """Join a case already under way: run the internal model through the pump's delivered history
@@ -171,37 +200,39 @@ class ModelBasedController:
         self._end_induction()
         self._prime = True
 
-    def take_over_from(self, old) -> None:
-        """Bumpless switch from another controller: its internal model, baseline and last rate."""
-        self.law.x = old.law.x.copy()
-        if getattr(old, "e0", None) is not None:
-            self._set_e0(np.array(old.e0, dtype=float))
-        if isinstance(old, ModelBasedController):
-            self.f1.x1, self.f1.x2 = old.f1.x1.copy(), old.f1.x2.copy()
-            self.f2.x1, self.f2.x2 = old.f2.x1.copy(), old.f2.x2.copy()
-            self.innovation = old.innovation.copy()
-            self.inducing, self._inducing_any = old.inducing.copy(), old._inducing_any
-        else:
-            self._end_induction()
-            self._prime = True
-
-    def export_state(self) -> list[float]:
-        """Single-patient state for a standby (model x, F1, F2, innovation, E0, inducing)."""
-        if self.e0 is None:
-            return []
-        return [*self.law.x[0], self.f1.x1[0], self.f1.x2[0], self.f2.x1[0], self.f2.x2[0], self.innovation[0],
-                self.e0[0], float(self.inducing[0])]
-
-    def import_state(self, st: list[float]) -> None:
-        if len(st) != 11:
+    def take_over(self, h: Handover) -> None:
+        """Bumpless switch from another controller: its internal model, baseline and last rate; from a
+        model-based one (N = 1), its whole state (filters, innovation, induction schedule)."""
+        if isinstance(h.state, ModelBasedState):
+            self.import_state(h.state)
+            self.last_rate = h.last_rate_mg_per_s.copy()
             return
-        self.law.x = np.array([st[:4]])
-        self.f1.x1, self.f1.x2, self.f2.x1, self.f2.x2 = (np.array([v]) for v in st[4:8])
-        self.innovation = np.array([st[8]])
-        if self.e0 is None or self.e0[0] != st[9]:
-            self._set_e0(np.array([st[9]]))
-            self.f1.x1, self.f1.x2 = np.array([st[4]]), np.array([st[5]])
-        if not st[10] and self._inducing_any:
+        self.law.x = h.model_x_ug_per_ml.copy()
+        if h.e0_bis is not None:
+            self._set_e0(np.array(h.e0_bis, dtype=float))
+        self.last_rate = h.last_rate_mg_per_s.copy()
+        self._end_induction()
+        self._prime = True
+
+    def export_state(self) -> ModelBasedState | None:
+        """Single-patient state for a standby; None before the first valid BIS (nothing to track yet)."""
+        if self.e0 is None or len(self.setup.patients) != 1:
+            return None
+        x = self.law.x[0]
+        return ModelBasedState((float(x[0]), float(x[1]), float(x[2]), float(x[3])), float(self.f1.x1[0]),
+                               float(self.f1.x2[0]), float(self.f2.x1[0]), float(self.f2.x2[0]),
+                               float(self.innovation[0]), float(self.e0[0]), bool(self.inducing[0]))
+
+    def import_state(self, state: State) -> None:
+        st = self._own(state, ModelBasedState)
+        self.law.x = np.array([st.model_x_ug_per_ml])
+        self.f1.x1, self.f1.x2 = np.array([st.f1_x1]), np.array([st.f1_x2])
+        self.f2.x1, self.f2.x2 = np.array([st.f2_x1]), np.array([st.f2_x2])
+        self.innovation = np.array([st.innovation_ug_per_ml])
+        if st.e0_bis is not None and (self.e0 is None or self.e0[0] != st.e0_bis):
+            self._set_e0(np.array([st.e0_bis]))
+            self.f1.x1, self.f1.x2 = np.array([st.f1_x1]), np.array([st.f1_x2])
+        if not st.inducing and self._inducing_any:
             self._end_induction()
         self._prime = False
 
@@ -216,7 +247,7 @@ class ModelBasedController:
             self.inducing[:] = False
             self._inducing_any = False
 
-    def _hold(self, obs: Observation, mode: str) -> Command:
+    def _hold(self, obs: Observation, mode: Mode) -> Command:
         z = np.zeros(len(obs.bis))
         return Command(z, self._last_target, self.law.ce_ug_per_ml.copy(), self.innovation.copy(), mode)
 

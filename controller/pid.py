@@ -21,14 +21,41 @@ picked Kp 0.07, Ti 120 s, Td 30 s, which drove every patient to BIS ~30 under no
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-from controller.base import Command, ControllerError, ControllerSetup, Observation, register
-from controller.targeting import EffectSiteTargeting
+from controller.base import (
+    BaseController,
+    Command,
+    ControllerError,
+    ControllerSetup,
+    Handover,
+    Modes,
+    Observation,
+    State,
+    register,
+)
+
+
+class PidState(State, frozen=True, tag="pid/1"):
+    """One patient's PID state after a sample: the internal Schnider model (ug/mL, Ce last, tracked for
+    display and a bumpless switch), integral and filtered derivative terms (mg/s), the previous valid BIS,
+    the prefiltered reference (BIS) and the last rate (mg/s)."""
+
+    model_x_ug_per_ml: tuple[float, float, float, float]
+    integral_mg_per_s: float
+    derivative_mg_per_s: float
+    previous_bis: float
+    reference_bis: float
+    last_rate_mg_per_s: float
 
 
 @register("pid")
-class PIDController:
+class PIDController(BaseController):
+    state_type = PidState
+    target_bis: float
+
     def __init__(self, setup: ControllerSetup, target_bis: float = 50.0, kp_mg_per_s_per_bis: float = 0.03,
                  ti_s: float = 480.0, td_s: float = 0.0, derivative_filter_n: float = 8.0,
                  tt_s: float | None = None, ref_tau_s: float = 60.0) -> None:
@@ -36,11 +63,12 @@ class PIDController:
             raise ControllerError(f"target BIS must be in (0, 100), got {target_bis!r}")
         if not (kp_mg_per_s_per_bis >= 0 and ti_s > 0 and td_s >= 0 and derivative_filter_n > 0 and ref_tau_s >= 0):
             raise ControllerError("PID needs kp >= 0, ti > 0, td >= 0, N > 0 and ref_tau >= 0")
-        self.setup = setup
+        super().__init__(setup)
         n = len(setup.patients)
         self.target_bis = float(target_bis)
         self.kp, self.ti, self.td, self.nf = float(kp_mg_per_s_per_bis), float(ti_s), float(td_s), float(derivative_filter_n)
         # tracking time constant: sqrt(Ti Td) for a PID, Ti for a PI (Astrom & Hagglund), at least dt
+        self._tt_s = None if tt_s is None else float(tt_s)
         tt = float(tt_s) if tt_s is not None else (float(np.sqrt(ti_s * td_s)) if td_s > 0 else float(ti_s))
         self.tt = max(tt, float(setup.dt_s))
         self.ref_tau = float(ref_tau_s)
@@ -49,15 +77,12 @@ class PIDController:
         self.d = np.zeros(n)
         self.y_prev: np.ndarray | None = None
         self.ref: np.ndarray | None = None
-        self.e0: np.ndarray | None = None
-        self.last_rate = np.zeros(n)
-        # an internal Schnider model, tracked only for display and for a bumpless switch to a model-based law
-        self.law = EffectSiteTargeting(setup.patients, setup.dt_s, setup.max_rate_mg_per_s)
+        # self.law (BaseController): the internal Schnider model, tracked only for display and for a bumpless
+        # switch to a model-based law
 
-    def parameters(self) -> dict[str, float | str]:
-        return {"algorithm": self.name, "target_bis": self.target_bis, "kp_mg_per_s_per_bis": self.kp,
-                "ti_s": self.ti, "td_s": self.td, "derivative_filter_n": self.nf, "tt_s": self.tt,
-                "ref_tau_s": self.ref_tau}
+    def parameters(self) -> dict[str, Any]:
+        return {"target_bis": self.target_bis, "kp_mg_per_s_per_bis": self.kp, "ti_s": self.ti, "td_s": self.td,
+                "derivative_filter_n": self.nf, "tt_s": self._tt_s, "ref_tau_s": self.ref_tau}
 
     def set_target_bis(self, bis: float) -> None:
         if not (0 < bis < 100):
@@ -75,6 +100,7 @@ class PIDController:
             self.y_prev = y.copy()
             self.ref = np.where(valid, np.maximum(y, self.target_bis), self.target_bis)
         else:
+            assert self.ref is not None  # set with y_prev
             self.ref = self.target_bis + (self.ref - self.target_bis) * self._ref_a
         e = y - self.ref
         # derivative on measurement, first-order filtered: Td/(1 + Td s / N)
@@ -89,7 +115,7 @@ class PIDController:
         self.last_rate = u
         n = len(y)
         return Command(u, np.full(n, np.nan), self.law.ce_ug_per_ml, np.zeros(n),
-                       "closed-loop" if valid.all() else "hold-last-rate")
+                       Modes.CLOSED_LOOP if valid.all() else Modes.HOLD_LAST_RATE)
 
     def warm_start(self, delivered_mg_per_s: np.ndarray, e0_bis: float | None = None) -> None:
         """Join a case under way: track the model from the pump's history; integrate from its last rate."""
@@ -99,21 +125,24 @@ class PIDController:
         if e0_bis is not None:
             self.e0 = np.full(len(self.setup.patients), float(e0_bis))
 
-    def export_state(self) -> list[float]:
-        if self.y_prev is None:
-            return []
-        return [*self.law.x[0], self.i[0], self.d[0], self.y_prev[0], self.ref[0], float(self.last_rate[0])]
+    def export_state(self) -> PidState | None:
+        if self.y_prev is None or self.ref is None or len(self.setup.patients) != 1:
+            return None
+        x = self.law.x[0]
+        return PidState((float(x[0]), float(x[1]), float(x[2]), float(x[3])), float(self.i[0]), float(self.d[0]),
+                        float(self.y_prev[0]), float(self.ref[0]), float(self.last_rate[0]))
 
-    def import_state(self, st: list[float]) -> None:
-        if len(st) != 9:
-            return
-        self.law.x = np.array([st[:4]])
-        self.i, self.d, self.y_prev, self.ref, self.last_rate = (np.array([v]) for v in st[4:9])
+    def import_state(self, state: State) -> None:
+        st = self._own(state, PidState)
+        self.law.x = np.array([st.model_x_ug_per_ml])
+        self.i, self.d = np.array([st.integral_mg_per_s]), np.array([st.derivative_mg_per_s])
+        self.y_prev, self.ref = np.array([st.previous_bis]), np.array([st.reference_bis])
+        self.last_rate = np.array([st.last_rate_mg_per_s])
 
-    def take_over_from(self, old) -> None:
+    def take_over(self, h: Handover) -> None:
         """Bumpless: start the integrator at the old controller's last rate, the setpoint filter at target."""
-        self.law.x = old.law.x.copy()
-        self.e0 = None if getattr(old, "e0", None) is None else np.array(old.e0, dtype=float)
-        self.i = np.array(old.last_rate, dtype=float)
+        self.law.x = h.model_x_ug_per_ml.copy()
+        self.e0 = None if h.e0_bis is None else np.array(h.e0_bis, dtype=float)
+        self.i = np.array(h.last_rate_mg_per_s, dtype=float)
         self.ref = np.full(len(self.setup.patients), self.target_bis)
         self.y_prev = None

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.base import ControllerError, ControllerSetup, Observation, UnknownController, available, create
+from controller.base import ControllerError, ControllerSetup, Modes, Observation, UnknownController, available, create
 from controller.filters import SecondOrderLowPass
 from devices.patient.model import patient_by_id
 from mcps.app.sim import CaseConfig, run_case
@@ -96,7 +96,7 @@ def test_invalid_bis_freezes_the_innovation_and_falls_back_open_loop():
         cmd = c.step(Observation(float(k), np.array([60.0]), np.array([True]), np.array([0.5])))
     frozen = cmd.innovation_ug_per_ml.copy()
     cmd = c.step(Observation(200.0, np.array([0.0]), np.array([False]), np.array([0.5])))
-    assert cmd.mode == "open-loop-fallback" and np.array_equal(cmd.innovation_ug_per_ml, frozen)
+    assert cmd.mode == Modes.FALLBACK and np.array_equal(cmd.innovation_ug_per_ml, frozen)
 
 
 def test_registry_and_bad_parameters():

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.base import ControllerSetup, Observation, create
-from controller.node import switch_algorithm
+from controller.base import Controller, ControllerError, ControllerSetup, Observation, create, switch_algorithm
 from mcps.core import keys
+from mcps.core.messages import Modes
 from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h
 from recorder.reading import Recording
 
@@ -42,11 +42,11 @@ def audit(rec: Recording, controller_id: str | None = None) -> AuditResult:
     states = [m for m in rec.of_type("ControllerState") if keys.parse(m.topic)[2] == controller_id]
     commands = [json.loads(m.data) for m in rec.of_type("PumpCommand")]
     commands = [c for c in commands if c["controller_id"] == controller_id and c["action"] == "rate"]
-    bis = {}
+    bis: dict[tuple[str, int], dict] = {}
     for m in rec.of_type("BisMeasurement"):
         d = json.loads(m.data)
         bis[(d["source"], d["seq"])] = d
-    status = {}
+    status: dict[tuple[str, int], dict] = {}
     for m in rec.of_type("PumpStatus"):
         d = json.loads(m.data)
         status.setdefault((d["source"], d["step"]), d)
@@ -57,20 +57,18 @@ def audit(rec: Recording, controller_id: str | None = None) -> AuditResult:
         by_time.setdefault(c["t_s"], c)
     events = sorted([(m.publish_time, 0, json.loads(m.data)) for m in configs] +
                     [(m.publish_time, 1, json.loads(m.data)) for m in states], key=lambda e: (e[0], e[1]))
-    ctrl, conc, algorithm, target = None, 10.0, None, None
+    ctrl: Controller | None = None
+    conc, algorithm, pump_id, mon_id = 10.0, "", "", ""
     n = 0
     for _, kind, d in events:
         if kind == 0:
             detail = d["detail"]
-            setup, params, conc = _setup(detail)
-            if ctrl is None:
-                ctrl = create(detail["algorithm"], setup, **{k: v for k, v in params.items() if k != "algorithm"
-                                                             and k in _accepted(detail["algorithm"])})
-            elif detail["algorithm"] != algorithm:
-                ctrl = switch_algorithm(ctrl, detail["algorithm"], setup)
-            elif "target_bis" in params and params["target_bis"] != target:
-                ctrl.set_target_bis(params["target_bis"])
-            algorithm, target = detail["algorithm"], params.get("target_bis")
+            try:
+                setup, params, conc = _setup(detail)
+                ctrl = _configure(ctrl, algorithm, detail["algorithm"], setup, params)
+            except (ControllerError, KeyError, TypeError, ValueError) as e:
+                return AuditResult(False, n, f"the recorded controller configuration cannot be rebuilt: {_why(e)}")
+            algorithm = detail["algorithm"]
             pump_id, mon_id = detail.get("pump", ""), detail.get("monitor", "")
             continue
         if ctrl is None:
@@ -87,7 +85,15 @@ def audit(rec: Recording, controller_id: str | None = None) -> AuditResult:
                                              f"differs from the pump's report {st['delivered_mg_per_s']!r} mg/s")
         cmd = ctrl.step(Observation(d["t_s"], np.array([d["input_bis"]]), np.array([d["input_bis_valid"]]),
                                     np.array([d["input_delivered_mg_per_s"]])))
-        if d["mode"] == "paused":
+        if d["mode"] == Modes.STANDBY:  # it tracked the active controller: go on from the state it published
+            if d.get("internal_state") is not None:
+                try:
+                    ctrl.import_state(ctrl.decode_state(d.get("state_schema", ""), d["internal_state"]))
+                except ControllerError as e:
+                    return AuditResult(False, n, f"{where}: the standby's recorded state is refused: {e}")
+            n += 1
+            continue
+        if d["mode"] == Modes.PAUSED:  # the pump got the rate held at the pause, not this sample's
             n += 1
             continue
         expected = float(mg_per_s_to_ml_per_h(float(cmd.rate_mg_per_s[0]), conc))
@@ -101,9 +107,31 @@ def audit(rec: Recording, controller_id: str | None = None) -> AuditResult:
     return AuditResult(True, n)
 
 
-def _accepted(algorithm: str) -> set[str]:
-    import inspect
+# operator changes of a running algorithm that its recorded parameters show, and how to repeat them
+_SETTERS = {"target_bis": "set_target_bis", "target_ce_ug_per_ml": "set_target_ce"}
 
-    from controller.base import _REGISTRY, available
-    available()
-    return set(inspect.signature(_REGISTRY[algorithm].__init__).parameters) - {"self", "setup"}
+
+def _configure(ctrl: Controller | None, algorithm: str, name: str, setup: ControllerSetup,
+               params: dict) -> Controller:
+    """The controller after one recorded configuration: built from its parameters, switched (as the
+    controller process switches), or with an operator's target change applied; its parameters must then be
+    the recorded ones."""
+    if ctrl is None:
+        ctrl = create(name, setup, **params)
+    elif name != algorithm:
+        ctrl = switch_algorithm(ctrl, name, setup)
+    else:
+        now = ctrl.parameters()
+        for k in sorted(set(params) | set(now)):
+            if params.get(k) != now.get(k):
+                if k not in _SETTERS:
+                    raise ControllerError(f"parameter {k} changed mid-case ({now.get(k)!r} -> {params.get(k)!r}), "
+                                          "which no operator command does")
+                getattr(ctrl, _SETTERS[k])(params[k])
+    if ctrl.parameters() != params:
+        raise ControllerError(f"{name} rebuilt with parameters {ctrl.parameters()!r}, recorded {params!r}")
+    return ctrl
+
+
+def _why(e: Exception) -> str:
+    return f"missing {e}" if isinstance(e, KeyError) else str(e)

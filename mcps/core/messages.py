@@ -7,7 +7,7 @@ fails is refused with `MessageError` and never acted on.
 """
 from __future__ import annotations
 
-from typing import Annotated, Literal, Union
+from typing import Annotated, Any, Final, Literal, Union, get_args
 
 import msgspec
 from msgspec import Meta
@@ -27,6 +27,29 @@ StampNs = Annotated[int, Meta(ge=0, le=(1 << 63) - 1, description="sender's wall
 Id = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+(?!\n)$", description="identifier")]
 Text = Annotated[str, Meta(max_length=2000)]
 Signed = Annotated[float, Meta(ge=-1000.0, le=1000.0)]
+
+
+# The controller's modes: one closed vocabulary (ControllerState.mode, and a controller's Command.mode).
+Mode = Literal["waiting-for-devices", "waiting-for-bis", "closed-loop", "fallback", "hold-last-rate", "tci",
+               "paused", "standby"]
+
+
+class Modes:
+    """Named constants of `Mode` (typed as its literals): code says `Modes.FALLBACK`, never "fallback"."""
+
+    WAITING_FOR_DEVICES: Final = "waiting-for-devices"  # closed loop refused: a device missing or incompatible
+    WAITING_FOR_BIS: Final = "waiting-for-bis"  # built, no valid BIS yet (no baseline): no infusion
+    CLOSED_LOOP: Final = "closed-loop"  # BIS feedback
+    FALLBACK: Final = "fallback"  # BIS invalid or absent: open loop on the internal model (alarm)
+    HOLD_LAST_RATE: Final = "hold-last-rate"  # BIS invalid: an algorithm without a model holds its last rate
+    TCI: Final = "tci"  # target-controlled infusion: effect-site target, no BIS feedback
+    PAUSED: Final = "paused"  # operator pause: the rate at the pause is held
+    STANDBY: Final = "standby"  # another controller holds the pump's lease: tracking it, not commanding
+    ALL: Final[tuple[Mode, ...]] = get_args(Mode)
+
+
+assert [v for k, v in vars(Modes).items() if k.isupper() and k != "ALL"] == list(Modes.ALL), \
+    "Modes names every Mode, in order"
 
 
 class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="schema"):
@@ -127,8 +150,8 @@ class ControllerState(Message, tag=_tag("ControllerState")):
     t_s: TimeS
     step: Step
     algorithm: Id
-    mode: Id
-    target_bis: Bis
+    mode: Mode
+    target_bis: Annotated[Bis | None, Meta(description="BIS target; null when the algorithm has none (TCI)")]
     requested_rate_mg_per_s: RateMgS
     target_ce_ug_per_ml: Annotated[float | None, Meta(description="model target Ce, ug/mL")] = None
     model_ce_ug_per_ml: Annotated[float | None, Meta(description="internal-model Ce, ug/mL")] = None
@@ -139,8 +162,11 @@ class ControllerState(Message, tag=_tag("ControllerState")):
     input_delivered_mg_per_s: RateMgS = 0.0
     loop_latency_us: Annotated[int, Meta(ge=-1, description="previous cycle: BIS sent by the monitor to the pump's "
                                                            "answer received here, microseconds (-1: unknown)")] = -1
-    internal_state: Annotated[list[Annotated[float, Meta(ge=-1e6, le=1e6)]], Meta(
-        max_length=64, description="the algorithm's state after this sample (model, filters), for a standby's takeover")] = []
+    internal_state: Annotated[dict[str, Any] | None, Meta(
+        description="the algorithm's state after this sample (model, filters; named fields), for a standby's "
+                    "takeover; null when not published")] = None
+    state_schema: Annotated[str, Meta(max_length=64, description="tag of internal_state: '<algorithm>/<version>' "
+                                                                 "(empty when there is none)")] = ""
 
 
 class Alarm(Message, tag=_tag("Alarm")):

@@ -1,0 +1,154 @@
+"""Which devices of the room the controller closes its loop with (pure: no Zenoh).
+
+The node reports liveliness and the DeviceInfo it fetched; `Discovery` keeps the devices seen alive,
+the one selected per kind (patient record, BIS monitor, pump) and the refused ones with their reason.
+`check_compatible` is the refusal: schema versions, clock, sample time, drug, pump limits, record.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import cast
+
+from mcps.core.errors import McpsError
+from mcps.core.messages import DeviceInfo, schema_versions
+from mcps.core.pkpd import PatientTraits, Sex
+
+NEEDS = ("patient", "monitor", "pump")
+
+
+class Incompatible(McpsError, ValueError):
+    """A device that cannot be in this controller's loop, and why."""
+
+    def __init__(self, device: str, reason: str) -> None:
+        self.device, self.reason = device, reason
+        super().__init__(f"{device}: {reason}")
+
+
+@dataclass(frozen=True)
+class LoopNeeds:
+    """What the controller needs of its devices."""
+
+    clock: str = "wall"
+    dt_s: float = 1.0
+    drug: str = "propofol"
+
+
+def check_compatible(info: DeviceInfo, needs: LoopNeeds) -> None:
+    """Raise Incompatible with a clear reason if this device cannot be in our loop."""
+    who = f"{info.kind} {info.source}"
+    ours = schema_versions()
+    for name, v in info.schema_versions.items():
+        if name in ours and ours[name] != v:
+            raise Incompatible(who, f"schema {name} v{v}, controller speaks v{ours[name]}")
+    if info.clock != needs.clock:
+        raise Incompatible(who, f"clock {info.clock}, controller runs {needs.clock}")
+    if info.kind in ("monitor", "pump") and abs(info.dt_s - needs.dt_s) > 1e-9:
+        raise Incompatible(who, f"sample time {info.dt_s} s, controller needs {needs.dt_s} s")
+    if info.kind == "pump":
+        if info.drug != needs.drug:
+            raise Incompatible(who, f"drug {info.drug!r}, controller doses {needs.drug!r}")
+        if not (info.concentration_mg_per_ml > 0 and info.max_rate_ml_per_h > 0):
+            raise Incompatible(who, "no concentration or rate limit in its information")
+    if info.kind == "patient":
+        for f in ("age_yr", "height_cm", "weight_kg", "sex"):
+            if f not in info.detail:
+                raise Incompatible(who, f"record lacks {f}")
+        if info.detail["sex"] not in ("F", "M"):
+            raise Incompatible(who, f"sex {info.detail['sex']!r} in its record, expected F or M")
+
+
+def traits_from_record(info: DeviceInfo) -> PatientTraits:
+    """The internal model's patient from the record's demographics; the PD values are placeholders (Table 2's
+    averages), unused by the PK model."""
+    d = info.detail
+    return PatientTraits(age_yr=float(d["age_yr"]), height_cm=float(d["height_cm"]), weight_kg=float(d["weight_kg"]),
+                         sex=cast(Sex, d["sex"]), ce50_ug_per_ml=4.92, gamma=2.69, e0_bis=93.0, emax_bis=87.5,
+                         id=d.get("patient", info.source))
+
+
+DEFAULT_TRAITS = PatientTraits(age_yr=38, height_cm=169, weight_kg=65, sex="F", ce50_ug_per_ml=4.92, gamma=2.69,
+                               e0_bis=93.0, emax_bis=87.5)  # to check an algorithm's parameters before any record
+
+
+@dataclass(frozen=True)
+class Offer:
+    """The outcome of offering a device's information: selected, or refused with the reason."""
+
+    kind: str
+    dev: str
+    refusal: Incompatible | None = None
+
+    @property
+    def selected(self) -> bool:
+        return self.refusal is None
+
+
+@dataclass
+class Discovery:
+    """Devices seen alive per kind, the one selected per kind, and the refused ones (until they leave)."""
+
+    needs: LoopNeeds
+    seen: dict[str, dict[str, str]] = field(default_factory=lambda: {k: {} for k in NEEDS})  # kind -> id -> key
+    selected: dict[str, DeviceInfo] = field(default_factory=dict)
+    rejected: dict[str, str] = field(default_factory=dict)  # "kind/id" -> reason
+    _reported: str = ""
+
+    def presence(self, kind: str, dev: str, key: str, alive: bool) -> bool:
+        """A liveliness change of a needed device; True when it was the selected one and has left."""
+        if kind not in NEEDS:
+            return False
+        if alive:
+            self.seen[kind][dev] = key
+            return False
+        self.seen[kind].pop(dev, None)
+        self.rejected.pop(f"{kind}/{dev}", None)
+        if kind in self.selected and self.selected[kind].source == dev:
+            del self.selected[kind]
+            return True
+        return False
+
+    def candidates(self) -> list[tuple[str, str]]:
+        """(kind, id) to ask for their information: per kind without a selection, alive, not refused, in id
+        order."""
+        return [(kind, dev) for kind in NEEDS if kind not in self.selected
+                for dev in sorted(self.seen[kind]) if f"{kind}/{dev}" not in self.rejected]
+
+    def offer(self, info: DeviceInfo, concentration_in_use_mg_per_ml: float | None = None) -> Offer:
+        """Select the device or refuse it (remembered until it leaves). A pump must keep the concentration the
+        loop was built with."""
+        kind, dev = info.kind, info.source
+        try:
+            check_compatible(info, self.needs)
+            if (kind == "pump" and concentration_in_use_mg_per_ml is not None
+                    and info.concentration_mg_per_ml != concentration_in_use_mg_per_ml):
+                raise Incompatible(f"pump {dev}", "concentration changed mid-case")
+        except Incompatible as e:
+            self.rejected[f"{kind}/{dev}"] = str(e)
+            return Offer(kind, dev, e)
+        self.selected[kind] = info
+        return Offer(kind, dev)
+
+    def missing(self) -> list[str]:
+        return [k for k in NEEDS if k not in self.selected]
+
+    @property
+    def complete(self) -> bool:
+        return not self.missing()
+
+    def refusal(self) -> str | None:
+        """Why the loop cannot close, when that changed since the last call (else None)."""
+        missing = self.missing()
+        if not missing:
+            return None
+        msg = "closed loop refused: missing " + ", ".join(missing)
+        if self.rejected:
+            msg += " (incompatible: " + "; ".join(self.rejected.values()) + ")"
+        if msg == self._reported:
+            return None
+        self._reported = msg
+        return msg
+
+    def source(self, kind: str) -> str | None:
+        """The selected device's id of `kind`, or None."""
+        info = self.selected.get(kind)
+        return None if info is None else info.source

@@ -1,0 +1,88 @@
+"""The controller process's mode machine (pure): the loop's mode, the mode each published state carries,
+and the alarms a transition raises or clears, returned as data (the node publishes them).
+
+Loop modes: waiting-for-devices -> closed-loop once every device is there; closed-loop -> fallback when
+the algorithm leaves closed loop on an invalid or absent BIS (medium alarm `bis-invalid`), back when the
+BIS is valid again (alarm cleared). A published state carries the algorithm's own mode (closed-loop,
+tci, waiting-for-bis...), overridden by fallback, then by an operator pause, then by standby.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from mcps.core.messages import Mode, Modes
+
+
+@dataclass(frozen=True)
+class AlarmChange:
+    """An alarm to raise (active) or clear; `alarm_id` is the controller's id plus `suffix`."""
+
+    suffix: str
+    priority: str
+    condition: str
+    text: str
+    active: bool = True
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One sample's outcome: the loop's mode after it, the mode published with it, the alarms to send."""
+
+    loop_mode: Mode
+    published: Mode
+    alarms: tuple[AlarmChange, ...] = ()
+
+
+def bis_invalid(text: str, active: bool) -> AlarmChange:
+    return AlarmChange(".bis-invalid", "medium", "bis-invalid", text, active)
+
+
+def on_sample(loop_mode: Mode, command_mode: Mode, bis_valid: bool, paused: bool, standby: bool,
+              algorithm: str) -> Decision:
+    """The mode transition of one decided sample."""
+    alarms: tuple[AlarmChange, ...] = ()
+    if command_mode != Modes.CLOSED_LOOP and loop_mode == Modes.CLOSED_LOOP and not bis_valid:
+        alarms = (bis_invalid(f"BIS invalid or absent: {command_mode} ({algorithm})", True),)
+        loop_mode = Modes.FALLBACK
+    elif bis_valid and loop_mode == Modes.FALLBACK:
+        alarms = (bis_invalid("BIS valid again: closed loop", False),)
+        loop_mode = Modes.CLOSED_LOOP
+    published: Mode = command_mode
+    if loop_mode == Modes.FALLBACK:
+        published = Modes.FALLBACK
+    if paused:
+        published = Modes.PAUSED
+    if standby:
+        published = Modes.STANDBY
+    return Decision(loop_mode, published, alarms)
+
+
+def on_ready(loop_mode: Mode) -> Mode:
+    """The loop can run (controller built, a pump to command): leave waiting-for-devices."""
+    return Modes.CLOSED_LOOP if loop_mode == Modes.WAITING_FOR_DEVICES else loop_mode
+
+
+def device_left(kind: str, dev: str, loop_built: bool) -> AlarmChange | None:
+    """The alarm when the selected pump or monitor disappears (none before the loop was built)."""
+    if not loop_built:
+        return None
+    if kind == "pump":
+        return AlarmChange(".pump-absent", "high", "pump-absent", f"pump {dev} disappeared: no infusion control")
+    if kind == "monitor":
+        return AlarmChange(".bis-absent", "medium", "bis-absent", f"monitor {dev} disappeared: open-loop on the model")
+    return None
+
+
+def device_back(kind: str, dev: str, loop_built: bool) -> AlarmChange | None:
+    """The alarm `device_left` raised, cleared when a pump or monitor is selected again."""
+    if not loop_built:
+        return None
+    if kind == "pump":
+        return AlarmChange(".pump-absent", "high", "pump-absent", f"pump {dev} back", active=False)
+    if kind == "monitor":
+        return AlarmChange(".bis-absent", "medium", "bis-absent", f"monitor {dev} back", active=False)
+    return None
+
+
+def incompatible(reason: str) -> AlarmChange:
+    return AlarmChange(".incompatible", "medium", "incompatible-device", reason)

@@ -6,17 +6,16 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import wait_for
+from conftest import Inbox, popen, wait_for
 
 from mcps.app.sim import CaseConfig, run_case
 from mcps.app.up import CaseRunner, CaseSpec
 from mcps.core import keys
-from mcps.core.messages import BisMeasurement, encode
+from mcps.core.messages import BisMeasurement, PumpCommand, encode
 from recorder.reading import load
 
 
@@ -123,34 +122,30 @@ def test_two_rooms_on_one_network_do_not_cross(tmp_path):
         assert cmds and all(c["accepted"] for c in cmds)
 
 
-def _commands(session, room: str):
-    got = []
-    sub = session.declare_subscriber(keys.pump_command(room, "*"), lambda s: got.append(s.payload.to_bytes()))
-    return got, sub
-
-
 @pytest.mark.parametrize("order", [("controller", "patient", "monitor", "pump"), ("pump", "controller", "monitor", "patient")])
 def test_controller_refuses_closed_loop_until_devices_present(procs, hub, order):
+    """Every device but one: the controller says which is missing and commands nothing, while the inputs
+    it has flow (with the pump missing: BIS samples); the last device closes the loop."""
     _, session = hub
-    got, sub = _commands(session, "or1")
+    commands = Inbox(session, keys.pump_command("or1", "*"), PumpCommand)
+    bis = Inbox(session, keys.bis("or1", "*"), BisMeasurement)
     wall = ["--clock", "wall"]
     args = {"controller": ["controller", *wall], "patient": ["patient", *wall, "--speed", "5", "--duration-min", "30"],
             "monitor": ["monitor", *wall], "pump": ["pump", *wall, "--speed", "5"]}
-    started = []
-    for name in order[:-1]:
+    *present, missing = order
+    for name in present:
         procs.start(name, *args[name])
-        started.append(name)
-    # wait until the controller has seen the present devices and reported what is missing
-    missing = order[-1]
-    wait_for(lambda: f"missing {missing}" in procs.log("controller") if "controller" in started else True,
-             what="the controller's refusal", timeout_s=20)
-    if "controller" in started:
-        assert "closed loop refused" in procs.log("controller")
-    time.sleep(1.0)  # a second with samples flowing and no pump command
-    assert got == []
+    wait_for(lambda: f"missing {missing}" in procs.log("controller"), what="the controller's refusal", timeout_s=30)
+    assert "closed loop refused" in procs.log("controller")
+    if missing == "pump":  # BIS reaches the controller: ten samples of it and still no command
+        n = len(bis)
+        bis.wait(lambda m: True, since=n + 9, what="ten BIS samples after the refusal", timeout_s=30)
+    assert commands.items == []
     procs.start(missing, *args[missing])
-    wait_for(lambda: len(got) >= 3, what="pump commands once every device is present", timeout_s=20)
-    sub.undeclare()
+    commands.wait(lambda c: True, since=2, what="pump commands once every device is present", timeout_s=30)
+    assert {c.controller_id for c in commands.items} == {"controller1"}
+    commands.close()
+    bis.close()
 
 
 def test_malformed_messages_are_refused_and_change_nothing(tmp_path):
@@ -208,11 +203,12 @@ def test_mcps_up_leaves_no_orphans_on_normal_end(tmp_path):
 
 def test_mcps_up_stops_every_process_on_sigint(tmp_path):
     out, room = tmp_path / "runs-int", f"ori{os.getpid()}"
-    p = subprocess.Popen([sys.executable, "-m", "mcps", "up", "--duration-min", "600", "--out", str(out), "--room", room],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    p = popen([sys.executable, "-m", "mcps", "up", "--duration-min", "600", "--out", str(out), "--room", room],
+              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     wait_for(lambda: len(_procs_with(f"--room {room}")) >= 6, what="the case's processes", timeout_s=90)
-    wait_for(lambda: list(out.glob("*/session.mcap")), what="the recording", timeout_s=60)
-    time.sleep(1.0)
+    mcap = wait_for(lambda: next(out.glob("*/session.mcap"), None), what="the recording", timeout_s=60)
+    assert mcap is not None
+    wait_for(lambda: mcap.stat().st_size > 4096, what="recorded messages", timeout_s=60)
     os.killpg(p.pid, signal.SIGINT)
     text = p.communicate(timeout=60)[0].decode()
     assert p.returncode == 130, text

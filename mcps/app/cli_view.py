@@ -7,8 +7,8 @@ from typing import Optional
 import typer
 
 from mcps.app.cli import app
-from mcps.app.cli_net import ConfigOpt, ConnectOpt, ListenOpt, ModeOpt, VerboseOpt, fail, net_options, setup_logging
-from mcps.core.net import NetError
+from mcps.app.cli_options import VerboseOpt, fail, setup_logging, zenoh_options
+from mcps.core.net import NetError, ZenohOptions
 from recorder.reading import RecordingError
 
 
@@ -32,13 +32,13 @@ def view(
 
 
 @app.command("view-live")
+@zenoh_options
 def view_live(
-    room: str = typer.Option("or1", "--room", help="Room to show."),
+    room: str = typer.Option("or1", "--room", help="Room to show ('*': every room, devices named <room>.<id>)."),
     connect_viewer: Optional[str] = typer.Option(
         None, "--connect-viewer", help="URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy."),
     save: Optional[Path] = typer.Option(None, "--save", help="Write the stream to an .rrd file instead of a viewer."),
-    mode: Optional[str] = ModeOpt, connect: Optional[list[str]] = ConnectOpt, listen: Optional[list[str]] = ListenOpt,
-    config: Optional[str] = ConfigOpt, verbose: bool = VerboseOpt,
+    verbose: bool = VerboseOpt, *, net: ZenohOptions,
 ) -> None:
     """Stream a room to a Rerun viewer as it happens (a subscriber: never part of the loop)."""
     from mcps.core.keys import InvalidKey
@@ -49,6 +49,7 @@ def view_live(
     if save is not None and save.suffix != ".rrd":
         fail(f"--save must name an .rrd file, got {save}")
     try:
-        main_live(LiveViewConfig(room, net_options(mode, connect, listen, config), connect_viewer, save))
+        main_live(LiveViewConfig(room=room, net=net, viewer_url=connect_viewer,
+                                 save=save))
     except (InvalidKey, NetError, ViewError) as e:
         fail(str(e))

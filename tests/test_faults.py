@@ -61,10 +61,17 @@ class Stack:
             self.start(name)
         self.wait_closed_loop()
 
-    def wait_maintenance(self, settle_s: float = 6.0) -> None:
-        """BIS below 55 and a few seconds more, so the infusion rate is in its maintenance regime."""
+    def wait_maintenance(self, settle_case_s: float = 30.0) -> None:
+        """BIS below 55 and some case time more, so the infusion rate is in its maintenance regime."""
         wait_for(lambda: any(s["input_bis"] < 55 for s in self.states[-5:]), what="induction", timeout_s=120)
-        time.sleep(settle_s)
+        self.run_for(settle_case_s)
+
+    def run_for(self, case_s: float, timeout_s: float = 60.0) -> None:
+        """Wait until the pump has reported `case_s` more of case time (its status is the case's clock)."""
+        wait_for(lambda: self.status, what="a pump status", timeout_s=timeout_s)
+        t0 = self.status[-1]["t_s"]
+        wait_for(lambda: self.status[-1]["t_s"] >= t0 + case_s, what=f"{case_s} s more of case time",
+                 timeout_s=timeout_s)
 
     def wait_closed_loop(self, n: int = 10, who: str = "controller1") -> None:
         start = len(self.states)
@@ -108,15 +115,17 @@ def recorded_alarms(rec, condition: str) -> list[dict]:
 
 def test_controller_killed_pump_goes_safe_then_loop_recovers(stack):
     stack.up()
-    time.sleep(2.0)
+    stack.run_for(10.0)
     last_rate = stack.status[-1]["rate_ml_per_h"]
     model_ce_before = [s for s in stack.states if s["source"] == "controller1"][-1]["model_ce_ug_per_ml"]
     n0, ns0 = len(stack.status), len(stack.states)
     stack.procs.kill9("controller")
-    kill_case_t = stack.status[-1]["t_s"]
     wait_for(lambda: any(s["state"] == "safe-hold" for s in stack.status[n0:]), what="pump safe-hold", timeout_s=30)
     held = next(s for s in stack.status[n0:] if s["state"] == "safe-hold")
-    assert held["t_s"] - kill_case_t <= WATCHDOG_S + 1.0  # unsupervised no longer than the watchdog allows
+    # on the pump's own case clock: its last accepted command from the dead controller, then at most the
+    # watchdog time and one delivery step (1 s) unsupervised
+    last_cmd_t = max(a["t_s"] for a in stack.answers if a["accepted"] and a["command_source"] == "controller1")
+    assert held["t_s"] - last_cmd_t <= WATCHDOG_S + 1.0
     assert held["rate_ml_per_h"] <= last_rate + 1e-9
     assert stack.alarm("controller-silent") and stack.alarm("controller-silent")[0]["priority"] == "high"
     wait_for(lambda: any(s["state"] == "fallback" for s in stack.status[n0:]), what="pump fallback", timeout_s=30)
@@ -154,7 +163,7 @@ def test_monitor_killed_controller_falls_back_open_loop_and_returns(stack):
     stack.procs.kill9("monitor")
     wait_for(lambda: any(s["mode"] == "fallback" for s in stack.states[n:]), what="open-loop fallback", timeout_s=30)
     wait_for(lambda: stack.alarm("bis-invalid") or stack.alarm("bis-absent"), what="BIS alarm", timeout_s=30)
-    time.sleep(2.0 * WATCHDOG_S / float(SPEED))
+    stack.run_for(2.0 * WATCHDOG_S)  # twice the pump's watchdog time without BIS
     assert not any(s["state"] in ("safe-hold", "fallback") for s in stack.status[-20:])  # still supervised
     stack.start("monitor")
     stack.wait_closed_loop(5)
@@ -165,7 +174,7 @@ def test_monitor_killed_controller_falls_back_open_loop_and_returns(stack):
 
 def test_patient_killed_and_restarted_resumes_from_pump_history(stack):
     stack.up()
-    time.sleep(2.0)
+    stack.run_for(10.0)
     stack.procs.kill9("patient")
     before = stack.patient[-1]
     n, npat = len(stack.states), len(stack.patient)
@@ -183,13 +192,13 @@ def test_patient_killed_and_restarted_resumes_from_pump_history(stack):
 
 def test_recorder_killed_and_restarted_marks_its_gap(stack, tmp_path):
     stack.up()
-    time.sleep(1.0)
+    stack.run_for(5.0)
     stack.procs.kill9("recorder")
-    time.sleep(1.0)
+    stack.run_for(5.0)  # messages the first recorder misses
     second = tmp_path / "second.mcap"
     stack.procs.start("recorder2", "record", "--out", str(second))
     wait_for(lambda: second.exists() and second.stat().st_size > 2000, what="second recording", timeout_s=60)
-    time.sleep(2.0)
+    stack.run_for(10.0)
     stack.procs.stop("recorder2")
     stack.finish(complete=False)
     first = load(stack.mcap)
@@ -228,8 +237,8 @@ def test_out_of_limit_stale_and_unleased_commands_are_refused(stack):
     reasons = " | ".join(a["reason"] for a in refused)
     assert "lease held by controller1" in reasons and "exceeds the drug library maximum" in reasons and "stale" in reasons
     for cond in ("command-without-lease", "rate-limit", "stale-command"):
-        wait_for(lambda: stack.alarm(cond), what=f"alarm {cond}", timeout_s=10)
-    time.sleep(0.5)
+        wait_for(lambda c=cond: stack.alarm(c), what=f"alarm {cond}", timeout_s=10)
+    stack.run_for(2.5)  # the pump keeps delivering within its limits after the refusals
     stack.check_limits()
     rec = stack.finish(foreign=("rogue",))  # the rogue's made-up sequence numbers are its own business
     assert any(not json.loads(m.data)["accepted"] for m in rec.of_type("PumpAnswer"))
@@ -260,7 +269,7 @@ def test_standby_controller_takes_over_bumplessly(stack):
     stack.procs.start("controller2", *stack.args["controller"], "--id", "controller2")
     wait_for(lambda: sum(1 for s in stack.states if s["source"] == "controller2" and s["mode"] == "standby") >= 10,
              what="controller2 standing by", timeout_s=60)
-    time.sleep(1.0)
+    stack.run_for(5.0)
     c1 = [s for s in stack.states if s["source"] == "controller1"]
     before = np.median([s["requested_rate_mg_per_s"] for s in c1[-10:]])
     n = len(stack.states)

@@ -5,10 +5,12 @@ holds the last rate for 5 s before its fallback (stop). Every case is recorded a
 """
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -217,9 +219,9 @@ def test_recorder_killed_and_restarted_marks_its_gap(stack, tmp_path):
         assert g["missing_from_seq"] == 0 and g["missing_count"] == s2[0]
 
 
-def _rogue_command(session, **over) -> None:
+def _rogue_command(session, **over: Any) -> None:
     now = time.time_ns()
-    fields = dict(source="rogue", seq=10**9, stamp_ns=now, controller_id="controller1", t_s=0.0, step=-1, action="rate",
+    fields: dict[str, Any] = dict(source="rogue", seq=10**9, stamp_ns=now, controller_id="controller1", t_s=0.0, step=-1, action="rate",
                   rate_ml_per_h=100.0, ttl_s=5.0)
     fields.update(over)
     session.put(keys.pump_command("or1", "pump1"), encode(PumpCommand(**fields)))
@@ -237,7 +239,7 @@ def test_out_of_limit_stale_and_unleased_commands_are_refused(stack):
     reasons = " | ".join(a["reason"] for a in refused)
     assert "lease held by controller1" in reasons and "exceeds the drug library maximum" in reasons and "stale" in reasons
     for cond in ("command-without-lease", "rate-limit", "stale-command"):
-        wait_for(lambda c=cond: stack.alarm(c), what=f"alarm {cond}", timeout_s=10)
+        wait_for(functools.partial(stack.alarm, cond), what=f"alarm {cond}", timeout_s=10)
     stack.run_for(2.5)  # the pump keeps delivering within its limits after the refusals
     stack.check_limits()
     rec = stack.finish(foreign=("rogue",))  # the rogue's made-up sequence numbers are its own business

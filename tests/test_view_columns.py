@@ -3,6 +3,7 @@ converter and the live view agreeing on the same messages (real MCAP files for t
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from mcps.core.messages import (
     BisMeasurement,
     ControllerState,
     Message,
+    Mode,
     Modes,
     PatientState,
     PumpAnswer,
@@ -49,7 +51,7 @@ def case(room: str, rate0: float, n: int = 6) -> list[tuple[str, Message, int]]:
             source="monitor1", seq=t, stamp_ns=recv, t_s=float(t), step=t, bis=94.0 - t, signal_quality_pct=95.0,
             valid=t != 2), recv + 1000))
         out.append((keys.pump_status(room, "pump1"), pump_status(t, rate0 + t), recv + 2000))
-        mode = Modes.FALLBACK if t == 3 else Modes.CLOSED_LOOP
+        mode = cast(Mode, Modes.FALLBACK if t == 3 else Modes.CLOSED_LOOP)
         out.append((keys.controller_state(room, "controller1"), ControllerState(
             source="controller1", seq=t, stamp_ns=recv, t_s=float(t), step=t, algorithm="model-based", mode=mode,
             target_bis=50.0, requested_rate_mg_per_s=1.0, target_ce_ug_per_ml=3.0, model_ce_ug_per_ml=0.2 * t,

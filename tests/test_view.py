@@ -14,24 +14,16 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pytest
+from conftest import free_port, popen, wait_for
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from mcps.app.up import free_port
 from mcps.core import keys
 from mcps.core.messages import Alarm, BisMeasurement, encode
 from mcps.core.net import ZenohOptions, open_session
-from recorder.view import APP_ID, CASE, WALL, CaseClock
+from recorder.view import APP_ID, CASE, WALL
 
 MCPS = [sys.executable, "-m", "mcps"]
-
-
-def wait_for(cond, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +125,7 @@ def test_presence_follows_joins_and_leaves_on_case_time(session_mcap, converted)
     events = [d["kind"] for _, _, d in msgs["RecorderEvent"]
               if d["key"] == monitor_alive and d["kind"] in ("device-joined", "device-left")]
     assert events[0] == "device-joined" and events[-1] == "device-left"
-    t, v = scalars_by_case_time(ents["/presence/monitor1"])
+    t, v = scalars_by_case_time(ents["/presence/monitor/monitor1"])
     assert len(v) == len(events) + 1  # plus the closing row at the end of the recording
     assert list(v[:-1]) == [1.0 if e == "device-joined" else 0.0 for e in events]
     case_end = max(d["t_s"] for _, _, d in msgs["PatientState"])
@@ -167,31 +159,23 @@ def test_view_refuses_a_missing_or_non_mcap_file(tmp_path, content):
     assert not out.exists()
 
 
-def test_case_clock_interpolates_lockstep_and_extrapolates_at_wall_rate():
-    # a lockstep case: 100 s of case time in 1 s of wall time, starting 2 s after the origin
-    log_ns = np.array([2_000_000_000, 2_500_000_000, 3_000_000_000])
-    clock = CaseClock(log_ns, np.array([0.0, 50.0, 100.0]), 0)
-    np.testing.assert_allclose(clock([1_000_000_000, 2_250_000_000, 3_000_000_000, 4_000_000_000]),
-                               [-1.0, 25.0, 100.0, 101.0])
-
-
 def test_live_view_records_a_room_as_it_happens(tmp_path):
     port = free_port()
     room = "tv1"
     out = tmp_path / "live.rrd"
     err = tmp_path / "view-live.log"
     with open(err, "wb") as ef:
-        p = subprocess.Popen([*MCPS, "view-live", "--room", room, "--save", str(out), "--listen",
-                              f"tcp/127.0.0.1:{port}", "-v"], stdout=ef, stderr=subprocess.STDOUT,
-                             start_new_session=True)
+        p = popen([*MCPS, "view-live", "--room", room, "--save", str(out), "--listen",
+                   f"tcp/127.0.0.1:{port}", "-v"], stdout=ef, stderr=subprocess.STDOUT)
     session = None
     try:
         wait_for(lambda: "subscribed" in err.read_text(), 30, "view-live to subscribe")
         session = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)))
         bis_pub = session.declare_publisher(keys.bis(room, "m1"))
         alarm_pub = session.declare_publisher(keys.alarm(room, "monitor", "m1"))
-        wait_for(lambda: bis_pub.matching_status.matching and alarm_pub.matching_status.matching, 20,
-                 "view-live's subscriber to match")
+        # (zenoh's stub types matching_status as bool; it is a MatchingStatus)
+        wait_for(lambda: all(p.matching_status.matching for p in (bis_pub, alarm_pub)),  # type: ignore[attr-defined]
+                 20, "view-live's subscriber to match")
         token = session.liveliness().declare_token(keys.alive(room, "monitor", "m1"))
         for i in range(25):
             bis_pub.put(encode(BisMeasurement(source="m1", seq=i, stamp_ns=time.time_ns(), t_s=float(i), step=i,
@@ -214,7 +198,7 @@ def test_live_view_records_a_room_as_it_happens(tmp_path):
     assert rows(ents["/bis/invalid/m1"]) == 5
     _, v = scalars_by_case_time(ents["/bis/measured/m1"])
     assert list(v) == [90.0 - i for i in range(25)]
-    _, presence = scalars_by_case_time(ents["/presence/m1"])
+    _, presence = scalars_by_case_time(ents["/presence/monitor/m1"])
     assert list(presence) == [1.0, 0.0]
     assert column(ents["/events/alarms"], "TextLog:level") == [["ERROR"]]
     assert "electrode-off" in column(ents["/events/alarms"], "TextLog:text")[0][0]

@@ -1,34 +1,35 @@
-"""The `mcps` command line: one program, one subcommand per job."""
+"""The `mcps` command line: one program, one subcommand per job.
+
+The subcommands live in cli_net (devices, controller, operator, router, schemas), up (`mcps up`),
+cli_rec (recordings), cli_sim (in-process) and cli_view (Rerun); this module registers them. A project
+error (`McpsError`) ends any command with `error: <its message>` and exit code 2, as typer's own usage
+errors do; anything else is a bug and shows its traceback.
+"""
 from __future__ import annotations
 
 import os
-from typing import Optional
+from typing import Any, Optional
 
 import typer
+from typer.core import TyperGroup
 
-app = typer.Typer(no_args_is_help=True, add_completion=False,
+from mcps.app.cli_options import parse_cpus
+from mcps.core.errors import McpsError
+
+
+class McpsGroup(TyperGroup):
+    """The command group: a command that raises McpsError ends with its message and exit code 2."""
+
+    def invoke(self, ctx: Any) -> Any:  # typer's (vendored) click Context
+        try:
+            return super().invoke(ctx)
+        except McpsError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+
+
+app = typer.Typer(cls=McpsGroup, no_args_is_help=True, add_completion=False,
                   help="anesthesia-mcps: closed-loop propofol anaesthesia on Zenoh, recorded to MCAP, viewed in Rerun.")
-
-
-def parse_cpus(text: str) -> set[int]:
-    """'1', '0,2' or '0-3' -> a set of CPU numbers."""
-    cpus: set[int] = set()
-    bad = ValueError(f"CPU lists are numbers and ranges such as 1, 0,2 or 0-3, got {text!r}")
-    try:
-        for part in text.split(","):
-            lo, _, hi = part.strip().partition("-")
-            if int(hi or lo) < int(lo):
-                raise bad
-            cpus.update(range(int(lo), int(hi or lo) + 1))
-    except ValueError:
-        raise bad from None
-    if not cpus or min(cpus) < 0:
-        raise bad
-    available = os.sched_getaffinity(0)
-    if not cpus <= available:
-        raise ValueError(f"CPUs {sorted(cpus - available)} are not available here (this process may use "
-                         f"{','.join(map(str, sorted(available)))})")
-    return cpus
 
 
 def pin_process(cpus: set[int]) -> None:
@@ -53,8 +54,12 @@ def main(cpus: Optional[str] = typer.Option(
 
 
 def _register() -> None:
-    # Each module adds its subcommands to `app`.
-    from mcps.app import cli_net, cli_rec, cli_sim, cli_view  # noqa: F401
+    """Every subcommand: each module lists its own in COMMANDS (name -> function)."""
+    from mcps.app import cli_net, cli_rec, cli_sim, keys_cli, up
+    for module in (cli_net, up, cli_rec, cli_sim, keys_cli):
+        for name, command in module.COMMANDS.items():
+            app.command(name)(command)
+    from mcps.app import cli_view  # noqa: F401  (adds its commands to `app` itself)
 
 
 _register()

@@ -15,9 +15,11 @@ from rich.console import Console
 from rich.table import Table
 
 from controller.base import available
+from controller.node import ControllerNodeConfig
 from devices.monitor.model import disturbance_by_name
-from devices.patient.model import PatientBatch, PatientError, draw_population, patient_by_id
-from mcps.app.cli import app
+from devices.patient.model import DEFAULT_PATIENT_ID, PatientBatch, PatientError, draw_population, patient_by_id
+from devices.patient.node import DEFAULT_DURATION_S
+from devices.pump.model import DrugLibraryEntry
 from mcps.app.sim import CaseConfig, CaseResult, run_case
 from mcps.core.metrics import CaseMetrics
 
@@ -26,18 +28,18 @@ TIMESERIES_COLUMNS = ("t_s", "bis_true", "bis_measured", "bis_observed", "rate_m
                       "ce_ug_per_ml", "target_ce_ug_per_ml", "model_ce_ug_per_ml", "innovation_ug_per_ml")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SimulateConfig:
-    """What `mcps simulate` runs; checked when built."""
+    """What `mcps simulate` runs; checked when built. Defaults: the devices' and the controller's own."""
 
-    patient: str = "13"            # Table 1 id 1-13 or "all"
+    patient: str = str(DEFAULT_PATIENT_ID)  # Table 1 id 1-13 or "all"
     population: int = 0            # > 0: draw this many patients around the chosen one
     population_seed: int = 0
-    controller: str = "model-based"
+    controller: str = ControllerNodeConfig.algorithm
     noise_seed: int | None = None
     disturbance: str = "none"
-    duration_min: float = 20.0
-    max_rate_ml_per_h: float = 1200.0
+    duration_min: float = DEFAULT_DURATION_S / 60.0
+    max_rate_ml_per_h: float = DrugLibraryEntry.max_rate_ml_per_h
     target_bis: float = 50.0
     csv_dir: Path | None = None
 
@@ -129,22 +131,26 @@ def metrics_table(result: CaseResult, metrics: list[CaseMetrics], title: str) ->
     return table
 
 
-@app.command("simulate")
+_SIM = SimulateConfig()  # the defaults of every option below
+
+
 def simulate(
-    patient: str = typer.Option("13", help="Table 1 patient id (1-13) or 'all'."),
-    population: int = typer.Option(0, min=0, help="Draw N patients around --patient (log-normal PK/PD)."),
-    population_seed: int = typer.Option(0, help="Seed of the population draw."),
-    controller: str = typer.Option("model-based", help="model-based | pid | tci"),
-    noise_seed: int | None = typer.Option(None, help="BIS noise seed (std 3 BIS); none: noise-free."),
-    disturbance: str = typer.Option("none", help="none | step | struys"),
-    duration_min: float = typer.Option(20.0, help="Case length in minutes."),
-    max_rate_ml_per_h: float = typer.Option(1200.0, help="Pump limit in mL/h of 10 mg/mL propofol."),
-    target_bis: float = typer.Option(50.0, help="Target BIS."),
-    csv: Path | None = typer.Option(None, "--csv", help="Directory for metrics.csv and timeseries CSVs."),
+    patient: str = typer.Option(_SIM.patient, help="Table 1 patient id (1-13) or 'all'."),
+    population: int = typer.Option(_SIM.population, min=0, help="Draw N patients around --patient (log-normal PK/PD)."),
+    population_seed: int = typer.Option(_SIM.population_seed, help="Seed of the population draw."),
+    controller: str = typer.Option(_SIM.controller, help="model-based | pid | tci"),
+    noise_seed: int | None = typer.Option(_SIM.noise_seed, help="BIS noise seed (std 3 BIS); none: noise-free."),
+    disturbance: str = typer.Option(_SIM.disturbance, help="none | step | struys"),
+    duration_min: float = typer.Option(_SIM.duration_min, help="Case length in minutes."),
+    max_rate_ml_per_h: float = typer.Option(_SIM.max_rate_ml_per_h, help="Pump limit in mL/h of 10 mg/mL propofol."),
+    target_bis: float = typer.Option(_SIM.target_bis, help="Target BIS."),
+    csv: Path | None = typer.Option(_SIM.csv_dir, "--csv", help="Directory for metrics.csv and timeseries CSVs."),
 ) -> None:
     """Simulate closed-loop propofol anaesthesia in-process and print per-patient metrics."""
-    cfg = SimulateConfig(patient, population, population_seed, controller, noise_seed, disturbance,
-                         duration_min, max_rate_ml_per_h, target_bis, csv)
+    cfg = SimulateConfig(patient=patient, population=population, population_seed=population_seed,
+                         controller=controller, noise_seed=noise_seed, disturbance=disturbance,
+                         duration_min=duration_min, max_rate_ml_per_h=max_rate_ml_per_h, target_bis=target_bis,
+                         csv_dir=csv)
     result, metrics = simulate_main(cfg)
     title = (f"{controller}, patient {patient}" + (f" (population of {population})" if population else "")
              + f", {duration_min:g} min, noise {noise_seed if noise_seed is not None else 'off'}, "
@@ -155,7 +161,6 @@ def simulate(
         con.print(f"wrote {csv / 'metrics.csv'} and {len(result.patients)} timeseries CSVs")
 
 
-@app.command("figures")
 def figures(
     out: Path = typer.Option(..., "--out", help="Directory for the PNG files."),
     noise_seed: int = typer.Option(1, help="Noise seed of the noisy runs (Fig. 6, Fig. 10)."),
@@ -172,3 +177,6 @@ def figures(
                   f"minimum d = {dmin:.3g} at {tf:.3g} {c.unit}")
     for p in written:
         con.print(f"wrote {p}")
+
+
+COMMANDS = {"simulate": simulate, "figures": figures}

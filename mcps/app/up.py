@@ -13,7 +13,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Optional
@@ -22,11 +22,22 @@ import numpy as np
 import typer
 import zenoh
 
-from mcps.app.cli import app
+from controller.node import ControllerNodeConfig
+from devices.monitor.node import MonitorNodeConfig
+from devices.patient.model import DEFAULT_PATIENT_ID
+from devices.patient.node import DEFAULT_DURATION_S
+from devices.pump.node import PumpNodeConfig
+from mcps.app.cli_options import parse_cpus, zenoh_options
 from mcps.core import keys
+from mcps.core.errors import McpsError
 from mcps.core.messages import ControllerHistory, ControllerState, join_controller_history
 from mcps.core.net import ZenohOptions, open_session, replies
 from mcps.core.procs import popen_guarded
+from recorder.writer import RecorderConfig
+
+
+class CaseError(McpsError, RuntimeError):
+    """A case that could not run to its end (a process that did not come up or exited with an error)."""
 
 
 def free_port() -> int:
@@ -35,27 +46,28 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@dataclass
+@dataclass(frozen=True, kw_only=True)
 class CaseSpec:
-    room: str = "or1"
-    patient: int = 13
-    algorithm: str = "model-based"
-    duration_min: float = 20.0
+    """One whole case as `mcps up` runs it; the defaults are the devices' and the controller's own."""
+
+    room: str = keys.DEFAULT_ROOM
+    patient: int = DEFAULT_PATIENT_ID
+    algorithm: str = ControllerNodeConfig.algorithm
+    duration_min: float = DEFAULT_DURATION_S / 60.0
     clock: str = "sim"
     speed: float = 1.0
     noise_seed: Optional[int] = None
-    disturbance: str = "none"
+    disturbance: str = MonitorNodeConfig.disturbance
     out_dir: Path = Path("runs")
     record: bool = True
     rerun: bool = False
-    extra: dict = field(default_factory=dict)
     # where the processes run: "auto" puts the four loop processes on one CPU and the recorder and viewer
     # on the others (see loop_cpus); "none" leaves placement to the OS; else a CPU list for the loop
     cpus: str = "auto"
 
 
 LOOP = ("patient", "monitor", "pump", "controller")
-CONTROLLER_ID = "controller1"  # the controller this runner starts (and asks for progress and the series)
+CONTROLLER_ID = ControllerNodeConfig.dev_id  # the controller this runner starts (and asks for progress and the series)
 
 
 def loop_cpus(spec: CaseSpec) -> tuple[str | None, str | None]:
@@ -92,13 +104,17 @@ class Child:
 class CaseRunner:
     """Starts, watches and stops the processes of one case."""
 
-    def __init__(self, spec: CaseSpec, join: tuple[str, ...] = ()) -> None:
-        """`join`: endpoints of an existing network to join (several rooms on one network)."""
+    def __init__(self, spec: CaseSpec, join: tuple[str, ...] = (), net: ZenohOptions | None = None) -> None:
+        """`net`: this runner's own session (the hub), which also listens on a free loopback port that every
+        child connects to; `join`: endpoints of an existing network to join (several rooms on one network).
+        The children get the hub as their network, plus `net`'s `--cfg` entries."""
         self.spec = spec
         self.cpus = loop_cpus(spec)
         self.port = free_port()
-        self.hub = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{self.port}",), connect=tuple(join)))
-        self.net_args = ["--connect", f"tcp/127.0.0.1:{self.port}", "--listen", "tcp/127.0.0.1:0"]
+        net = net if net is not None else ZenohOptions()
+        hub = f"tcp/127.0.0.1:{self.port}"
+        self.hub = open_session(replace(net, listen=(*net.listen, hub), connect=(*net.connect, *join)))
+        self.child_net = ZenohOptions(connect=(hub,), listen=("tcp/127.0.0.1:0",), cfg=net.cfg)
         self.children: list[Child] = []
         self.alive: set[str] = set()
         self.cv = threading.Condition()
@@ -111,7 +127,7 @@ class CaseRunner:
         # for (measured: ~13 % of a lockstep step for the controller's state alone). Progress comes from a
         # query of the controller's latest state (at most every 0.1 s), and a case without a recording
         # gets its series from the controller's history, queried once when the patient has ended.
-        self.history = None  # ControllerHistory of the case, once fetched
+        self.history: ControllerHistory | None = None  # of the case, once fetched
         self._last_poll = 0.0
         self._subs = [
             self.hub.liveliness().declare_subscriber(keys.any_alive(spec.room), self._on_alive, history=True),
@@ -151,14 +167,14 @@ class CaseRunner:
                 self._check_children()
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise RuntimeError(f"{kind} {dev} did not come up within {timeout_s:.0f} s")
+                    raise CaseError(f"{kind} {dev} did not come up within {timeout_s:.0f} s")
                 self.cv.wait(min(left, 0.1))
 
     def _check_children(self) -> None:
         for c in self.children:
             rc = c.proc.poll()
             if rc is not None and rc != 0 and not self.ended.is_set():
-                raise RuntimeError(f"{c.name} exited with code {rc}; see {self.run_dir / (c.name + '.log')}")
+                raise CaseError(f"{c.name} exited with code {rc}; see {self.run_dir / (c.name + '.log')}")
 
     # -- processes ------------------------------------------------------------------------------
     def spawn(self, name: str, args: list[str]) -> Child:
@@ -166,7 +182,7 @@ class CaseRunner:
         logf = open(self.run_dir / f"{name}.log", "wb")
         cpus = self.cpus[0] if name in LOOP else self.cpus[1]
         cmd = [sys.executable, "-m", "mcps", *(["--cpus", cpus] if cpus else []), *args, "--room", self.spec.room,
-               *self.net_args]
+               *self.child_net.to_args()]
         if self.spec.record and name in LOOP:
             cmd.append("--await-recorder")
         # one thread for numpy's BLAS: its idle workers would only spin on the loop's CPU
@@ -182,7 +198,7 @@ class CaseRunner:
         clock = ["--clock", s.clock]
         if s.record:
             self.spawn("recorder", ["record", "--out", str(self.mcap_path), "--case-config", self.case_config_json()])
-            self.wait_alive("recorder", "recorder1")
+            self.wait_alive("recorder", RecorderConfig.dev_id)
         if s.rerun:
             self.spawn("viewer", ["view-live"])
         mon = ["monitor", *clock, "--noise-stream", str(s.patient), "--disturbance", s.disturbance]
@@ -191,7 +207,8 @@ class CaseRunner:
         self.spawn("monitor", mon)
         self.spawn("pump", ["pump", *clock, "--speed", str(s.speed)])
         self.spawn("controller", ["controller", *clock, "--algorithm", s.algorithm, "--id", CONTROLLER_ID])
-        for kind, dev in (("monitor", "monitor1"), ("pump", "pump1"), ("controller", CONTROLLER_ID)):
+        for kind, dev in (("monitor", MonitorNodeConfig.dev_id), ("pump", PumpNodeConfig.dev_id),
+                          ("controller", CONTROLLER_ID)):
             self.wait_alive(kind, dev)
         self.spawn("patient", ["patient", *clock, "--speed", str(s.speed), "--patient", str(s.patient),
                                "--duration-min", str(s.duration_min)])
@@ -211,10 +228,10 @@ class CaseRunner:
             if progress is not None:
                 progress(self.step, total)
             if deadline is not None and time.monotonic() > deadline:
-                raise RuntimeError("case did not finish in time")
+                raise CaseError("case did not finish in time")
             time.sleep(0.1)
         if patient.proc.returncode != 0:
-            raise RuntimeError(f"patient exited with code {patient.proc.returncode}")
+            raise CaseError(f"patient exited with code {patient.proc.returncode}")
         self.ended.set()  # the case is over: the others may now stop as they like
         if not self.spec.record:  # the series, from the controller, while it still runs
             until = time.monotonic() + 2.0
@@ -261,64 +278,70 @@ class CaseRunner:
                 return t, bis, rate
             except RecordingError:
                 return np.zeros(0), np.zeros(0), np.zeros(0)
-        bis: dict[int, float] = {}
-        rate: dict[int, float] = {}
+        bis_at: dict[int, float] = {}
+        rate_at: dict[int, float] = {}
         h = self.history
-        for t_s, step, b, d in zip(h.t_s, h.step, h.input_bis, h.input_delivered_mg_per_s) if h is not None else ():
-            k = case_step(step, t_s)
-            bis[k] = b
-            if k >= 1:
-                rate[k - 1] = d  # what the pump delivered over the period before k
-        steps = sorted(k for k in bis if k in rate)
-        return np.array(steps, dtype=float), np.array([bis[k] for k in steps]), np.array([rate[k] for k in steps])
+        if h is not None:
+            for t_s, step, b, d in zip(h.t_s, h.step, h.input_bis, h.input_delivered_mg_per_s):
+                k = case_step(step, t_s)
+                bis_at[k] = b
+                if k >= 1:
+                    rate_at[k - 1] = d  # what the pump delivered over the period before k
+        steps = sorted(k for k in bis_at if k in rate_at)
+        return (np.array(steps, dtype=float), np.array([bis_at[k] for k in steps]),
+                np.array([rate_at[k] for k in steps]))
 
 
-@app.command()
+_SPEC = CaseSpec()  # the defaults of the options below
+
+
+@zenoh_options
 def up(
-    patient: int = typer.Option(13, "--patient", help="Table 1 patient (1-13)."),
-    algorithm: str = typer.Option("model-based", "--algorithm", help="model-based, pid or tci."),
-    duration_min: float = typer.Option(20.0, "--duration-min"),
-    clock: str = typer.Option("sim", "--clock", help="sim (lockstep, as fast as possible) or wall."),
-    speed: float = typer.Option(1.0, "--speed", help="Wall-clock pacing factor."),
-    noise_seed: Optional[int] = typer.Option(None, "--noise-seed"),
-    disturbance: str = typer.Option("none", "--disturbance", help="none, step or struys."),
-    room: str = typer.Option("or1", "--room"),
-    out: Path = typer.Option(Path("runs"), "--out", help="Folder for the session's recording and logs."),
-    record: bool = typer.Option(True, "--record/--no-record"),
-    rerun_live: bool = typer.Option(False, "--rerun", help="Stream the case to a Rerun viewer while it runs."),
-    loop_cpus_opt: str = typer.Option("auto", "--loop-cpus", help="CPUs of patient, monitor, pump and controller: "
+    patient: int = typer.Option(_SPEC.patient, "--patient", help="Table 1 patient (1-13)."),
+    algorithm: str = typer.Option(_SPEC.algorithm, "--algorithm", help="model-based, pid or tci."),
+    duration_min: float = typer.Option(_SPEC.duration_min, "--duration-min"),
+    clock: str = typer.Option(_SPEC.clock, "--clock", help="sim (lockstep, as fast as possible) or wall."),
+    speed: float = typer.Option(_SPEC.speed, "--speed", help="Wall-clock pacing factor."),
+    noise_seed: Optional[int] = typer.Option(_SPEC.noise_seed, "--noise-seed"),
+    disturbance: str = typer.Option(_SPEC.disturbance, "--disturbance", help="none, step or struys."),
+    room: str = typer.Option(_SPEC.room, "--room"),
+    out: Path = typer.Option(_SPEC.out_dir, "--out", help="Folder for the session's recording and logs."),
+    record: bool = typer.Option(_SPEC.record, "--record/--no-record"),
+    rerun_live: bool = typer.Option(_SPEC.rerun, "--rerun", help="Stream the case to a Rerun viewer while it runs."),
+    loop_cpus_opt: str = typer.Option(_SPEC.cpus, "--loop-cpus", help="CPUs of patient, monitor, pump and controller: "
                                       "auto (one CPU, the recorder on the others), none (the OS decides) "
                                       "or a list such as 1 or 0-1."),
+    *, net: ZenohOptions,
 ) -> None:
-    """Run a whole case: patient, monitor, pump, controller and recorder as separate processes."""
+    """Run a whole case: patient, monitor, pump, controller and recorder as separate processes.
+
+    The Zenoh options are this process's own session (the hub every child connects to on loopback);
+    `--cfg` entries are handed to the children too."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from controller.base import available
-    from devices.monitor.model import MonitorError, disturbance_by_name
+    from devices.monitor.model import disturbance_by_name
+    from devices.patient.model import patient_by_id
     from mcps.app.report import metrics_table
     from mcps.core.metrics import case_metrics
 
     console = Console()
     if algorithm not in available():
         raise typer.BadParameter(f"unknown algorithm {algorithm!r}; available: {', '.join(available())}")
-    if not 1 <= patient <= 13:
-        raise typer.BadParameter("--patient must be 1-13")
+    patient_by_id(patient)
     if clock not in ("sim", "wall") or not speed > 0 or not duration_min > 0:
         raise typer.BadParameter("--clock sim|wall, --speed > 0, --duration-min > 0")
-    try:
-        disturbance_by_name(disturbance)
-    except MonitorError as e:
-        raise typer.BadParameter(str(e)) from None
+    disturbance_by_name(disturbance)
     if loop_cpus_opt not in ("auto", "none"):
-        from mcps.app.cli import parse_cpus
         try:
             parse_cpus(loop_cpus_opt)
         except ValueError as e:
             raise typer.BadParameter(str(e)) from None
-    spec = CaseSpec(room, patient, algorithm, duration_min, clock, speed, noise_seed, disturbance, out, record, rerun_live,
+    spec = CaseSpec(room=room, patient=patient, algorithm=algorithm, duration_min=duration_min, clock=clock, speed=speed,
+                    noise_seed=noise_seed, disturbance=disturbance, out_dir=out, record=record, rerun=rerun_live,
                     cpus=loop_cpus_opt)
-    runner = CaseRunner(spec)
+    runner = CaseRunner(spec, net=net)
     interrupted = False
     try:
         with Progress(TextColumn("[bold]case"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
@@ -329,10 +352,10 @@ def up(
     except KeyboardInterrupt:
         interrupted = True
         console.print("[yellow]interrupted: stopping every process[/yellow]")
-    except RuntimeError as e:
+    except CaseError as e:
         console.print(f"[red]error:[/red] {e}")
         runner.stop()
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     finally:
         codes = runner.stop()
     t, bis, rate = runner.series()
@@ -346,9 +369,12 @@ def up(
     console.print(f"processes stopped (exit codes {codes}); logs in {runner.run_dir}")
     if record:
         exe = Path(sys.executable).parent / "mcps"
-        prog = str(exe) if exe.exists() and os.path.relpath(exe).startswith("..") else (
+        name = str(exe) if exe.exists() and os.path.relpath(exe).startswith("..") else (
             os.path.relpath(exe) if exe.exists() else "mcps")
-        console.print(f"recording: {runner.mcap_path}\n  view it:  {prog} view {runner.mcap_path}\n"
-                      f"  inspect:  {prog} info {runner.mcap_path}")
+        console.print(f"recording: {runner.mcap_path}\n  view it:  {name} view {runner.mcap_path}\n"
+                      f"  inspect:  {name} info {runner.mcap_path}")
     if interrupted:
         raise typer.Exit(130)
+
+
+COMMANDS = {"up": up}

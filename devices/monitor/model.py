@@ -7,10 +7,11 @@ from typing import Protocol
 
 import numpy as np
 
+from mcps.core.errors import McpsError
 from mcps.core.jit import ufunc
 
 
-class MonitorError(ValueError):
+class MonitorError(McpsError, ValueError):
     """A monitor configuration that cannot be used."""
 
 

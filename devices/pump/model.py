@@ -18,7 +18,7 @@ class PumpError(McpsError, ValueError):
     """A pump configuration that cannot be used."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class DrugLibraryEntry:
     """Hard limits of one drug (propofol 10 mg/mL by default).
 

@@ -65,7 +65,7 @@ PRIORITY: dict[str, Priority] = {
 }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SafetyConfig:
     """Lease, watchdog and lease-passing times in case seconds; rates in mL/h.
 

@@ -2,21 +2,23 @@
 from __future__ import annotations
 
 import time
+from typing import Any, cast
 
 import zenoh
 
 from mcps.core import keys
-from mcps.core.messages import FaultInjection, OperatorCommand, encode
+from mcps.core.errors import McpsError
+from mcps.core.messages import FaultInjection, Message, OperatorCommand, encode
 from mcps.core.net import ZenohOptions, open_session
 
 ACTIONS = ("set-target-bis", "set-target-ce", "bolus", "pause", "resume", "switch-algorithm", "ack-alarm", "fault")
 
 
-class OperatorError(ValueError):
-    pass
+class OperatorError(McpsError, ValueError):
+    """An operator command that cannot be sent: unknown action, bad arguments, or nobody to receive it."""
 
 
-def build(action: str, args: list[str], dev_id: str) -> tuple[str, object]:
+def build(action: str, args: list[str], dev_id: str) -> tuple[str, Message]:
     """(signal kind, message) for an action and its arguments; OperatorError on bad input."""
     now = time.time_ns()
     if action not in ACTIONS:
@@ -26,7 +28,8 @@ def build(action: str, args: list[str], dev_id: str) -> tuple[str, object]:
             raise OperatorError("usage: mcps cmd fault KIND/ID FAULT on|off (e.g. monitor/monitor1 electrode-off on)")
         if args[1] not in ("electrode-off", "artefact", "occlusion", "syringe-empty"):
             raise OperatorError(f"unknown fault {args[1]!r}")
-        return args[0], FaultInjection(source=dev_id, seq=0, stamp_ns=now, fault=args[1], active=args[2] == "on")
+        return args[0], FaultInjection(source=dev_id, seq=0, stamp_ns=now, fault=cast(Any, args[1]),
+                                       active=args[2] == "on")  # fault and action: checked against their lists above
     fields: dict = {}
     if action in ("set-target-bis", "set-target-ce", "bolus"):
         if len(args) != 1:
@@ -49,7 +52,7 @@ def build(action: str, args: list[str], dev_id: str) -> tuple[str, object]:
             raise OperatorError("ack-alarm needs an alarm id")
         fields["alarm_id"] = args[0]
     # one message per invocation: a publisher of its own, numbered from 0 like every publisher
-    return "operator", OperatorCommand(source=dev_id, seq=0, stamp_ns=now, action=action, **fields)
+    return "operator", OperatorCommand(source=dev_id, seq=0, stamp_ns=now, action=cast(Any, action), **fields)
 
 
 def send(action: str, args: list[str], room: str, dev_id: str, net: ZenohOptions) -> None:

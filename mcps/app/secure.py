@@ -30,10 +30,12 @@ import json
 import os
 import secrets
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 from mcps.core import keys
+from mcps.core.errors import McpsError
 
 AUTH_MODES = ("mtls", "usrpwd", "mtls+usrpwd")
 
@@ -46,16 +48,15 @@ ROLE_PUTS: dict[str, tuple[str, ...]] = {
     "operator": ("command",),
     "recorder": (),
 }
-# Queryables a role declares on its own key space (and answers: reply)
-ROLE_QUERYABLES: dict[str, tuple[str, ...]] = {
-    "pump": ("info", "history"),
-}
+# Queryables a role declares on its own key space (and answers: reply): the code's own list, which the nodes
+# declare from (Node.serve refuses anything else), so the access control allows exactly what they serve
+ROLE_QUERYABLES: dict[str, tuple[str, ...]] = keys.QUERYABLES
 RECEIVE_MESSAGES = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"]
 EGRESS_MESSAGES = ["put", "delete", "reply", "query", "declare_subscriber", "declare_queryable",
                    "liveliness_token", "declare_liveliness_subscriber"]
 
 
-class SecureConfigError(ValueError):
+class SecureConfigError(McpsError, ValueError):
     """An identity or option the secured deployment cannot use."""
 
 
@@ -118,7 +119,7 @@ def acl_for(identities: list[Identity], auth: str) -> dict:
     if len(set(names)) != len(names):
         raise SecureConfigError("identity names must be unique")
     for ident in identities:
-        subj = {"id": ident.name}
+        subj: dict[str, object] = {"id": ident.name}
         if "mtls" in auth:
             subj["cert_common_names"] = [ident.name]
         if "usrpwd" in auth:
@@ -133,7 +134,7 @@ def acl_for(identities: list[Identity], auth: str) -> dict:
                               "messages": ["put"], "key_exprs": puts})
         own_rules.append({"id": f"{ident.name}/presence", "permission": "allow", "flows": ["ingress"],
                           "messages": ["liveliness_token"], "key_exprs": [ident.own("alive", r) for r in ident.rooms]})
-        queryables = ("info",) + tuple(q for q in ROLE_QUERYABLES.get(ident.role, ()) if q != "info")
+        queryables = ROLE_QUERYABLES[ident.role]
         own_rules.append({"id": f"{ident.name}/queryable", "permission": "allow", "flows": ["ingress"],
                           "messages": ["declare_queryable"],
                           "key_exprs": [ident.own(q, r) for r in ident.rooms for q in queryables]})
@@ -213,7 +214,7 @@ def render(identities: list[Identity], auth: str = "mtls+usrpwd", certs: Path | 
     return out
 
 
-def write(out_dir: Path | str, rendered: dict[str, dict | str], header: str = "") -> list[Path]:
+def write(out_dir: Path | str, rendered: Mapping[str, dict | str], header: str = "") -> list[Path]:
     """Write rendered configs (JSON is valid JSON5); files holding secrets are made owner-only."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -251,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SecureConfigError("give at least one --identity")
         rendered = render(idents, a.auth, a.certs, a.router_listen, a.router_connect,
                           a.password_file or str(Path(a.out) / "passwords.txt"))
-    except (SecureConfigError, keys.InvalidKey) as e:
+    except McpsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if a.placeholder_passwords:

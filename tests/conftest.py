@@ -158,10 +158,14 @@ class Inbox:
         self._sub.undeclare()
 
 
-def wait_alive(session: Any, key_expr: str, n: int = 1, timeout_s: float = 60.0) -> None:
-    """Wait until `n` liveliness tokens match `key_expr` (a device declares its token once it is ready)."""
-    wait_for(lambda: sum(r.ok is not None for r in session.liveliness().get(key_expr, timeout=1.0)) >= n,
-             what=f"{n} token(s) on {key_expr}", timeout_s=timeout_s)
+def wait_alive(session: Any, key_expr: str, n: int = 1, timeout_s: float = 60.0,
+               proc: subprocess.Popen | None = None) -> None:
+    """Wait until `n` liveliness tokens match `key_expr` (a device declares its token once it is ready);
+    with `proc`, fail at once if that process exits first."""
+    def ready() -> bool:
+        assert proc is None or proc.poll() is None, f"process {proc.args!r} exited with {proc.returncode}"
+        return sum(r.ok is not None for r in session.liveliness().get(key_expr, timeout=1.0)) >= n
+    wait_for(ready, what=f"{n} token(s) on {key_expr}", timeout_s=timeout_s)
 
 
 def _sigterm_to_interrupt(signum: int, frame: object) -> None:  # noqa: ARG001

@@ -42,7 +42,7 @@ def test_patient_re_sends_its_step_unchanged_and_steps_only_on_the_pumps_status(
 
     def expect(step: int) -> dict[str, Any]:
         x = ref.x[0]
-        return dict(t_s=float(step), step=step, cp_ug_per_ml=float(max(x[0], 0.0)), ce_ug_per_ml=float(max(x[3], 0.0)),
+        return dict(source="patient1", t_s=float(step), step=step, cp_ug_per_ml=float(max(x[0], 0.0)), ce_ug_per_ml=float(max(x[3], 0.0)),
                     bis_true=float(ref.bis()[0]), simulation_truth=True, end_of_case=step >= 3)
 
     # waiting for the pump, the patient re-sends step 0 every 0.2 s: the same state each time
@@ -88,7 +88,7 @@ def test_monitor_answers_a_re_sent_state_with_the_same_measurement(procs, hub):
 
     def expect(step: int, bis_true: float) -> dict[str, Any]:
         r = ref.measure(bis_true, float(step))
-        return dict(t_s=float(step), step=step, bis=r.bis, signal_quality_pct=r.signal_quality_pct, valid=r.valid)
+        return dict(source="monitor1", t_s=float(step), step=step, bis=r.bis, signal_quality_pct=r.signal_quality_pct, valid=r.valid)
 
     state(0, 90.0)
     m0 = bis.wait(lambda m: m.step == 0, what="the measurement of step 0")

@@ -19,6 +19,7 @@ from devices.pump.safety import CommandGate, SafetyConfig, Watchdog
 from mcps.core import keys
 from mcps.core.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, history_chunks
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
+from mcps.core.signing import Verifier
 
 log = logging.getLogger("mcps.pump")
 
@@ -41,6 +42,7 @@ class PumpNodeConfig:
     speed: float = 1.0
     net: ZenohOptions = field(default_factory=ZenohOptions)
     await_recorder: bool = False
+    trusted_keys_dir: str = ""  # signed mode: <controller_id>.pub files of the controllers it obeys
 
 
 class PumpNode:
@@ -52,8 +54,9 @@ class PumpNode:
                             f"maximum {cfg.drug.max_rate_ml_per_h} mL/h")
         self.cfg = cfg
         self.core = PumpCore(cfg.drug, 1, cfg.syringe_ml)
-        self.gate = CommandGate(cfg.drug, cfg.safety)
-        self.watchdog = Watchdog(cfg.safety)
+        self.gate = CommandGate(cfg.drug, cfg.safety,
+                                Verifier.load_dir(cfg.trusted_keys_dir) if cfg.trusted_keys_dir else None)
+        self.watchdog = Watchdog(cfg.safety, alarms=self.gate.alarms)  # one latch: published on change only
         self.k = 0
         self.t0 = time.monotonic()
         self.last_status: dict | None = None
@@ -103,12 +106,13 @@ class PumpNode:
         dev = keys.parse(key)[2]
         (self.alive_controllers.add if alive else self.alive_controllers.discard)(dev)
         if alive:
-            self.gate.last_seq.pop(dev, None)  # a new incarnation numbers its commands from 0 again
+            self.gate.new_incarnation(dev)  # a new incarnation numbers its commands from 0 again
         self.holder_present = (not self.gate.lease_holder) or self.gate.lease_holder in self.alive_controllers
         if not alive and dev == self.gate.lease_holder and self.cfg.clock == "wall":
             log.warning("lease holder %s disappeared", dev)
             self._supervise()
-            self.gate.expire()  # its token is gone: a standby may take the lease at once
+            self.gate.expire(self.now_s())  # its token is gone: its standby may take the lease at once
+            self._publish_alarms()
 
     def _on_fault(self, key: str, f: FaultInjection) -> None:
         if f.fault == "occlusion":
@@ -124,18 +128,14 @@ class PumpNode:
                 self.node.publish(self.status_key, PumpStatus, **self.last_status)
             return
         age = (time.time_ns() - cmd.stamp_ns) / 1e9  # negative: stamped in the future (refused beyond 1 s)
-        dec = self.gate.check(controller=cmd.controller_id, seq=cmd.seq, action=cmd.action,
-                              rate_ml_per_h=cmd.rate_ml_per_h, bolus_ml=cmd.bolus_ml,
-                              age_s=0.0 if self.cfg.clock == "sim" else age, ttl_s=cmd.ttl_s, now_s=now,
-                              step_ok=self.cfg.clock != "sim" or cmd.step == self.k,
-                              pending_bolus_ml=float(self.core.bolus_remaining_ml[0]))
+        dec = self.gate.check_command(cmd, age_s=0.0 if self.cfg.clock == "sim" else age, now_s=now,
+                                      step_ok=self.cfg.clock != "sim" or cmd.step == self.k,
+                                      pending_bolus_ml=float(self.core.bolus_remaining_ml[0]))
         if dec.accepted:
             self.supervised = self.supervised or cmd.action != "release"
             self.last_valid_s = now
             self.holder_present = True
-            if self.watchdog.state != "running":
-                self._alarm("controller-silent", "lease holder back: supervision restored", False)
-            self.watchdog.state = "running"
+            self.watchdog.restore(now)  # only the lease holder's commands are accepted
             if cmd.action == "rate":
                 self.core.set_rate(np.array([cmd.rate_ml_per_h]))
             elif cmd.action == "bolus":
@@ -151,19 +151,28 @@ class PumpNode:
             self.held_rate = float(self.core.rate_ml_per_h[0])
         else:
             log.warning("refused command %d from %s: %s", cmd.seq, cmd.controller_id, dec.reason)
-            if dec.alarm:
-                self._alarm(dec.alarm, f"refused command from {cmd.controller_id}: {dec.reason}", True, transient=True)
         applied = float(self.core.rate_ml_per_h[0])
         # lockstep: the controlling controller's command for this step advances the pump one step
         # (an unleased pump steps for whoever asked, so a refused first command does not stall it);
         # the status goes out first: it is what the patient waits for
         if self.cfg.clock == "sim" and cmd.step == self.k and self.gate.lease_holder in (cmd.controller_id, ""):
             self._deliver()
+        self._publish_alarms()  # latched: a flood of refused commands raises one alarm
         self.node.publish(self.answer_key, PumpAnswer, command_source=cmd.controller_id, command_seq=cmd.seq,
                           t_s=now, step=cmd.step if self.cfg.clock == "sim" else -1, accepted=dec.accepted,
                           applied_rate_ml_per_h=applied, reason=dec.reason)
 
     # -- delivery -------------------------------------------------------------------------------
+    def _publish_alarms(self) -> None:
+        """Publish what the gate's and watchdog's latch raised, escalated or cleared since the last call."""
+        for c in self.gate.alarms.drain():
+            self.node.raise_alarm(f"{self.cfg.dev_id}.{c.condition}", c.priority, c.condition,
+                                  c.text if c.count == 1 else f"{c.text} ({c.count} occurrences)", c.t_s, c.active)
+
+    def active_conditions(self) -> set[str]:
+        """The device's own alarm conditions and the gate's and watchdog's latched ones."""
+        return self.active_alarms | set(self.gate.alarms.active)
+
     def _alarm(self, condition: str, text: str, active: bool, transient: bool = False) -> None:
         if active and not transient and condition in self.active_alarms:
             return
@@ -178,32 +187,32 @@ class PumpNode:
         now = self.now_s()
         if self.supervised and self.gate.lease_holder and now - self.gate.lease_renewed_s > self.cfg.safety.lease_s:
             pass  # the lease expires by time inside the gate
-        state = self.watchdog.update(now, self.last_valid_s, self.holder_present, self.supervised)
-        if state == "safe-hold" and "controller-silent" not in self.active_alarms:
-            self._alarm("controller-silent", f"lease holder {self.gate.lease_holder or '?'} silent: holding "
-                        f"{self.held_rate:.1f} mL/h for at most {self.cfg.safety.hold_s:.0f} s", True)
+        before = self.watchdog.state
+        state = self.watchdog.update(now, self.last_valid_s, self.holder_present, self.supervised,
+                                     holder=self.gate.lease_holder)
+        if state == "safe-hold" and before != "safe-hold":  # the watchdog raised controller-silent (high)
             self.core.bolus_remaining_ml[:] = 0.0
             self.core.set_rate(np.array([min(self.held_rate, self.cfg.drug.max_rate_ml_per_h)]))
         elif (state == "fallback" and not self.gate.dose_limited
               and self.core.rate_ml_per_h[0] != self.cfg.safety.fallback_rate_ml_per_h):
             log.warning("watchdog: fallback rate %.1f mL/h", self.cfg.safety.fallback_rate_ml_per_h)
             self.core.set_rate(np.array([self.cfg.safety.fallback_rate_ml_per_h]))
-            self.gate.expire()  # the silent controller loses the lease; a standby may take over
+            self.gate.expire(now)  # the silent controller loses the lease; its standby may take over
+        self._publish_alarms()
 
     def _deliver(self) -> None:
         now = self.now_s()
         mg = float(self.core.step(self.cfg.dt_s)[0])
         rate = mg / self.cfg.dt_s
         self.history.append(rate)
-        if not self.gate.record_delivery(now, mg):
+        if not self.gate.record_delivery(now, mg):  # latches dose-limit (high) until the hour has room
             self.core.set_rate(np.array([0.0]))
             self.core.bolus_remaining_ml[:] = 0.0
-            self._alarm("dose-limit", "maximum dose per hour reached: infusion stopped", True)
         if self.core.syringe_empty[0]:
             self._alarm("syringe-empty", "syringe empty", True)
         if self.watchdog.state in ("safe-hold", "fallback"):
             state = self.watchdog.state
-        elif self.active_alarms & {"occlusion", "syringe-empty", "dose-limit"}:
+        elif self.active_conditions() & {"occlusion", "syringe-empty", "dose-limit"}:
             state = "alarm"
         else:
             state = "infusing" if rate > 0 else "idle"
@@ -213,10 +222,11 @@ class PumpNode:
             infused_ml=float(self.core.infused_ml[0]), infused_mg=float(self.core.infused_mg[0]),
             remaining_ml=float(max(self.core.remaining_ml[0], 0.0)),
             bolus_remaining_ml=float(self.core.bolus_remaining_ml[0]),
-            lease_holder=self.gate.lease_holder if self.gate.lease_valid(now) else "", alarms=sorted(self.active_alarms))
+            lease_holder=self.gate.lease_holder if self.gate.lease_valid(now) else "", alarms=sorted(self.active_conditions()))
         self.k += 1
         # lockstep: put at once, the patient waits on it (wall clock: after the tick, not under the node lock)
         self.node.publish(self.status_key, PumpStatus, now=self.cfg.clock == "sim", **self.last_status)
+        self._publish_alarms()  # after the status the loop waits on
 
     def tick(self) -> float:
         if self.cfg.clock == "sim":

@@ -26,12 +26,13 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import msgspec
 import msgspec.inspect as mi
 import pytest
 import zenoh
-from conftest import free_port, wait_for
+from conftest import free_port, popen, wait_for
 from hypothesis import HealthCheck, Phase, assume, given, note, settings
 from hypothesis import strategies as st
 
@@ -81,7 +82,7 @@ def fuzz_settings(n: int, shrink: bool = True) -> settings:
 # Strategies derived from the messages' own type information (msgspec.inspect), so every field of
 # every type is covered and a new field is fuzzed without touching this file.
 # ----------------------------------------------------------------------------------------------
-INFO = {t: mi.type_info(t) for t in MESSAGE_TYPES}
+INFO: dict[type, Any] = {t: mi.type_info(t) for t in MESSAGE_TYPES}  # StructType each
 TAGS = {t: schema_name(t) for t in MESSAGE_TYPES}
 ALL_FIELDS = sorted({f.name for t in MESSAGE_TYPES for f in INFO[t].fields})
 UNBOUNDED_INT = 1 << 66  # beyond uint64 on purpose: unbounded int fields accept big ints
@@ -413,7 +414,8 @@ def test_history_travels_in_chunks_under_the_payload_limit():
     assert len(chunks) == 9 and [c.first_step for c in chunks] == list(range(0, 18_000, HISTORY_CHUNK_STEPS))
     wire = [encode(c) for c in chunks]
     assert max(len(w) for w in wire) < MAX_PAYLOAD_BYTES
-    back = [try_decode(w, DeliveryHistory, "h") for w in wire]
+    back = [m for w in wire if isinstance(m := try_decode(w, DeliveryHistory, "h"), DeliveryHistory)]
+    assert len(back) == len(wire)
     joined = join_history(list(reversed(back)))  # replies may arrive in any order
     assert joined is not None and joined.delivered_mg_per_s == rates and joined.first_step == 0
     assert join_history(back[:3] + back[4:]) is None  # a missing chunk: no history rather than a wrong one
@@ -425,7 +427,8 @@ def test_history_travels_in_chunks_under_the_payload_limit():
     cchunks = controller_history_chunks("controller1", rows, (1, 2), 5)
     cwire = [encode(c) for c in cchunks]
     assert len(cwire) == 3 and max(len(w) for w in cwire) < MAX_PAYLOAD_BYTES
-    cback = [try_decode(w, ControllerHistory, "h") for w in cwire]
+    cback = [m for w in cwire if isinstance(m := try_decode(w, ControllerHistory, "h"), ControllerHistory)]
+    assert len(cback) == len(cwire)
     cj = join_controller_history(list(reversed(cback)))
     assert cj is not None and list(zip(cj.t_s, cj.step, cj.input_bis, cj.input_delivered_mg_per_s)) == rows
     assert join_controller_history(cback[:-1]) is None and join_controller_history(cback[1:]) is None
@@ -513,7 +516,7 @@ SUBSCRIPTIONS = {
                    keys.any_of(ROOM2, "pump", "status"), keys.any_of(ROOM2, "pump", "answer"),
                    keys.operator_command(ROOM2, "*"), keys.any_of(ROOM2, "controller", "state")],
 }
-TARGETS = [  # concrete keys covering every subscription above, with the type carried there
+TARGETS: list[tuple[str, type[Message]]] = [  # concrete keys covering every subscription above, with the type carried there
     (keys.pump_command(ROOM2, "pump1"), PumpCommand), (keys.fault(ROOM2, "pump", "pump1"), FaultInjection),
     (keys.fault(ROOM2, "monitor", "monitor1"), FaultInjection), (keys.patient_state(ROOM2, "patient1"), PatientState),
     (keys.pump_status(ROOM2, "pump1"), PumpStatus), (keys.bis(ROOM2, "monitor1"), BisMeasurement),
@@ -541,7 +544,7 @@ def device_cores(zenoh_pair):
     from devices.patient.node import PatientNode, PatientNodeConfig
     from devices.pump.node import PumpNode, PumpNodeConfig
     net, _, attacker = zenoh_pair
-    made = {}
+    made: dict[str, Any] = {}
     try:  # clock "sim" and no run(): nothing ticks, the only inputs are ours
         made["pump"] = PumpNode(PumpNodeConfig(room=ROOM2, clock="sim", net=net))
         made["monitor"] = MonitorNode(MonitorNodeConfig(room=ROOM2, clock="sim", net=net))
@@ -644,7 +647,7 @@ class RecorderHarness:
         def counting(key: str, data: bytes, recv_ns: int) -> None:  # drain() looks _handle_msg up per call
             handle(key, data, recv_ns)
             self.handled[(key, data)] += 1
-        self.rec._handle_msg = counting
+        self.rec._handle_msg = counting  # type: ignore[method-assign]
 
     def type_of(self, key: str):
         from mcps.core.keys import message_type_name
@@ -691,7 +694,7 @@ def _check_recording(h: RecorderHarness, complete: bool) -> None:
                       if m.encoding == "application/octet-stream" and m.channel_metadata.get("valid") == "false")
     missing = h.invalid_sent - invalid
     assert not missing, f"hostile payloads not kept on an invalid channel: {list(missing)[:3]}"
-    events = Counter()
+    events: Counter[str] = Counter()
     for m in rec.of_type("RecorderEvent"):
         ev = json.loads(m.data)
         if ev["kind"] == "invalid-message" and ev["source"] == h.rec.cfg.dev_id:
@@ -739,7 +742,7 @@ def test_recorder_records_valid_messages_at_their_bounds(recorder, zenoh_pair, b
     h = recorder
     by_name = {t.__name__: t for t in MESSAGE_TYPES}
     items = []
-    for i, msg in enumerate(batch):
+    for msg in batch:
         name = type(msg).__name__
         key = next((k for k, t in _REC_TYPE.items() if t is not None and t.__name__ == name), None)
         key = key or {"Alarm": keys.alarm(ROOM3, "pump", "pump1"), "DeviceInfo": keys.device_config(ROOM3, "pump", "p1"),
@@ -895,8 +898,8 @@ def test_cli_info_and_audit_of_damaged_files_exit_cleanly(real_recording, tmp_pa
     plan = [("info", n) for n in ("original", "truncated-half", "flipped", "summary-garbled", "random", "directory")]
     plan += [("audit", n) for n in ("original", "flipped")]
     for cmd, name in plan:  # in parallel: each CLI start takes most of a second
-        runs[(cmd, name)] = subprocess.Popen([sys.executable, "-m", "mcps", cmd, str(files[name])],
-                                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        runs[(cmd, name)] = popen([sys.executable, "-m", "mcps", cmd, str(files[name])],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for path in files.values():  # in process meanwhile: every fixed corruption through load, info, audit, replay
         _read_everything(path)
     failures = []

@@ -90,7 +90,7 @@ def test_case_without_recording_gets_whole_histories_over_zenoh(tmp_path):
     steps = int(minutes * 60)
     assert r.history is not None and r.history.step == list(range(steps + 1))
     assert r.history.last_stamp_ns > r.history.first_stamp_ns > 0
-    assert len(pump.delivered_mg_per_s) >= steps
+    assert pump is not None and len(pump.delivered_mg_per_s) >= steps
     ref = run_case(CaseConfig(patient_ids=(13,), duration_s=minutes * 60))
     t, bis, rate = r.series()
     assert len(t) == steps

@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 from mcps.app.audit import audit
 from mcps.app.up import CaseRunner, CaseSpec
 from mcps.core import keys
-from mcps.core.messages import BisMeasurement, PumpAnswer
+from mcps.core.messages import BisMeasurement, PumpAnswer, RecorderEvent
 from mcps.core.net import ZenohOptions
 from recorder.reading import RecordingError, load, rewrite
 from recorder.replay import ReplayOptions, replay
@@ -39,11 +39,12 @@ def test_whole_case_recorded_without_gaps_and_every_message_valid(lockstep_recor
     with open(lockstep_recording, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        validators, seqs = {}, {}
+        validators: dict[int, jsonschema.Draft202012Validator] = {}
+        seqs: dict[str, list[int]] = {}
         for schema, channel, msg in reader.iter_messages():
             if channel.message_encoding != "json":
                 continue
-            assert schema.encoding == "jsonschema"
+            assert schema is not None and schema.encoding == "jsonschema"
             v = validators.get(schema.id)
             if v is None:
                 v = validators[schema.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
@@ -51,13 +52,14 @@ def test_whole_case_recorded_without_gaps_and_every_message_valid(lockstep_recor
             v.validate(payload)  # raises on any message that does not match its channel's schema
             assert msg.publish_time == payload["stamp_ns"] and msg.sequence == payload["seq"] & 0xFFFFFFFF
             seqs.setdefault(channel.topic, []).append(payload["seq"])
+    assert summary is not None and summary.statistics is not None
     assert summary.statistics.message_count > 6 * 300
     for topic, s in seqs.items():
         assert sorted(s) == list(range(len(s))), f"{topic}: sequence numbers not complete"
     rec = load(lockstep_recording)
-    events = [json.loads(m.data) for m in rec.of_type("RecorderEvent")]
-    assert not [e for e in events if e["kind"] == "gap"]
-    joined = {keys.parse(e["key"])[1] for e in events if e["kind"] == "device-joined"}
+    events = [d.msg for d in rec.typed(RecorderEvent)]
+    assert not [e for e in events if e.kind == "gap"]
+    joined = {keys.parse(e.key)[1] for e in events if e.kind == "device-joined"}
     assert {"patient", "monitor", "pump", "controller", "recorder"} <= joined
     assert rec.meta("session")["room"] == "or1" and rec.meta("case")["patient"] == "13"
     assert any(n.startswith("config/") and d.get("detail.algorithm") == "model-based" for n, d in rec.metadata)
@@ -136,7 +138,9 @@ def test_recorder_killed_keeps_everything_older_than_one_second(procs, hub, tmp_
     p = subprocess.run([sys.executable, "-m", "mcps", "recover", str(victim), "-o", str(fixed)], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     with open(fixed, "rb") as f:
-        assert make_reader(f).get_summary().statistics.message_count == len(got.messages)
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == len(got.messages)
 
 
 def test_replay_into_another_room_keeps_payloads_order_and_timing(procs, hub, tmp_path):
@@ -216,3 +220,56 @@ def test_split_by_size_writes_a_series_of_complete_files(tmp_path):
         assert part.meta("case")["patient"] == "13"
         seqs += [m.sequence for m in part.messages]
     assert seqs == list(range(n))
+
+
+def test_typed_reading_skips_what_does_not_validate_and_info_and_replay_leave_it_out(tmp_path):
+    """A payload on a valid channel that no longer validates (a damaged or altered file) is skipped by
+    Recording.typed, listed by invalid(), counted by info and never replayed."""
+    from mcps.core.messages import Alarm, encode
+    from recorder.info import summarise
+    from recorder.replay import _selected
+    from recorder.writer import McapSession, RecorderConfig
+    s = McapSession(RecorderConfig(out=tmp_path / "s.mcap"))
+    key = keys.bis("or1", "monitor1")
+    for i in range(5):
+        data = encode(BisMeasurement(source="monitor1", seq=i, stamp_ns=i + 1, t_s=float(i), step=i, bis=60.0 - i,
+                                     signal_quality_pct=95.0, valid=True))
+        if i == 3:
+            data = data.replace(b'"bis":57.0', b'"bis":300.0')  # out of range: not a BIS
+        s.write(key, "BisMeasurement", True, data, 1000 + i, i + 1, i)
+    s.write(keys.alarm("or1", "monitor", "monitor1"), "Alarm", True, encode(Alarm(
+        source="monitor1", seq=0, stamp_ns=9, t_s=4.0, alarm_id="a1", priority="high", condition="electrode-off",
+        text="check electrodes")), 1005, 9, 0)
+    s.write(keys.recorder_event("or1", "recorder1"), "RecorderEvent", True, encode(RecorderEvent(
+        source="recorder1", seq=0, stamp_ns=10, kind="gap", key=key, detail="2 missing", missing_from_seq=5,
+        missing_count=2)), 1006, 10, 0)
+    s.finish()
+    rec = load(s.paths[0])
+    typed = rec.typed(BisMeasurement)
+    assert [d.msg.bis for d in typed] == [60.0, 59.0, 58.0, 56.0]
+    assert all(isinstance(d.msg, BisMeasurement) and d.rec.topic == key for d in typed)
+    assert [m.sequence for m in rec.invalid()] == [3]
+    summary = summarise(rec)
+    assert summary.undecodable == 1 and summary.invalid == 0
+    assert [(a.priority, a.condition) for a in summary.alarms] == [("high", "electrode-off")]
+    assert [(g.key, g.missing) for g in summary.gaps] == [(key, 2)]
+    sent = _selected(rec, ReplayOptions(room="replay1"))
+    assert len(sent) == 6 and b'"bis":300.0' not in b"".join(data for _, _, data in sent)
+    assert {k for _, k, _ in sent} == {keys.bis("replay1", "monitor1"), keys.alarm("replay1", "monitor", "monitor1"),
+                                       keys.recorder_event("replay1", "recorder1")}
+
+
+def test_replay_announces_a_recorded_device_as_the_device_info_it_gave():
+    from mcps.core.messages import DeviceInfo, schema_versions
+    from recorder.replay import _device_info
+    from recorder.writer import device_metadata
+    info = DeviceInfo(source="pump1", seq=3, stamp_ns=5, kind="pump", room="or1", software_version="1.0", clock="sim",
+                      dt_s=1.0, schema_versions=schema_versions(), drug="propofol", concentration_mg_per_ml=10.0,
+                      max_rate_ml_per_h=1200.0, max_bolus_ml=20.0, detail={"library": "adult"})
+    got = _device_info(device_metadata(info), "replay1")
+    assert got is not None
+    assert (got.room, got.kind, got.source, got.detail, got.max_rate_ml_per_h, got.schema_versions) == \
+        ("replay1", "pump", "pump1", {"library": "adult"}, 1200.0, info.schema_versions)
+    broken = device_metadata(info) | {"kind": "toaster"}
+    assert _device_info(broken, "replay1") is None
+    assert _device_info({k: v for k, v in device_metadata(info).items() if k != "dt_s"}, "replay1") is None

@@ -228,13 +228,17 @@ class ControllerNode:
                                          bis=b.bis, signal_quality_pct=0.0, valid=False), self.last_delivered)
 
     def _on_peer_state(self, key: str, st: ControllerState) -> None:
-        """Standing by: track the active controller's internal state, so a takeover is bumpless. A state of
-        another schema or version is refused (logged, rate-limited) and not imported."""
+        """Standing by: track the active controller's internal state and BIS target, so a takeover is bumpless.
+        A state of another schema or version is refused (logged, rate-limited) and not imported."""
         ctrl = self.ctrl
         if ctrl is None or st.internal_state is None or not self.lease.tracks(st.source, st.algorithm, self.algorithm):
             return
         try:
             ctrl.import_state(ctrl.decode_state(st.state_schema, st.internal_state))
+            if st.target_bis is not None and ctrl.target_bis is not None and st.target_bis != ctrl.target_bis:
+                ctrl.set_target_bis(st.target_bis)  # the operator's target of the active one, for the takeover
+                self.params["target_bis"] = st.target_bis
+                self._publish_parameters()
         except ControllerError as e:
             now = time.monotonic()
             if now - self._mismatch_logged_s >= STATE_MISMATCH_LOG_EVERY_S:

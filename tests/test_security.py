@@ -21,12 +21,22 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import free_port, wait_for
+from conftest import free_port, popen, wait_for
 
 from mcps.app import secure
 from mcps.core import keys
-from mcps.core.messages import BisMeasurement, OperatorCommand, PumpAnswer, PumpCommand, RecorderEvent, decode, encode
-from mcps.core.net import NetError, ZenohOptions, open_session
+from mcps.core.messages import (
+    BisMeasurement,
+    ControllerHistory,
+    ControllerState,
+    OperatorCommand,
+    PumpAnswer,
+    PumpCommand,
+    RecorderEvent,
+    decode,
+    encode,
+)
+from mcps.core.net import NetError, ZenohOptions, open_session, replies
 
 pytestmark = pytest.mark.security
 
@@ -180,6 +190,11 @@ def test_rendered_configs_are_valid_and_deny_by_default(tmp_path, pki):
     assert "mcps/*/pump/*/command" in puts["controller1/put"]
     assert not any("command" in k for k in puts["monitor1/put"] + puts["pump1/put"])
     assert "rec1/put" not in puts  # the recorder publishes nothing
+    queryables = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["messages"] == ["declare_queryable"]}
+    assert set(queryables["controller1/queryable"]) == {f"mcps/*/controller/controller1/{q}"
+                                                         for q in ("info", "history", "state")}
+    assert set(queryables["pump1/queryable"]) == {"mcps/*/pump/pump1/info", "mcps/*/pump/pump1/history"}
+    assert queryables["monitor1/queryable"] == ["mcps/*/monitor/monitor1/info"]
     assert oct((tmp_path / "passwords.txt").stat().st_mode & 0o777) == "0o600"
     with pytest.raises(secure.SecureConfigError):
         secure.Identity.parse("nurse:n1")
@@ -316,9 +331,9 @@ def test_operator_commands_only_on_operator_keys(net):
 # -- a real pump process in secured mode ----------------------------------------------------------------------
 def start(net: Secured, name: str, *args: str) -> subprocess.Popen:
     log = open(net.tmp / f"{name}.log", "ab")
-    return subprocess.Popen([sys.executable, "-m", "mcps", *args, "--mode", "client", "--config", str(net.config(name))],
-                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
-                            cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return popen([sys.executable, "-m", "mcps", *args, "--mode", "client", "--config", str(net.config(name))],
+                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT,
+                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
 def stop(p: subprocess.Popen) -> None:
@@ -329,7 +344,7 @@ def stop(p: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
-            raise AssertionError("process did not stop on SIGINT")
+            raise AssertionError("process did not stop on SIGINT") from None
 
 
 def alive(session: zenoh.Session, key: str) -> bool:
@@ -388,10 +403,10 @@ def test_whole_case_runs_in_secured_mode(tmp_path, pki):
     procs: dict[str, subprocess.Popen] = {}
     def run(name: str, *args: str, mode: str = "client") -> None:
         log = open(tmp_path / f"{name}.log", "ab")
-        procs[name] = subprocess.Popen(
+        procs[name] = popen(
             [sys.executable, "-m", "mcps", *args, *(["--mode", mode] if mode else []), "--config",
              str(net.config(name) if name != "router" else net.cfg / "router.json5")],
-            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True, cwd=ROOT,
+            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=ROOT,
             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     wall = ["--clock", "wall", "--room", ROOM]
     try:
@@ -419,6 +434,11 @@ def test_whole_case_runs_in_secured_mode(tmp_path, pki):
         for name in ("controller1", "pump1", "monitor1", "patient1"):
             assert alive(viewer, keys.alive(ROOM, name.rstrip("0123456789"), name)), name
         assert alive(viewer, keys.alive(ROOM, "recorder", "rec1"))
+        # the controller's own queryables answer through the router (its latest state, its history)
+        for key, msg_type in ((keys.controller_state(ROOM, "controller1"), ControllerState),
+                              (keys.controller_history(ROOM, "controller1"), ControllerHistory)):
+            wait_for(lambda key=key, msg_type=msg_type: list(replies(viewer, key, msg_type, 2.0)), 20,
+                     f"an answer on {key} through the secured router")
     finally:
         for name in ["controller1", "pump1", "monitor1", "patient1", "rec1", "router"]:
             if name in procs:

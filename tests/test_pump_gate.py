@@ -308,7 +308,7 @@ def test_bad_safety_configuration_raises_a_pump_error():
     for bad in (dict(takeover_grace_s=-1.0), dict(alarm_clear_s=0.0), dict(standby_controllers=["c2"]),
                 dict(standby_controllers=("",)), dict(lease_s=0.0)):
         with pytest.raises(PumpError):
-            SafetyConfig(**bad)  # type: ignore[arg-type]
+            SafetyConfig(**bad)
 
 
 def test_unsigned_gate_keeps_the_old_checks():

@@ -31,6 +31,13 @@ KEY2 = SigningKey.generate("controller2")
 VERIFIER = Verifier({"controller1": KEY1.public, "controller2": KEY2.public})
 
 
+def received(c: PumpCommand) -> PumpCommand:
+    """`c` as the pump gets it: encoded, sent, decoded and validated."""
+    msg = decode(encode(c), PumpCommand)
+    assert isinstance(msg, PumpCommand)
+    return msg
+
+
 def command(**over) -> PumpCommand:
     fields: dict = dict(source="controller1", seq=7, stamp_ns=1_700_000_000_000_000_000, controller_id="controller1",
                         t_s=12.5, step=-1, action="rate", rate_ml_per_h=123.456, bolus_ml=0.0, ttl_s=5.0)
@@ -41,9 +48,9 @@ def command(**over) -> PumpCommand:
 def test_round_trip_over_the_wire_verifies():
     signed = KEY1.sign(command())
     assert signed.signature and VERIFIER.verify(signed) is None
-    received = decode(encode(signed), PumpCommand)  # what the pump acts on: re-encoded, the same bytes
-    assert VERIFIER.verify(received) is None
-    assert canonical_bytes(received) == canonical_bytes(command())
+    got = received(signed)  # what the pump acts on: re-encoded, the same bytes
+    assert VERIFIER.verify(got) is None
+    assert canonical_bytes(got) == canonical_bytes(command())
 
 
 def test_signature_is_not_part_of_what_it_signs():
@@ -72,7 +79,7 @@ def test_tampering_with_any_field_is_refused(name):
        new_rate=st.floats(0.0, 100000.0))
 def test_property_a_changed_rate_never_verifies(seq, rate, stamp, new_rate):
     signed = KEY1.sign(command(seq=seq, rate_ml_per_h=rate, stamp_ns=stamp))
-    assert VERIFIER.verify(decode(encode(signed), PumpCommand)) is None
+    assert VERIFIER.verify(received(signed)) is None
     forged = msgspec.structs.replace(signed, rate_ml_per_h=new_rate)
     assert (VERIFIER.verify(forged) is None) == (new_rate == rate)
 

@@ -70,6 +70,19 @@ def test_data_keys_map_to_their_message_types():
     assert keys.with_room(keys.bis("or1", "m"), "replay1") == "mcps/replay1/monitor/m/bis"
 
 
+def test_queryable_keys_come_from_the_one_table():
+    assert set(keys.QUERYABLES) == set(keys.KINDS)
+    assert all(names[0] == "info" for names in keys.QUERYABLES.values())  # every process answers who it is
+    assert keys.pump_history("or1", "p") == keys.queryable("or1", "pump", "p", "history") == "mcps/or1/pump/p/history"
+    assert keys.controller_history("or1", "c") == "mcps/or1/controller/c/history"
+    assert keys.queryable("or1", "controller", "c", "state") == keys.controller_state("or1", "c")
+    assert keys.info("or1", "*", "*") == "mcps/or1/*/*/info"  # a wildcard kind is for asking, not serving
+    with pytest.raises(keys.InvalidKey, match="a monitor serves no 'history' queryable"):
+        keys.queryable("or1", "monitor", "m", "history")
+    with pytest.raises(keys.InvalidKey, match="unknown device kind"):
+        keys.queryable("or1", "toaster", "t", "info")
+
+
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "p\n", "x" * 65, "ü"])
 def test_invalid_segments_are_refused(bad):
     with pytest.raises(keys.InvalidKey):

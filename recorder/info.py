@@ -68,7 +68,7 @@ def summarise(rec: Recording) -> Summary:
     t1 = rec.messages[-1].log_time if rec.messages else 0
     dur = (t1 - t0) / 1e9
     counts = collections.Counter((m.topic, m.channel_metadata.get("type", ""), m.encoding) for m in rec.messages)
-    channels = [(topic + ("  [invalid]" if enc != "json" else ""), typ, n, n / dur if dur > 0 else 0.0)
+    channels = [(topic + ("  (refused: raw bytes)" if enc != "json" else ""), typ, n, n / dur if dur > 0 else 0.0)
                 for (topic, typ, enc), n in sorted(counts.items())]
     gaps, presence = [], []
     invalid = 0

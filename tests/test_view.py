@@ -141,8 +141,8 @@ def test_blueprint_is_in_the_file(converted):
     assert [b.application_id for b in blueprints] == [APP_ID]
     text = " ".join(str(col.to_pylist()) for c in rd.stream(store=blueprints[0]) for col in c.to_record_batch().columns
                     if not (pa.types.is_timestamp(col.type) or pa.types.is_duration(col.type)))
-    for name in ("BIS (band 40-60)", "Infusion rate (mL/h)", "Cumulative dose (mg)", "Alarms and events",
-                 "Device presence (1 = alive)"):
+    for name in ("BIS (band 40-60)", "Infusion rate (mL/h)", "Cumulative dose (mg)",
+                 "Alarms, controller modes, refusals, operator", "Devices and recorder", "Device presence (1 = alive)"):
         assert name in text, name
 
 
@@ -196,8 +196,8 @@ def test_live_view_records_a_room_as_it_happens(tmp_path):
     ents = temporal(out)
     assert rows(ents["/bis/measured/m1"]) == 25
     assert rows(ents["/bis/invalid/m1"]) == 5
-    _, v = scalars_by_case_time(ents["/bis/measured/m1"])
-    assert list(v) == [90.0 - i for i in range(25)]
+    _, v = scalars_by_case_time(ents["/bis/measured/m1"])  # invalid samples are gaps in the line
+    np.testing.assert_array_equal(v, [90.0 - i if i % 5 else np.nan for i in range(25)])
     _, presence = scalars_by_case_time(ents["/presence/monitor/m1"])
     assert list(presence) == [1.0, 0.0]
     assert column(ents["/events/alarms"], "TextLog:level") == [["ERROR"]]

@@ -2,6 +2,7 @@
 converter and the live view agreeing on the same messages (real MCAP files for the converter)."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import cast
 
@@ -136,7 +137,7 @@ def test_converter_and_live_view_log_the_same_rows_for_the_same_messages(tmp_pat
             assert by_case_time(offline, ent)[:-1] == by_case_time(online, ent), ent
         else:
             np.testing.assert_array_equal(np.sort(offline.scalars[ent].case_s), np.sort(online.scalars[ent].case_s), ent)
-            assert by_case_time(offline, ent) == by_case_time(online, ent), ent
+            np.testing.assert_array_equal(by_case_time(offline, ent), by_case_time(online, ent), ent)  # NaN == NaN
     assert offline.styles == online.styles
     for ent in ("events/alarms", "events/pumps", "events/controller", "events/recorder"):
         assert sorted(zip(offline.texts[ent].text, offline.texts[ent].level)) == \
@@ -151,8 +152,9 @@ def test_a_recording_of_one_room_names_devices_by_id(tmp_path):
 
 def test_invalid_bis_refusals_alarms_and_mode_changes_are_shown():
     b = live(case("or1", 100.0), [], several_rooms=False)
-    assert by_case_time(b, "bis/measured/monitor1") == [94.0 - t for t in range(6)]
-    assert by_case_time(b, "bis/invalid/monitor1") == [92.0]  # only sample 2
+    measured = by_case_time(b, "bis/measured/monitor1")  # every sample a row; the invalid one a gap (NaN)
+    assert math.isnan(measured[2]) and measured[:2] + measured[3:] == [94.0, 93.0, 91.0, 90.0, 89.0]
+    assert by_case_time(b, "bis/invalid/monitor1") == [92.0]  # only sample 2, at the value the monitor reported
     assert b.styles["bis/invalid/monitor1"].points
     ctl = b.texts["events/controller"]
     assert ctl.text == ["controller1 mode: closed-loop (model-based)", "controller1 mode: fallback (model-based)",

@@ -60,7 +60,7 @@ def info(file: Path = typer.Argument(..., help="MCAP recording.")) -> None:
     c.print(f"gaps: {len(s.gaps)}" + "".join(f"\n  {g.t_s:.1f} s {g.key}: {g.detail}" for g in s.gaps))
     c.print(f"invalid messages: {s.invalid} refused by the recorder, {s.undecodable} undecodable in the file")
     c.print(f"alarms: {len(s.alarms)}" + "".join(
-        f"\n  {a.t_s:.1f} s [{a.priority}] {a.source} {a.condition}: {a.text}"
+        f"\n  {a.t_s:.1f} s \\[{a.priority}] {a.source} {a.condition}: {a.text}"  # \\[: a bracket, not rich markup
         f"{'' if a.active else ' (cleared)'}" for a in s.alarms[:50]))
     c.print("devices: " + ", ".join(f"{k} ({d.get('detail.algorithm') or d.get('drug') or d.get('detail.patient') or ''})"
                                      for k, d in sorted(s.devices.items())))

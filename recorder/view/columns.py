@@ -218,10 +218,13 @@ def patient_columns(b: Batch, ch: Channel[PatientState], ctx: Context) -> None:
 
 
 def bis_columns(b: Batch, ch: Channel[BisMeasurement], ctx: Context) -> None:
-    """The measured BIS, and its invalid samples (electrode-off, artefact) again as red crosses."""
+    """The measured BIS, with a gap (NaN) where a sample is invalid (electrode-off, artefact): those are
+    red crosses at the value the monitor reported, never part of the line."""
     case = _series(b, ch, ctx)
     bad = np.fromiter((not m.valid for m in ch.msgs), bool, len(ch.msgs))
     if bad.any():
+        measured = b.scalars[entity_path(layout.BIS_MEASURED, ch.device, ctx.several_rooms)]
+        measured.values[len(measured.values) - len(bad):][bad] = math.nan
         ent = entity_path(layout.BIS_INVALID, ch.device, ctx.several_rooms)
         bis = np.fromiter((m.bis for m in ch.msgs), np.float64, len(ch.msgs))
         b.add_scalars(ent, case[bad], ch.wall_ns[bad], bis[bad])
@@ -326,7 +329,9 @@ def presence_columns(b: Batch, changes: Sequence[PresenceChange], ctx: Context, 
         b.add_scalars(ent, ctx.clock(wall_a), wall_a, np.asarray(vals))
         lane = ctx.presence_lanes.setdefault(ent, len(ctx.presence_lanes))
         d = rows[0].device
-        b.styles[ent] = Style(f"{d.kind} {ctx.label(d)}", _PALETTE[lane % len(_PALETTE)], 2.0, step=True)
+        # the first device's line widest, each next one narrower on top: every device stays visible
+        b.styles[ent] = Style(f"{d.kind} {ctx.label(d)}", _PALETTE[lane % len(_PALETTE)],
+                              max(1.0, 10.0 - 2.0 * lane), step=True)
 
 
 def band_columns(b: Batch) -> None:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import rerun.blueprint as rrb
+import rerun.blueprint.encodings as rrbe
 
 from mcps.core import keys
 
@@ -107,9 +108,20 @@ def _plot(origin: str, name: str, y_range: tuple[float, float] | None = None, le
         plot_legend=rrb.PlotLegend(corner=legend) if legend else None)
 
 
+def _log(name: str, contents: str | list[str]) -> rrb.TextLogView:
+    """A text log of the case: case time, level and text (the entity path says nothing a reader needs)."""
+    kinds = rrbe.TextLogColumnKind
+    return rrb.TextLogView(
+        origin="/events", contents=contents, name=name,
+        columns=rrb.TextLogColumns(
+            timeline_columns=[rrbe.TimelineColumn(CASE)],
+            text_log_columns=[rrbe.TextLogColumn(kinds.LogLevel), rrbe.TextLogColumn(kinds.Body),
+                              rrbe.TextLogColumn(kinds.EntityPath, visible=False)]))
+
+
 def blueprint() -> rrb.Blueprint:
     """The anaesthesia timeline: BIS on top, drug delivery, concentrations, then events and presence,
-    all on one linked case-time axis."""
+    all on one linked case-time axis; alarms and mode changes apart from the devices' comings and goings."""
     return rrb.Blueprint(
         rrb.Vertical(
             _plot("/bis", "BIS (band 40-60)", (0.0, 100.0), legend="RightTop"),
@@ -120,9 +132,11 @@ def blueprint() -> rrb.Blueprint:
             ),
             _plot("/concentration", "Concentrations (ug/mL): Cp, Ce, controller", legend="RightTop"),
             rrb.Horizontal(
-                rrb.TextLogView(origin="/events", name="Alarms and events"),
+                _log("Alarms, controller modes, refusals, operator",
+                     [f"+ /{e}" for e in (ALARMS, CONTROLLER_EVENTS, PUMP_EVENTS, OPERATOR_EVENTS)]),
+                _log("Devices and recorder", f"+ /{RECORDER_EVENTS}"),
                 _plot(f"/{PRESENCE}", "Device presence (1 = alive)", (-0.1, 1.1), legend="RightBottom"),
-                column_shares=[3, 2],
+                column_shares=[5, 3, 3],
             ),
             row_shares=[3, 2, 3, 2],
         ),

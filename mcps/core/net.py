@@ -2,8 +2,9 @@
 
 Default (embedded): peers on loopback, multicast scouting off, no router. A process started with no
 endpoints listens on tcp/127.0.0.1:7447 if it is free, else on a free port while connecting to 7447;
-Zenoh's gossip then meshes the peers directly. `--connect/--listen/--mode/--config` follow zenoh's
-own examples for deployments across hosts.
+Zenoh's gossip then meshes the peers directly. `--connect/--listen/--mode/--config` and
+`--cfg KEY:VALUE` follow zenoh's own examples for deployments across hosts (`ZenohOptions`; the
+command line's one option group is `mcps.app.cli_options.zenoh_options`).
 """
 from __future__ import annotations
 

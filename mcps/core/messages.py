@@ -110,6 +110,9 @@ class PumpCommand(Message, tag=_tag("PumpCommand")):
     rate_ml_per_h: RateMlH = 0.0
     bolus_ml: Volume = 0.0
     ttl_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="refused if older than this")] = 5.0
+    signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
+        "Ed25519 signature (base64) of this command encoded with an empty signature, by the key of "
+        "controller_id (mcps.core.signing); empty: unsigned"))] = ""
 
 
 class PumpAnswer(Message, tag=_tag("PumpAnswer")):
@@ -133,9 +136,6 @@ class PumpStatus(Message, tag=_tag("PumpStatus")):
     rate_ml_per_h: RateMlH
     delivered_mg_per_s: RateMgS
     infused_ml: Volume
-    signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
-        "Ed25519 signature (base64) of this command encoded with an empty signature, by the key of "
-        "controller_id (mcps.core.signing); empty: unsigned"))] = ""
     infused_mg: Dose
     remaining_ml: Volume
     bolus_remaining_ml: Volume
@@ -179,6 +179,9 @@ class Alarm(Message, tag=_tag("Alarm")):
     text: Text
     active: bool = True
     acknowledged: bool = False
+    count: Annotated[int, Meta(ge=0, le=1 << 62, description=(
+        "occurrences of the condition while active (alarms are latched: published when raised, "
+        "escalated or cleared, not at every occurrence)"))] = 1
 
 
 class OperatorCommand(Message, tag=_tag("OperatorCommand")):
@@ -205,9 +208,6 @@ HISTORY_CHUNK_STEPS = 2000
 class DeliveryHistory(Message, tag=_tag("DeliveryHistory")):
     """The pump's delivered infusion, one average rate per step from `first_step` (answers history queries,
     in chunks of at most 2000 steps), so a restarted patient or a controller taking over can rebuild its
-    count: Annotated[int, Meta(ge=0, le=1 << 62, description=(
-        "occurrences of the condition while active (alarms are latched: published when raised, "
-        "escalated or cleared, not at every occurrence)"))] = 1
     drug state."""
 
     dt_s: Annotated[float, Meta(gt=0.0, le=3600.0)]

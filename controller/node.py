@@ -49,7 +49,7 @@ from mcps.core.messages import (
     PumpStatus,
     controller_history_chunks,
 )
-from mcps.core.net import Node, ZenohOptions
+from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
 
 log = logging.getLogger("mcps.controller")
@@ -66,7 +66,7 @@ class ControllerNodeConfig:
     room: str = keys.DEFAULT_ROOM
     dev_id: str = "controller1"
     clock: str = "wall"
-    dt_s: float = 1.0
+    dt_s: float = DEFAULT_DT_S
     drug: str = "propofol"
     ttl_s: float = 5.0
     net: ZenohOptions = field(default_factory=ZenohOptions)

@@ -10,7 +10,8 @@ import pytest
 import zenoh
 
 from mcps.core import keys
-from mcps.core.messages import MESSAGE_TYPES, BisMeasurement, PumpCommand, decode, encode, schema_name
+from mcps.core.messages import (MESSAGE_TYPES, BisMeasurement, ControllerState, PumpCommand, decode, encode, schema_name,
+                                schema_versions)
 from mcps.core.schema_files import check_files
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,7 +36,8 @@ def test_schema_files_validate_what_the_code_encodes_and_refuse_what_it_refuses(
 def test_every_message_carries_its_schema_name_and_version():
     for t in MESSAGE_TYPES:
         name = schema_name(t)
-        assert name == f"mcps.{t.__name__}/1"
+        assert name == f"mcps.{t.__name__}/{schema_versions()[t.__name__]}"
+        assert schema_versions()[t.__name__] == (2 if t is ControllerState else 1)
         assert json.loads((ROOT / "schemas" / f"{t.__name__}.json").read_text())["$id"] == name
 
 

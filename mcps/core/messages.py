@@ -12,6 +12,8 @@ from typing import Annotated, Any, Final, Literal, Union, get_args
 import msgspec
 from msgspec import Meta
 
+from mcps.core.errors import McpsError
+
 SCHEMA_VERSION = 1
 
 Bis = Annotated[float, Meta(ge=0.0, le=100.0, description="Bispectral index, 0 (isoelectric) to 100 (awake)")]
@@ -58,8 +60,9 @@ class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field
     stamp_ns: StampNs
 
 
-def _tag(name: str) -> str:
-    return f"mcps.{name}/{SCHEMA_VERSION}"
+def _tag(name: str, version: int = SCHEMA_VERSION) -> str:
+    """`mcps.<Name>/<version>`: each message type carries its own schema version."""
+    return f"mcps.{name}/{version}"
 
 
 class DeviceInfo(Message, tag=_tag("DeviceInfo")):
@@ -143,7 +146,7 @@ class PumpStatus(Message, tag=_tag("PumpStatus")):
     alarms: list[Annotated[str, Meta(max_length=64)]]
 
 
-class ControllerState(Message, tag=_tag("ControllerState")):
+class ControllerState(Message, tag=_tag("ControllerState", 2)):  # v2: typed mode, state as a tagged object
     """The controller's internal signals at one sample (seed Fig. 8) and the inputs it acted on
     (the BIS sample and the delivered infusion), so `mcps audit` can re-run it exactly."""
 
@@ -258,7 +261,7 @@ AnyMessage = Union[DeviceInfo, PatientState, BisMeasurement, PumpCommand, PumpAn
                    RecorderEvent]
 
 
-class MessageError(ValueError):
+class MessageError(McpsError, ValueError):
     """A payload that is not a valid message of the expected type."""
 
     def __init__(self, key: str, reason: str) -> None:
@@ -376,4 +379,4 @@ def json_schema(t: type[Message]) -> dict:
 
 
 def schema_versions() -> dict[str, int]:
-    return {t.__name__: SCHEMA_VERSION for t in MESSAGE_TYPES}
+    return {t.__name__: int(schema_name(t).rsplit("/", 1)[1]) for t in MESSAGE_TYPES}

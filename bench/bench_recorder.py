@@ -105,7 +105,7 @@ def run_alt_recorder(alt: str, port: int, out: str, compression: str) -> None:
     mod = importlib.util.module_from_spec(spec)
     sys.modules["writer_alt"] = mod  # dataclasses look their module up
     spec.loader.exec_module(mod)
-    mod.main(mod.RecorderConfig(Path(out), ROOM, compression=compression,
+    mod.main(mod.RecorderConfig(Path(out), room=ROOM, compression=compression,
                                 net=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",))))
 
 
@@ -219,7 +219,7 @@ def read_back(path: Path, pubs: int) -> dict:
     seqs: dict[str, list[int]] = {k: [] for k in want}
     log_min, log_max, gaps, invalid = None, None, 0, 0
     with open(path, "rb") as f:
-        for schema, channel, msg in make_reader(f).iter_messages():
+        for _schema, channel, msg in make_reader(f).iter_messages():
             t = channel.topic
             if t in want and channel.message_encoding == "json":
                 seqs[t].append(msg.sequence)
@@ -340,7 +340,6 @@ def main() -> None:
             case.send(warm)
             wait_idle(case.rec.pid)
             rss_warm = rss_kb(case.rec.pid)
-            peak = rss_warm
             t_go, _ = case.send(per)
             t_drained = wait_idle(case.rec.pid)
             rss_end = rss_kb(case.rec.pid)

@@ -11,7 +11,7 @@ import numpy as np
 
 from controller.base import ControllerSetup, Observation, create
 from devices.monitor.model import BandLimitedNoise, disturbance_by_name, measured_bis, noise_rng
-from devices.patient.model import PatientBatch, PatientTraits, patient_by_id
+from devices.patient.model import DEFAULT_PATIENT_ID, PatientBatch, PatientTraits, patient_by_id
 from devices.pump.model import DrugLibraryEntry, PumpCore, mg_per_s_to_ml_per_h
 from mcps.core.metrics import CaseMetrics, case_metrics
 
@@ -20,7 +20,7 @@ from mcps.core.metrics import CaseMetrics, case_metrics
 class CaseConfig:
     """One simulated case (or a batch of cases sharing a controller and a schedule)."""
 
-    patient_ids: tuple[int, ...] = (13,)
+    patient_ids: tuple[int, ...] = (DEFAULT_PATIENT_ID,)
     controller: str = "model-based"
     controller_params: dict = field(default_factory=dict)
     duration_s: float = 1200.0

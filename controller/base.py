@@ -279,13 +279,11 @@ def register(name: str) -> Callable[[C], C]:
 
 
 def available() -> list[str]:
-    _load_builtins()
     return sorted(_REGISTRY)
 
 
 def create(name: str, setup: ControllerSetup, **params: Any) -> Controller:
     """Build the controller registered under `name` (model-based, pid, tci, or a plug-in's)."""
-    _load_builtins()
     try:
         cls = _REGISTRY[name]
     except KeyError:
@@ -324,7 +322,3 @@ def load_plugin(plugin: str) -> None:
             importlib.import_module(plugin)
     except (ImportError, OSError) as e:
         raise PluginError(plugin, str(e)) from None
-
-
-def _load_builtins() -> None:
-    from controller import model_based, pid, tci  # noqa: F401  (registration side effect)

@@ -49,7 +49,7 @@ class Stack:
             "recorder": ["record", "--out", str(self.mcap)],
             "monitor": ["monitor", "--clock", "wall", "--await-recorder"],
             "pump": ["pump", "--clock", "wall", "--speed", SPEED, "--watchdog-s", str(WATCHDOG_S), "--hold-s", str(HOLD_S),
-                     "--lease-s", "5", "--await-recorder"],
+                     "--lease-s", "5", "--standby-controller", "controller2", "--await-recorder"],
             "controller": ["controller", "--clock", "wall", "--await-recorder"],
             "patient": ["patient", "--clock", "wall", "--speed", SPEED, "--duration-min", "600", "--await-recorder"],
         }

@@ -55,11 +55,10 @@ def main(cpus: Optional[str] = typer.Option(
 
 def _register() -> None:
     """Every subcommand: each module lists its own in COMMANDS (name -> function)."""
-    from mcps.app import cli_net, cli_rec, cli_sim, keys_cli, up
-    for module in (cli_net, up, cli_rec, cli_sim, keys_cli):
+    from mcps.app import cli_net, cli_rec, cli_sim, cli_view, keys_cli, up
+    for module in (cli_net, up, cli_rec, cli_sim, cli_view, keys_cli):
         for name, command in module.COMMANDS.items():
             app.command(name)(command)
-    from mcps.app import cli_view  # noqa: F401  (adds its commands to `app` itself)
 
 
 _register()

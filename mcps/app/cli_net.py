@@ -91,6 +91,13 @@ def pump(
     watchdog_s: float = typer.Option(SafetyConfig.watchdog_s, "--watchdog-s"),
     hold_s: float = typer.Option(SafetyConfig.hold_s, "--hold-s"),
     fallback: float = typer.Option(SafetyConfig.fallback_rate_ml_per_h, "--fallback-ml-per-h"),
+    keys_dir: Optional[str] = typer.Option(None, "--keys", help="Directory of trusted controllers' public keys "
+                                           "(<id>.pub, made by `mcps keygen`): only commands signed by one are "
+                                           "accepted. Without it the pump runs unsigned (open mode)."),
+    standby: Optional[list[str]] = typer.Option(None, "--standby-controller", help="A designated standby: may take "
+                                                "the lease at once when its holder dies (repeatable)."),
+    grace_s: float = typer.Option(SafetyConfig.takeover_grace_s, "--takeover-grace-s", help="Seconds after the "
+                                  "holder's death before any other controller may take the lease (high alarm)."),
     verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt, *, net: ZenohOptions,
 ) -> None:
     """Run the infusion pump device (propofol 10 mg/mL by default)."""
@@ -99,9 +106,10 @@ def pump(
     check_clock(clock, speed)
     drug = DrugLibraryEntry(concentration_mg_per_ml=concentration, max_rate_ml_per_h=max_rate, max_bolus_ml=max_bolus,
                             max_dose_mg_per_h=max_dose)
-    safety = SafetyConfig(lease_s=lease_s, watchdog_s=watchdog_s, hold_s=hold_s, fallback_rate_ml_per_h=fallback)
+    safety = SafetyConfig(lease_s=lease_s, watchdog_s=watchdog_s, hold_s=hold_s, fallback_rate_ml_per_h=fallback,
+                          standby_controllers=tuple(standby or ()), takeover_grace_s=grace_s)
     main(PumpNodeConfig(room=room, dev_id=dev_id, drug=drug, safety=safety, syringe_ml=syringe, dt_s=dt, clock=clock,
-                        speed=speed, net=net, await_recorder=await_recorder))
+                        speed=speed, net=net, await_recorder=await_recorder, trusted_keys_dir=keys_dir or ""))
 
 
 @zenoh_options

@@ -6,13 +6,11 @@ from typing import Optional
 
 import typer
 
-from mcps.app.cli import app
 from mcps.app.cli_options import VerboseOpt, fail, setup_logging, zenoh_options
 from mcps.core.net import NetError, ZenohOptions
 from recorder.reading import RecordingError
 
 
-@app.command()
 def view(
     file: Path = typer.Argument(..., help="MCAP recording."),
     save: Optional[Path] = typer.Option(None, "--save", "-o", help="Write a Rerun .rrd file instead of showing it."),
@@ -31,7 +29,6 @@ def view(
         typer.echo(f"{sum(rows.values())} rows in {len(rows)} entities written to {save}\n  open it:  rerun {save}")
 
 
-@app.command("view-live")
 @zenoh_options
 def view_live(
     room: str = typer.Option("or1", "--room", help="Room to show ('*': every room, devices named <room>.<id>)."),
@@ -53,3 +50,6 @@ def view_live(
                                  save=save))
     except (InvalidKey, NetError, ViewError) as e:
         fail(str(e))
+
+
+COMMANDS = {"view": view, "view-live": view_live}

@@ -19,6 +19,7 @@ from devices.pump.safety import CommandGate, SafetyConfig, Watchdog
 from mcps.core import keys
 from mcps.core.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, history_chunks
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
+from mcps.core.ratelimit import RateLimitedLog
 from mcps.core.signing import Verifier
 
 log = logging.getLogger("mcps.pump")
@@ -67,6 +68,7 @@ class PumpNode:
         self.active_alarms: set[str] = set()
         self.history: list[float] = []  # delivered mg/s per step, for controller takeover
         self.held_rate = 0.0
+        self.refusal_log = RateLimitedLog(log)  # refused commands: at most a line per condition per 10 s
         self.status_key = keys.pump_status(cfg.room, cfg.dev_id)
         self.answer_key = keys.pump_answer(cfg.room, cfg.dev_id)
         d = cfg.drug
@@ -150,7 +152,8 @@ class PumpNode:
                 self.supervised = False
             self.held_rate = float(self.core.rate_ml_per_h[0])
         else:
-            log.warning("refused command %d from %s: %s", cmd.seq, cmd.controller_id, dec.reason)
+            self.refusal_log(dec.alarm or "refused", logging.WARNING, "refused command %d from %s: %s", cmd.seq,
+                             cmd.controller_id[:64], dec.reason)
         applied = float(self.core.rate_ml_per_h[0])
         # lockstep: the controlling controller's command for this step advances the pump one step
         # (an unleased pump steps for whoever asked, so a refused first command does not stall it);

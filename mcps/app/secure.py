@@ -36,6 +36,7 @@ from pathlib import Path
 
 from mcps.core import keys
 from mcps.core.errors import McpsError
+from mcps.core.net import MAX_MESSAGE_BYTES
 
 AUTH_MODES = ("mtls", "usrpwd", "mtls+usrpwd")
 
@@ -169,7 +170,8 @@ def router_config(identities: list[Identity], auth: str, certs: Path, listen: li
     conf = _common("router")
     conf["listen"] = {"endpoints": listen}
     conf["connect"] = {"endpoints": []}
-    conf["transport"] = {"link": {"protocols": ["tls"], "tls": _tls(certs, "router", "mtls" in auth, True)}}
+    conf["transport"] = {"link": {"protocols": ["tls"], "tls": _tls(certs, "router", "mtls" in auth, True),
+                                  "rx": {"max_message_size": MAX_MESSAGE_BYTES}}}
     if "usrpwd" in auth:
         if password_file is None:
             raise SecureConfigError("usrpwd needs a password file")
@@ -183,7 +185,8 @@ def client_config(ident: Identity, auth: str, certs: Path, connect: list[str]) -
     conf = _common("client")
     conf["connect"] = {"endpoints": connect}
     conf["listen"] = {"endpoints": []}
-    conf["transport"] = {"link": {"protocols": ["tls"], "tls": _tls(certs, ident.name, "mtls" in auth, False)}}
+    conf["transport"] = {"link": {"protocols": ["tls"], "tls": _tls(certs, ident.name, "mtls" in auth, False),
+                                  "rx": {"max_message_size": MAX_MESSAGE_BYTES}}}
     if "usrpwd" in auth:
         if not ident.password:
             raise SecureConfigError(f"identity {ident.name} has no password")

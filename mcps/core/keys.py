@@ -161,6 +161,19 @@ def with_room(key: str, room: str) -> str:
     return _key(room, kind, dev, signal)
 
 
+def device_key(key: str) -> tuple[str, str, str, str] | None:
+    """(room, kind, id, signal) of a concrete key of ours whose room, id and signal are valid segments, or None
+    (never raises): what a node checks every key from the network with before it acts on it (a wildcard key,
+    another shape, an unknown kind or an id like `bad:id` is not one of ours)."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != PREFIX or parts[2] not in KINDS:
+        return None
+    room, kind, dev, signal = parts[1:]
+    if not (_SEGMENT.fullmatch(room) and _SEGMENT.fullmatch(dev) and _SEGMENT.fullmatch(signal)):
+        return None
+    return room, kind, dev, signal
+
+
 def parse(key: str) -> tuple[str, str, str, str]:
     """(room, kind, id, signal) of a concrete key; InvalidKey if it is not one of ours."""
     parts = key.split("/")

@@ -39,6 +39,7 @@ from mcps.core.messages import (
     join_history,
     schema_versions,
 )
+from mcps.core.ratelimit import RateLimitedLog
 
 log = logging.getLogger("mcps")
 M = TypeVar("M", bound=Message)
@@ -47,6 +48,12 @@ DEFAULT_PORT = 7447
 CONNECT_WAIT_S = 30.0
 DEFAULT_DT_S = 1.0  # the system's sample period (s): what every device steps and announces unless told otherwise
 ZENOH_MODES = ("peer", "client", "router")
+# The largest message Zenoh reassembles for us (transport/link/rx/max_message_size). Every message of the
+# system is <= 64 KiB (MAX_PAYLOAD_BYTES); Zenoh's own default is 1 GiB, which lets one peer make any
+# process buffer a gigabyte before the decoder can refuse it. A larger message is dropped by Zenoh.
+MAX_MESSAGE_BYTES = 1 << 20
+ZENOH_DEFAULT_MAX_MESSAGE_BYTES = 1 << 30
+MAX_MESSAGE_KEY = "transport/link/rx/max_message_size"
 
 
 class NetError(McpsError, RuntimeError):
@@ -138,7 +145,10 @@ class ZenohOptions:
 
 
 def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -> zenoh.Config:
-    """The session configuration of `opts` (the embedded loopback defaults unless a config file is given)."""
+    """The session configuration of `opts` (the embedded loopback defaults unless a config file is given).
+
+    The largest message Zenoh reassembles is MAX_MESSAGE_BYTES in every configuration, a config file's
+    too, unless the file sets its own (any value other than Zenoh's 1 GiB default) or a `--cfg` entry does."""
     if opts.config_file:
         path = Path(opts.config_file)
         if not path.exists():
@@ -150,6 +160,8 @@ def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -
     else:
         conf = zenoh.Config()
     try:
+        if json.loads(conf.get_json(MAX_MESSAGE_KEY)) == ZENOH_DEFAULT_MAX_MESSAGE_BYTES:
+            conf.insert_json5(MAX_MESSAGE_KEY, str(MAX_MESSAGE_BYTES))
         if opts.mode or not opts.config_file:
             conf.insert_json5("mode", json.dumps(opts.mode or "peer"))
         if not opts.config_file:
@@ -210,8 +222,12 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
             raise NetError(f"cannot open zenoh session: {zenoh_reason(e)}") from None
 
 
+_refused_replies = RateLimitedLog(log)  # invalid replies to gets, whoever sends them: bounded lines
+
+
 def replies(session: zenoh.Session, key: str, msg_type: type[M], timeout_s: float) -> Iterator[M]:
-    """The valid replies of `msg_type` to a get on `key`, as they come (an invalid one is logged and skipped).
+    """The valid replies of `msg_type` to a get on `key`, as they come (an invalid one is logged, rate-limited,
+    and skipped).
 
     No consolidation: Zenoh's default keeps one reply per key, and a history comes as several chunks on
     the same key."""
@@ -220,7 +236,7 @@ def replies(session: zenoh.Session, key: str, msg_type: type[M], timeout_s: floa
             try:
                 yield cast(M, decode(r.ok.payload.to_bytes(), msg_type, key))  # decode checked its type
             except MessageError as e:
-                log.warning("%s", e)
+                _refused_replies(f"reply to {key}", logging.WARNING, "%s", e)
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
@@ -282,7 +298,9 @@ class Node:
         self._idle = threading.Condition(self.lock)
         self._subs: list = []
         self._served: list[str] = []  # keys of the queryables this node declared, in order
-        self.refused = 0
+        self.refused = 0  # samples not handled: not on a key of ours, or not a valid message
+        # refusals of what the network sent, logged at most once per reason (subscription) per 10 s
+        self.refusals = RateLimitedLog(log)
         self._token: zenoh.LivelinessToken | None = None
         self.alarms: dict[str, dict] = {}
         with self.closing_on_error():
@@ -419,10 +437,11 @@ class Node:
         """When the message being handled on this thread had arrived and passed validation (wall clock, ns)."""
         return getattr(self._handling, "received_ns", 0)
 
-    def _handle(self, handler: Callable, *args, foreign_keys_ok: bool = False) -> None:
+    def _handle(self, handler: Callable, *args) -> None:
         """`handler(*args)` as `handling()` runs it (without a generator: the per-sample path); a failing
-        handler stops the node rather than kill the zenoh callback thread silently (`foreign_keys_ok`:
-        a key that is not one of ours is only logged)."""
+        handler stops the node rather than kill the zenoh callback thread silently. Handlers only ever see
+        keys of ours (`subscribe` and `watch_presence` refuse the others), so a failing handler is a bug of
+        ours: the node goes to its safe state."""
         h = self._handling
         depth = getattr(h, "depth", 0)
         h.depth = depth + 1
@@ -430,12 +449,6 @@ class Node:
             with self.lock:
                 if not self.stop.is_set():
                     handler(*args)
-        except keys.InvalidKey:
-            if not foreign_keys_ok:
-                log.exception("handler failed on %s", args[:1])
-                self.stop.set()
-            else:
-                log.warning("ignoring a foreign key in %s", args[:1])
         except Exception:
             log.exception("handler failed on %s", args[:1])
             self.stop.set()
@@ -467,14 +480,24 @@ class Node:
                   remote_only: bool = False) -> None:
         """Decode and validate every sample; a bad one is logged with its key and reason, never handled.
 
+        A sample on a key that is not a concrete key of ours (a wildcard such as `mcps/**`, another shape, an
+        invalid id) is refused the same way: no handler ever sees it. Refusals are counted (`refused`) and
+        logged at most once per subscription and reason per 10 s (`refusals`).
+
         `remote_only`: not this session's own publications (e.g. a controller watching its peers' states)."""
         def cb(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
+            if keys.device_key(key) is None:
+                self.refused += 1
+                self.refusals(f"foreign key on {key_expr}", logging.WARNING,
+                              "ignoring a sample on %r (subscribed to %s): not a key of this system", key[:200],
+                              key_expr)
+                return
             try:
                 msg = decode(sample.payload.to_bytes(), msg_type, key)
             except MessageError as e:
                 self.refused += 1
-                log.warning("%s", e)
+                self.refusals(f"invalid message on {key_expr}", logging.WARNING, "%s", e)
                 return
             self._handling.received_ns = time.time_ns()  # arrived and valid (the handler may wait for the lock)
             self._handle(handler, key, msg)
@@ -482,9 +505,20 @@ class Node:
         self._subs.append(self.session.declare_subscriber(key_expr, cb, allowed_origin=origin))
 
     def watch_presence(self, key_expr: str, handler: Callable[[str, bool], None]) -> None:
-        """handler(key, alive) for every liveliness token matching key_expr (existing ones too)."""
+        """handler(key, alive) for every liveliness token matching key_expr (existing ones too).
+
+        A token that is not `mcps/<room>/<kind>/<id>/alive` with a valid room and id (e.g. `.../monitor/bad:id/
+        alive`) is ignored, counted and logged rate-limited: no handler ever sees it."""
         def cb(sample: zenoh.Sample) -> None:
-            self._handle(handler, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, foreign_keys_ok=True)
+            key = str(sample.key_expr)
+            parsed = keys.device_key(key)
+            if parsed is None or parsed[3] != "alive":
+                self.refused += 1
+                self.refusals(f"invalid token on {key_expr}", logging.WARNING,
+                              "ignoring liveliness token %r (watching %s): not a device token of this system",
+                              key[:200], key_expr)
+                return
+            self._handle(handler, key, sample.kind == zenoh.SampleKind.PUT)
         self._subs.append(self.session.liveliness().declare_subscriber(key_expr, cb, history=True))
 
     def serve(self, key: str, make_reply: Callable[[], Message | Sequence[Message]], locked: bool = True) -> None:
@@ -511,9 +545,10 @@ class Node:
                 else:
                     msgs = make_reply()
                 for msg in [msgs] if isinstance(msgs, Message) else msgs:
-                    query.reply(query.key_expr, encode(msg))
-            except Exception:  # answer nothing rather than kill the zenoh thread; the asker times out
-                log.exception("queryable %s failed", key)
+                    query.reply(key, encode(msg))  # on our own concrete key, whatever the asker's expression
+            except Exception as e:  # answer nothing rather than kill the zenoh thread; the asker times out
+                self.refusals(f"queryable {key} failed", logging.ERROR, "queryable %s failed on a get on %r: %r",
+                              key, str(query.key_expr)[:200], e)
         self._subs.append(self.session.declare_queryable(key, cb))
         self._served.append(key)
 

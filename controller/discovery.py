@@ -3,6 +3,13 @@
 The node reports liveliness and the DeviceInfo it fetched; `Discovery` keeps the devices seen alive,
 the one selected per kind (patient record, BIS monitor, pump) and the refused ones with their reason.
 `check_compatible` is the refusal: schema versions, clock, sample time, drug, pump limits, record.
+
+Binding (`Binding`, `Discovery.choose`): the ids configured for the loop (`--patient`, `--monitor`,
+`--pump`) are the only candidates of their kind. Without them the patient must be the room's only
+one, and the monitor the only one whose DeviceInfo announces that it measures this patient (detail
+`patient`); two candidates are an ambiguity that refuses closed loop with an alarm rather than pick
+one by name (a fake `monitor0` would sort first). A pump without a configured id is the first
+compatible one in id order.
 """
 from __future__ import annotations
 
@@ -14,6 +21,7 @@ from mcps.core.messages import DeviceInfo, schema_versions
 from mcps.core.pkpd import PatientTraits, Sex
 
 NEEDS = ("patient", "monitor", "pump")
+MEASURES = "patient"  # the DeviceInfo detail in which a monitor names the patient it measures
 
 
 class Incompatible(McpsError, ValueError):
@@ -31,6 +39,18 @@ class LoopNeeds:
     clock: str = "wall"
     dt_s: float = 1.0
     drug: str = "propofol"
+
+
+@dataclass(frozen=True)
+class Binding:
+    """The device ids configured for the loop ("" : not configured, found by `Discovery.choose`)."""
+
+    patient: str = ""
+    monitor: str = ""
+    pump: str = ""
+
+    def of(self, kind: str) -> str:
+        return str(getattr(self, kind, ""))
 
 
 def check_compatible(info: DeviceInfo, needs: LoopNeeds) -> None:
@@ -71,6 +91,18 @@ DEFAULT_TRAITS = PatientTraits(age_yr=38, height_cm=169, weight_kg=65, sex="F", 
 
 
 @dataclass(frozen=True)
+class Choice:
+    """The outcome of choosing among a kind's candidates: the selected one, or why none is (yet).
+    `ambiguous`: more than one candidate could be it, so none is taken and an alarm is due."""
+
+    kind: str
+    selected: DeviceInfo | None = None
+    refused: tuple[Offer, ...] = ()  # incompatible candidates (remembered until they leave)
+    waiting: str = ""  # why none is selected yet
+    ambiguous: bool = False
+
+
+@dataclass(frozen=True)
 class Offer:
     """The outcome of offering a device's information: selected, or refused with the reason."""
 
@@ -88,6 +120,7 @@ class Discovery:
     """Devices seen alive per kind, the one selected per kind, and the refused ones (until they leave)."""
 
     needs: LoopNeeds
+    binding: Binding = field(default_factory=Binding)
     seen: dict[str, dict[str, str]] = field(default_factory=lambda: {k: {} for k in NEEDS})  # kind -> id -> key
     selected: dict[str, DeviceInfo] = field(default_factory=dict)
     rejected: dict[str, str] = field(default_factory=dict)  # "kind/id" -> reason
@@ -111,7 +144,61 @@ class Discovery:
         """(kind, id) to ask for their information: per kind without a selection, alive, not refused, in id
         order."""
         return [(kind, dev) for kind in NEEDS if kind not in self.selected
-                for dev in sorted(self.seen[kind]) if f"{kind}/{dev}" not in self.rejected]
+                for dev in sorted(self.seen[kind]) if f"{kind}/{dev}" not in self.rejected
+                and self.binding.of(kind) in ("", dev)]
+
+    def choose(self, kind: str, infos: list[DeviceInfo], concentration_in_use_mg_per_ml: float | None = None) -> Choice:
+        """Select the device of `kind` among the information of its candidates (see the module docstring);
+        incompatible ones are refused and remembered, an ambiguity or a missing binding only waits."""
+        refused: list[Offer] = []
+        fit: list[DeviceInfo] = []
+        for info in sorted(infos, key=lambda i: i.source):
+            if info.kind != kind or self.binding.of(kind) not in ("", info.source):
+                continue
+            try:
+                check_compatible(info, self.needs)
+                if (kind == "pump" and concentration_in_use_mg_per_ml is not None
+                        and info.concentration_mg_per_ml != concentration_in_use_mg_per_ml):
+                    raise Incompatible(f"pump {info.source}", "concentration changed mid-case")
+                if kind == "monitor" and self.binding.monitor:
+                    patient = self.patient_id()
+                    measured = info.detail.get(MEASURES, "")
+                    if measured and patient and measured != patient:
+                        raise Incompatible(f"monitor {info.source}", f"measures {measured}, not {patient}")
+            except Incompatible as e:
+                self.rejected[f"{kind}/{info.source}"] = str(e)
+                refused.append(Offer(kind, info.source, e))
+                continue
+            fit.append(info)
+        ids = ", ".join(i.source for i in fit)
+        chosen: DeviceInfo | None = None
+        if self.binding.of(kind) or kind == "pump":
+            chosen = fit[0] if fit else None
+        elif kind == "patient":
+            if len(fit) > 1:
+                return Choice(kind, None, tuple(refused), f"{len(fit)} patients in the room ({ids}): configure "
+                                                          f"--patient", ambiguous=True)
+            chosen = fit[0] if fit else None
+        else:  # monitor: the one announcing our patient
+            patient = self.patient_id()
+            bound = [i for i in fit if patient and i.detail.get(MEASURES, "") == patient]
+            if len(bound) > 1:
+                return Choice(kind, None, tuple(refused), f"{len(bound)} monitors announce patient {patient} "
+                                                          f"({', '.join(i.source for i in bound)}): configure "
+                                                          f"--monitor", ambiguous=True)
+            if not bound:
+                others = [i for i in fit if i.detail.get(MEASURES, "") not in (patient, "")] if patient else []
+                why = (f"no monitor announces patient {patient or '?'}" + (f" (candidates: {ids})" if ids else ""))
+                return Choice(kind, None, tuple(refused), why, ambiguous=len(fit) - len(others) > 1)
+            chosen = bound[0]
+        if chosen is None:
+            return Choice(kind, None, tuple(refused), f"no compatible {kind}")
+        self.selected[kind] = chosen
+        return Choice(kind, chosen, tuple(refused))
+
+    def patient_id(self) -> str:
+        """The id of the patient the loop is for: configured, else the selected patient's."""
+        return self.binding.patient or (self.source("patient") or "")
 
     def offer(self, info: DeviceInfo, concentration_in_use_mg_per_ml: float | None = None) -> Offer:
         """Select the device or refuse it (remembered until it leaves). A pump must keep the concentration the

@@ -86,3 +86,24 @@ def device_back(kind: str, dev: str, loop_built: bool) -> AlarmChange | None:
 
 def incompatible(reason: str) -> AlarmChange:
     return AlarmChange(".incompatible", "medium", "incompatible-device", reason)
+
+
+def binding(kind: str, text: str, active: bool) -> AlarmChange:
+    """No device of `kind` can be bound without a guess (two candidates): closed loop refused."""
+    return AlarmChange(f".{kind}-binding", "medium", "device-binding", text, active)
+
+
+def bis_implausible(text: str, active: bool) -> AlarmChange:
+    """A BIS sample out of range, jumping, or going back in time: not acted on as a measurement."""
+    return AlarmChange(".bis-implausible", "medium", "bis-implausible", text, active)
+
+
+def bis_too_fast(text: str, active: bool) -> AlarmChange:
+    """BIS samples keep coming faster than the monitor's declared period (the extra ones are refused)."""
+    return AlarmChange(".bis-rate", "medium", "bis-too-fast", text, active)
+
+
+def operator_refused(source: str, seq: int, action: str, reason: str) -> AlarmChange:
+    """An operator command refused: the sender sees why (the alarm names it and its command's seq)."""
+    return AlarmChange(".operator-refused", "low", "operator-command-refused",
+                       f"{action} from {source} (seq {seq}) refused: {reason}")

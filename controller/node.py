@@ -1,13 +1,17 @@
 """Plug-and-play controller process: the pure parts wired to Zenoh.
 
 Finds the patient record, BIS monitor and pump of its room by their liveliness tokens and DeviceInfo
-(no ids configured; `controller.discovery`), checks they are compatible and only then closes the loop.
+(the ids configured with `--patient/--monitor/--pump`, else the room's only patient and the one
+monitor that announces it; `controller.discovery`), checks they are compatible and only then closes
+the loop. Each BIS sample is judged before it is acted on (`controller.inputs`: time, rate,
+plausibility); a sample from another monitor is ignored and counted.
 Its internal model is driven by the pump's reported delivery, never by what it asked for. In lockstep
 the BIS sample of a step and the delivery of the step before are paired (`controller.pairing`); the
 mode machine (`controller.modes`) says which mode each state carries and which alarms to send; a second
 controller stands by while another holds the pump's lease, tracking its published state
 (`controller.lease`), and takes over when the active one disappears; operator commands are decided in
-`controller.operator`.
+`controller.operator` (operator role and clinical ranges; a refusal is published as an alarm). With
+`signing_key`, every pump command is signed (mcps.core.signing).
 """
 from __future__ import annotations
 
@@ -16,8 +20,9 @@ import json
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
+import msgspec
 import numpy as np
 
 from controller import modes
@@ -32,8 +37,9 @@ from controller.base import (
     encode_state,
     switch_algorithm,
 )
-from controller.discovery import DEFAULT_TRAITS, NEEDS, Discovery, LoopNeeds, traits_from_record
-from controller.lease import Lease
+from controller.discovery import DEFAULT_TRAITS, NEEDS, Binding, Choice, Discovery, LoopNeeds, traits_from_record
+from controller.inputs import InputLimits, SampleGate, Tally, Verdict
+from controller.lease import Lease, state_disagreement
 from controller.pairing import Arrival, LockstepPairing
 from mcps.core import keys
 from mcps.core.messages import (
@@ -51,6 +57,7 @@ from mcps.core.messages import (
 )
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
+from mcps.core.signing import SigningKey
 
 log = logging.getLogger("mcps.controller")
 
@@ -71,6 +78,9 @@ class ControllerNodeConfig:
     ttl_s: float = 5.0
     net: ZenohOptions = field(default_factory=ZenohOptions)
     await_recorder: bool = False
+    binding: Binding = field(default_factory=Binding)  # configured patient, monitor and pump ids
+    limits: ops.ClinicalLimits = field(default_factory=ops.ClinicalLimits)  # operator role, clinical ranges
+    signing_key: str = ""  # <dev_id>.key: sign every pump command (the pump verifies it)
 
 
 @dataclass
@@ -82,9 +92,19 @@ class Loop:
     concentration_mg_per_ml: float
     max_rate_mg_per_s: float
     max_rate_ml_per_h: float
+    warm_start: str = ""  # warm_start_detail of the history the controller joined the case with ("": none)
 
     def setup(self, dt_s: float) -> ControllerSetup:
         return ControllerSetup((self.traits,), dt_s, self.max_rate_mg_per_s)
+
+
+def warm_start_detail(delivered_mg_per_s: np.ndarray, e0_bis: float | None) -> str:
+    """What a warm start used, for the recording (the controller's `warm_start` detail), so `mcps audit`
+    repeats it: the number of steps, E0 and a SHA-256 of the float64 rates (the rates are the pump's
+    recorded statuses, or zeros at a fresh start)."""
+    import hashlib
+    rates = np.ascontiguousarray(delivered_mg_per_s, dtype=np.float64)
+    return json.dumps({"steps": len(rates), "e0_bis": e0_bis, "sha256": hashlib.sha256(rates.tobytes()).hexdigest()})
 
 
 class ControllerNode:
@@ -93,7 +113,16 @@ class ControllerNode:
         create(cfg.algorithm, ControllerSetup((DEFAULT_TRAITS,), cfg.dt_s), **cfg.params)  # validate early
         self.node = Node("controller", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s,
                          detail={"algorithm": cfg.algorithm}, await_recorder=cfg.await_recorder)
-        self.discovery = Discovery(LoopNeeds(clock=cfg.clock, dt_s=cfg.dt_s, drug=cfg.drug))
+        self.signer = SigningKey.load(cfg.signing_key) if cfg.signing_key else None
+        if self.signer is not None and self.signer.controller_id != cfg.dev_id:
+            raise ControllerError(f"signing key {cfg.signing_key} is {self.signer.controller_id!r}'s, "
+                                  f"not this controller's ({cfg.dev_id!r})")
+        self.discovery = Discovery(LoopNeeds(clock=cfg.clock, dt_s=cfg.dt_s, drug=cfg.drug), cfg.binding)
+        self.gate = SampleGate(InputLimits(dt_s=cfg.dt_s))
+        self.ignored = Tally()  # BIS samples of another monitor
+        self.bolus_times_s: list[float] = []
+        self._waiting: dict[str, str] = {}  # kind -> why none is selected (alarm when ambiguous)
+        self._input_alarms = (False, False)
         self.lease = Lease(cfg.dev_id)
         self.pairing = LockstepPairing()
         self.loop: Loop | None = None
@@ -151,6 +180,9 @@ class ControllerNode:
         _, kind, dev, _ = keys.parse(key)
         if kind == "controller" and self.lease.presence(dev, alive):
             log.warning("active controller %s disappeared: taking over", dev)
+            self._check_takeover(dev)
+        if kind in ("monitor", "patient"):
+            self.gate.reset()  # a monitor or patient that left or came back may start its case time afresh
         if self.discovery.presence(kind, dev, key, alive):
             log.warning("%s %s left", kind, dev)
             if kind == "pump":
@@ -158,25 +190,76 @@ class ControllerNode:
             self._alarm(modes.device_left(kind, dev, self.loop is not None), self._t())
 
     def _discover(self) -> None:
+        asked: dict[str, list[DeviceInfo]] = {}
         for kind, dev in self.discovery.candidates():
-            if kind in self.discovery.selected:  # an earlier candidate of its kind was selected
-                continue
             info = self.node.query_info(self.cfg.room, kind, dev, timeout_s=1.0)
-            if info is None:
+            if info is not None:
+                asked.setdefault(kind, []).append(info)
+        for kind in NEEDS:
+            if kind in self.discovery.selected or kind not in asked:
+                continue  # (a monitor is chosen once the patient is: it must announce that patient)
+            if kind == "monitor" and not self.discovery.patient_id():
                 continue
-            offer = self.discovery.offer(info, None if self.loop is None else self.loop.concentration_mg_per_ml)
-            if offer.refusal is not None:
-                log.error("refusing closed loop with %s/%s: %s", kind, dev, offer.refusal)
-                self._alarm(modes.incompatible(str(offer.refusal)), self._t())
-                continue
-            log.info("found %s %s", kind, dev)
-            self._alarm(modes.device_back(kind, dev, self.loop is not None), self._t())
+            self._choose(self.discovery.choose(kind, asked[kind], None if self.loop is None
+                                               else self.loop.concentration_mg_per_ml))
         if self.loop is None and self.discovery.complete:
             self._build()
         if self.ready:
             self.mode = modes.on_ready(self.mode)
         if self.loop is None and (msg := self.discovery.refusal()):
             log.warning("%s", msg)
+
+    def _choose(self, c: Choice) -> None:
+        for offer in c.refused:
+            log.error("refusing closed loop with %s/%s: %s", offer.kind, offer.dev, offer.refusal)
+            self._alarm(modes.incompatible(str(offer.refusal)), self._t())
+        if c.selected is None:
+            if c.waiting and self._waiting.get(c.kind) != c.waiting:
+                self._waiting[c.kind] = c.waiting
+                (log.error if c.ambiguous else log.info)("no %s selected: %s", c.kind, c.waiting)
+                if c.ambiguous:
+                    self._alarm(modes.binding(c.kind, c.waiting, True), self._t())
+            return
+        if self._waiting.pop(c.kind, None) is not None:
+            self._alarm(modes.binding(c.kind, f"{c.kind} {c.selected.source} selected", False), self._t())
+        dev = c.selected.source
+        if c.kind == "monitor":
+            d = c.selected.detail
+            self.gate.limits = InputLimits(dt_s=c.selected.dt_s, bis_min=float(d.get("bis_min", 0.0)),
+                                           bis_max=float(d.get("bis_max", 100.0)))
+            self.gate.reset()
+        log.info("found %s %s", c.kind, dev)
+        self._alarm(modes.device_back(c.kind, dev, self.loop is not None), self._t())
+
+    def _check_takeover(self, holder: str) -> None:
+        """Taking over from `holder`: keep the imported state only if it agrees with the pump's delivery
+        history (replayed through a fresh model); else rebuild the model from that history."""
+        lp, pump = self.loop, self.discovery.source("pump")
+        if lp is None or pump is None or self.cfg.clock != "wall":
+            return
+        hist = self.node.query_history(keys.pump_history(self.cfg.room, pump), timeout_s=2.0)
+        if hist is None or not hist.delivered_mg_per_s:
+            return
+        fresh = self._warm(np.array(hist.delivered_mg_per_s[:-1]))
+        why = state_disagreement(lp.ctrl.handover().model_x_ug_per_ml[0].tolist(),
+                                 fresh.handover().model_x_ug_per_ml[0].tolist())
+        if why:
+            log.error("state imported from %s differs from the pump's delivery history (%s): rebuilt the model "
+                      "from %d steps of history", holder, why, len(hist.delivered_mg_per_s))
+            self._alarm(modes.AlarmChange(".state-rejected", "medium", "controller-state-rejected",
+                                          f"state of {holder} rejected at takeover: {why}"), self._t())
+            lp.ctrl = fresh
+        else:
+            log.info("state imported from %s agrees with the pump's delivery history", holder)
+
+    def _warm(self, delivered_mg_per_s: np.ndarray) -> Controller:
+        """A controller of the current algorithm that joined the case on `delivered_mg_per_s` (one rate per step)."""
+        assert self.loop is not None
+        ctrl = create(self.algorithm, self.loop.setup(self.cfg.dt_s), **self.params)
+        mon = self.discovery.selected.get("monitor")
+        e0 = float(mon.detail["baseline_bis"]) if mon is not None and "baseline_bis" in mon.detail else None
+        ctrl.warm_start(delivered_mg_per_s, e0)
+        return ctrl
 
     def _build(self) -> None:
         pump = self.discovery.selected["pump"]
@@ -192,6 +275,7 @@ class ControllerNode:
                 e0 = float(mon.detail["baseline_bis"]) if mon is not None and "baseline_bis" in mon.detail else None
                 # the first observation brings the latest delivery itself: replay all but that one
                 ctrl.warm_start(np.array(hist.delivered_mg_per_s[:-1]), e0)
+                self.loop.warm_start = warm_start_detail(np.array(hist.delivered_mg_per_s[:-1]), e0)
                 log.warning("rebuilt the internal model from %d steps of pump history (E0 %s)",
                             len(hist.delivered_mg_per_s), e0)
         self._publish_parameters()
@@ -204,8 +288,8 @@ class ControllerNode:
             "algorithm": self.algorithm, "parameters": json.dumps(lp.ctrl.parameters(), sort_keys=True),
             "patient": json.dumps(dataclasses.asdict(lp.traits)), "dt_s": repr(self.cfg.dt_s),
             "max_rate_mg_per_s": repr(lp.max_rate_mg_per_s), "concentration_mg_per_ml": repr(lp.concentration_mg_per_ml),
-            "pump": self.discovery.source("pump") or "-", "monitor": self.discovery.source("monitor") or "-"},
-            replace=True)
+            "pump": self.discovery.source("pump") or "-", "monitor": self.discovery.source("monitor") or "-",
+            **({"warm_start": lp.warm_start} if lp.warm_start else {})}, replace=True)
         info = self.node.info()
         self.node.publish(keys.device_config(self.cfg.room, "controller", self.cfg.dev_id), DeviceInfo,
                           **{f: getattr(info, f) for f in info.__struct_fields__ if f not in ("source", "seq", "stamp_ns")})
@@ -216,6 +300,7 @@ class ControllerNode:
             return
         self.last_delivered = st.delivered_mg_per_s
         self.lease.on_status(st.lease_holder)
+        self.gate.on_pump_clock(st.t_s)
         if self.cfg.clock == "sim":
             self.pairing.on_delivery(st.step, st.delivered_mg_per_s)
             self._run_sim()
@@ -255,7 +340,13 @@ class ControllerNode:
             log.warning("pump refused command %d: %s", a.command_seq, a.reason)
 
     def _on_bis(self, key: str, m: BisMeasurement) -> None:
-        if not self.ready or keys.parse(key)[2] != self.discovery.source("monitor"):
+        if not self.ready:
+            return
+        dev = keys.parse(key)[2]
+        if dev != self.discovery.source("monitor") or m.source != dev:
+            if n := self.ignored.add(time.monotonic()):
+                log.warning("ignored %d BIS sample(s) not from the bound monitor %s (latest: %s on %s)",
+                            n, self.discovery.source("monitor"), m.source, key)
             return
         if self.cfg.clock == "sim":
             arrival = self.pairing.on_bis(m)
@@ -264,14 +355,37 @@ class ControllerNode:
             elif arrival is Arrival.NEW:
                 self._run_sim()
         else:
+            j = self.gate.judge(m)
+            if j.verdict is not Verdict.ACCEPT:
+                log.warning("BIS sample %d of %s %s: %s", m.seq, m.source, j.verdict.value, j.reason)
+            self._input_alarm(m.t_s, j.reason)
+            if not j.verdict.steps:
+                return
+            if j.verdict is Verdict.IMPLAUSIBLE:  # a step on the model alone: the value is not used
+                m = _invalid(m)
             self.last_bis = m
             self.status_since_bis = 0
             self._control(m, self.last_delivered)
 
+    def _input_alarm(self, t_s: float, reason: str) -> None:
+        """Raise or clear the input alarms as the gate's state changed (medium priority)."""
+        a = self.gate.alarms
+        now = (a.implausible, a.too_fast)
+        if now == self._input_alarms:
+            return
+        if now[0] != self._input_alarms[0]:
+            self._alarm(modes.bis_implausible(reason or "BIS samples plausible again", now[0]), t_s)
+        if now[1] != self._input_alarms[1]:
+            self._alarm(modes.bis_too_fast(f"BIS samples faster than the declared period: {self.gate.too_fast} "
+                                           f"refused" if now[1] else "BIS sample rate as declared again", now[1]), t_s)
+        self._input_alarms = now
+
     def _run_sim(self) -> None:
         if self.ready:
             for m, delivered in self.pairing.ready():
-                self._control(m, delivered)
+                reason = self.gate.plausibility(m)
+                self._input_alarm(m.t_s, reason)
+                self._control(_invalid(m) if reason else m, delivered)
 
     def _control(self, m: BisMeasurement, delivered: float) -> None:
         assert self.loop is not None
@@ -317,7 +431,11 @@ class ControllerNode:
         # put at once: the pump (and the loop) waits on it, not on the controller's state built after it
         pump = self.discovery.source("pump")
         assert pump is not None
-        sent = self.node.publish(keys.pump_command(self.cfg.room, pump), PumpCommand, now=True, **fields)
+        signer = self.signer
+        make: type[Message] = PumpCommand
+        if signer is not None:  # the node numbers and stamps the command; it is signed as it is built
+            make = cast(type[Message], lambda **kw: signer.sign(PumpCommand(**kw)))
+        sent = self.node.publish(keys.pump_command(self.cfg.room, pump), make, now=True, **fields)
         assert isinstance(sent, PumpCommand)
         return sent
 
@@ -327,11 +445,15 @@ class ControllerNode:
         return ops.Situation(built=lp is not None, ready=self.ready, standby=self.lease.standby,
                              concentration_mg_per_ml=lp.concentration_mg_per_ml if lp is not None else 0.0,
                              last_rate_ml_per_h=float((self.last_cmd or {}).get("rate_ml_per_h", 0.0)),
-                             algorithms=tuple(available()))
+                             algorithms=tuple(available()), t_s=self._t(), bolus_times_s=tuple(self.bolus_times_s))
 
     def _on_operator(self, key: str, op: OperatorCommand) -> None:
-        """Operator input never stops the loop: a command that cannot be applied is logged and refused."""
-        action = ops.decide(op, self.situation())
+        """Operator input never stops the loop: a command that cannot be applied is logged and refused, and
+        the refusal is published as an alarm (`<id>.operator-refused`) the sender sees."""
+        if op.action == "ack-alarm":
+            return  # the node scaffold acknowledges alarms
+        who = ops.sender_refusal(op, keys.parse(key)[2], self.cfg.limits)
+        action = ops.Refused(op.action, who) if who else ops.decide(op, self.situation(), self.cfg.limits)
         if not isinstance(action, ops.Ignore):
             log.info("operator: %s %s %s", op.action, op.value, op.algorithm)
         try:
@@ -340,6 +462,7 @@ class ControllerNode:
             action = ops.Refused(op.action, str(e))
         if isinstance(action, ops.Refused):
             log.error("operator command %s refused: %s", action.action, action.reason)
+            self._alarm(modes.operator_refused(op.source, op.seq, action.action, action.reason), self._t())
 
     def _apply(self, action: ops.Action) -> None:
         ctrl = self.ctrl
@@ -355,6 +478,7 @@ class ControllerNode:
         elif isinstance(action, ops.Resume):
             self.paused_rate = None
         elif isinstance(action, ops.Bolus):
+            self.bolus_times_s.append(self._t())
             self._send(dict(controller_id=self.cfg.dev_id, t_s=self._t(), step=(self.last_cmd or {}).get("step", -1),
                             action="bolus", bolus_ml=action.bolus_ml, ttl_s=self.cfg.ttl_s))
         elif isinstance(action, ops.Switch):
@@ -381,6 +505,11 @@ class ControllerNode:
             self.node.run_until_stopped(self.tick)
         finally:
             self.node.close()
+
+
+def _invalid(m: BisMeasurement) -> BisMeasurement:
+    """The sample marked invalid: a control step on the model alone, its value recorded but not used."""
+    return msgspec.structs.replace(m, valid=False)
 
 
 def _finite(a: np.ndarray) -> float | None:

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -193,3 +193,30 @@ class BisMonitor:
 def noise_rng(seed: int, stream: int) -> np.random.Generator:
     """The monitor's noise generator: one independent stream per patient (its Table 1 id)."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(stream,)))
+
+
+@dataclass
+class PatientBinding:
+    """Which patient a monitor measures: the configured id, else the room's single patient.
+
+    Without a configured id the monitor binds to a patient once it is the only one alive in the room,
+    and keeps it (a second patient appearing later does not take it over); while two or more are there
+    and none is bound, it measures nobody. States of any other patient id are ignored."""
+
+    configured: str = ""
+    alive: set[str] = field(default_factory=set)
+    bound: str = ""
+
+    def __post_init__(self) -> None:
+        self.bound = self.configured
+
+    def presence(self, patient_id: str, is_alive: bool) -> str:
+        """A patient's liveliness; returns the id newly bound ("" when the binding did not change)."""
+        (self.alive.add if is_alive else self.alive.discard)(patient_id)
+        if not self.bound and len(self.alive) == 1:
+            self.bound = next(iter(self.alive))
+            return self.bound
+        return ""
+
+    def measures(self, patient_id: str) -> bool:
+        return bool(self.bound) and patient_id == self.bound

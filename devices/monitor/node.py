@@ -1,13 +1,23 @@
 """BIS monitor device process: measures each patient state it receives (every `decimate`-th) and
 publishes a BisMeasurement. A re-sent patient state for a step already measured gets the same
-measurement again (noise is drawn once per step), so lockstep runs stay deterministic."""
+measurement again (noise is drawn once per step), so lockstep runs stay deterministic. It measures
+only its patient (`--patient ID`, else the room's single patient: `PatientBinding`) and announces it
+in its DeviceInfo (detail `patient`, with the BIS range `bis_min`/`bis_max`), which is how a
+controller binds to the monitor of its patient; states of any other patient are ignored."""
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
 from types import TracebackType
 
-from devices.monitor.model import BandLimitedNoise, BisMonitor, ZeroNoise, disturbance_by_name, noise_rng
+from devices.monitor.model import (
+    BandLimitedNoise,
+    BisMonitor,
+    PatientBinding,
+    ZeroNoise,
+    disturbance_by_name,
+    noise_rng,
+)
 from mcps.core import keys
 from mcps.core.messages import BisMeasurement, FaultInjection, PatientState
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
@@ -28,6 +38,7 @@ class MonitorNodeConfig:
     noise_stream: int = 0
     noise_std_bis: float = 3.0
     disturbance: str = "none"
+    patient_id: str = ""  # the patient it measures ("": the room's single patient)
     net: ZenohOptions = field(default_factory=ZenohOptions)
     await_recorder: bool = False
 
@@ -42,9 +53,14 @@ class MonitorNode:
         self.core = BisMonitor(noise, disturbance_by_name(cfg.disturbance))
         self.last: tuple[int, dict] | None = None
         self.key = keys.bis(cfg.room, cfg.dev_id)
+        self.binding = PatientBinding(cfg.patient_id)
+        self.ignored = 0  # states of another patient
         self.node = Node("monitor", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s * cfg.decimate,
-                         await_recorder=cfg.await_recorder)
+                         await_recorder=cfg.await_recorder,
+                         detail={"bis_min": "0.0", "bis_max": "100.0",
+                                 **({"patient": cfg.patient_id} if cfg.patient_id else {})})
         with self.node.closing_on_error():
+            self.node.watch_presence(keys.alive(cfg.room, "patient", "*"), self._on_patient)
             self.node.subscribe(keys.any_of(cfg.room, "patient", "state"), PatientState, self._on_state)
             self.node.subscribe(keys.fault(cfg.room, "monitor", cfg.dev_id), FaultInjection, self._on_fault)
             self.node.announce()
@@ -63,7 +79,18 @@ class MonitorNode:
             self.core.artefact = f.active
         log.warning("simulated fault %s %s", f.fault, "on" if f.active else "off")
 
+    def _on_patient(self, key: str, alive: bool) -> None:
+        if bound := self.binding.presence(keys.parse(key)[2], alive):
+            log.info("measuring patient %s", bound)
+            self.node.set_detail(patient=bound)
+
     def _on_state(self, key: str, st: PatientState) -> None:
+        if not self.binding.measures(keys.parse(key)[2]):
+            self.ignored += 1
+            if self.ignored == 1 or self.ignored % 1000 == 0:
+                log.warning("ignoring the state of %s (measuring %s): %d ignored", keys.parse(key)[2],
+                            self.binding.bound or "no patient yet", self.ignored)
+            return
         if st.step % self.cfg.decimate:
             return
         if self.last is not None and self.last[0] == st.step:

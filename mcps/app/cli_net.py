@@ -13,7 +13,9 @@ from typing import Optional
 
 import typer
 
+from controller.discovery import Binding
 from controller.node import ControllerNodeConfig
+from controller.operator import ClinicalLimits
 from devices.monitor.node import MonitorNodeConfig
 from devices.patient.model import DEFAULT_PATIENT_ID
 from devices.patient.node import PatientNodeConfig
@@ -65,6 +67,8 @@ def monitor(
                                      help="Noise stream (the in-process runner uses the patient id)."),
     noise_std: float = typer.Option(MonitorNodeConfig.noise_std_bis, "--noise-std"),
     disturbance: str = typer.Option(MonitorNodeConfig.disturbance, "--disturbance", help="none, step or struys."),
+    patient_id: str = typer.Option(MonitorNodeConfig.patient_id, "--patient",
+                                   help="Id of the patient device it measures (default: the room's single patient)."),
     verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt, *, net: ZenohOptions,
 ) -> None:
     """Run the BIS monitor device."""
@@ -75,7 +79,7 @@ def monitor(
     disturbance_by_name(disturbance)
     main(MonitorNodeConfig(room=room, dev_id=dev_id, dt_s=dt, clock=clock, noise_seed=noise_seed,
                            noise_stream=noise_stream, noise_std_bis=noise_std, disturbance=disturbance, net=net,
-                           await_recorder=await_recorder))
+                           await_recorder=await_recorder, patient_id=patient_id))
 
 
 @zenoh_options
@@ -121,6 +125,21 @@ def controller(
     target_ce: Optional[float] = typer.Option(None, "--target-ce", help="TCI effect-site target, ug/mL."),
     plugin: Optional[list[str]] = typer.Option(None, "--plugin", help="Controller plug-in to load first: a module "
                                                "(pkg.module) or a file (path/to/plugin.py); repeatable."),
+    patient_id: str = typer.Option(Binding.patient, "--patient", help="Id of its patient device (default: the "
+                                   "room's only patient)."),
+    monitor_id: str = typer.Option(Binding.monitor, "--monitor", help="Id of its BIS monitor (default: the one "
+                                   "monitor announcing its patient)."),
+    pump_id: str = typer.Option(Binding.pump, "--pump", help="Id of its pump (default: the first compatible)."),
+    operators: Optional[list[str]] = typer.Option(None, "--operator", help="Operator id whose commands it takes; "
+                                                  "repeatable (default: operator1)."),
+    target_bis_min: float = typer.Option(ClinicalLimits.target_bis_min, "--target-bis-min"),
+    target_bis_max: float = typer.Option(ClinicalLimits.target_bis_max, "--target-bis-max"),
+    max_bolus_mg: float = typer.Option(ClinicalLimits.max_bolus_mg, "--max-bolus-mg"),
+    max_boluses: int = typer.Option(ClinicalLimits.max_boluses, "--max-boluses",
+                                    help="Operator boluses allowed in any window of --bolus-window-s case time."),
+    bolus_window_s: float = typer.Option(ClinicalLimits.bolus_window_s, "--bolus-window-s"),
+    signing_key: str = typer.Option(ControllerNodeConfig.signing_key, "--signing-key",
+                                    help="<id>.key file: sign every pump command (mcps keygen)."),
     verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt, *, net: ZenohOptions,
 ) -> None:
     """Run the plug-and-play controller: finds its room's devices and closes the loop."""
@@ -137,8 +156,13 @@ def controller(
         params["target_bis"] = target_bis
     if target_ce is not None:
         params["target_ce_ug_per_ml"] = target_ce
+    limits = ClinicalLimits(operators=tuple(operators) if operators else ClinicalLimits.operators,
+                            target_bis_min=target_bis_min, target_bis_max=target_bis_max, max_bolus_mg=max_bolus_mg,
+                            max_boluses=max_boluses, bolus_window_s=bolus_window_s)
     main(ControllerNodeConfig(algorithm=algorithm, params=params, room=room, dev_id=dev_id, clock=clock, dt_s=dt,
-                              net=net, await_recorder=await_recorder))
+                              net=net, await_recorder=await_recorder,
+                              binding=Binding(patient=patient_id, monitor=monitor_id, pump=pump_id), limits=limits,
+                              signing_key=signing_key))
 
 
 @zenoh_options

@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -25,7 +26,7 @@ import zenoh
 from controller.node import ControllerNodeConfig
 from devices.monitor.node import MonitorNodeConfig
 from devices.patient.model import DEFAULT_PATIENT_ID
-from devices.patient.node import DEFAULT_DURATION_S
+from devices.patient.node import DEFAULT_DURATION_S, PatientNodeConfig
 from devices.pump.node import PumpNodeConfig
 from mcps.app.cli_options import parse_cpus, zenoh_options
 from mcps.core import keys
@@ -33,6 +34,7 @@ from mcps.core.errors import McpsError
 from mcps.core.messages import ControllerHistory, ControllerState, join_controller_history
 from mcps.core.net import ZenohOptions, open_session, replies
 from mcps.core.procs import popen_guarded
+from mcps.core.signing import SigningKey
 from recorder.writer import RecorderConfig
 
 
@@ -201,12 +203,20 @@ class CaseRunner:
             self.wait_alive("recorder", RecorderConfig.dev_id)
         if s.rerun:
             self.spawn("viewer", ["view-live"])
-        mon = ["monitor", *clock, "--noise-stream", str(s.patient), "--disturbance", s.disturbance]
+        patient_id, monitor_id, pump_id = PatientNodeConfig.dev_id, MonitorNodeConfig.dev_id, PumpNodeConfig.dev_id
+        mon = ["monitor", *clock, "--noise-stream", str(s.patient), "--disturbance", s.disturbance,
+               "--patient", patient_id]
         if s.noise_seed is not None:
             mon += ["--noise-seed", str(s.noise_seed)]
         self.spawn("monitor", mon)
-        self.spawn("pump", ["pump", *clock, "--speed", str(s.speed)])
-        self.spawn("controller", ["controller", *clock, "--algorithm", s.algorithm, "--id", CONTROLLER_ID])
+        # a command-signing key pair for this case's controller: the pump obeys only commands it signed
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        key_dir = Path(tempfile.mkdtemp(prefix="keys-", dir=self.run_dir))  # its own, even in a shared run dir
+        key_file, _ = SigningKey.generate(CONTROLLER_ID).save_pair(key_dir)
+        self.spawn("pump", ["pump", *clock, "--speed", str(s.speed), "--keys", str(key_file.parent)])
+        self.spawn("controller", ["controller", *clock, "--algorithm", s.algorithm, "--id", CONTROLLER_ID,
+                                  "--patient", patient_id, "--monitor", monitor_id, "--pump", pump_id,
+                                  "--signing-key", str(key_file)])
         for kind, dev in (("monitor", MonitorNodeConfig.dev_id), ("pump", PumpNodeConfig.dev_id),
                           ("controller", CONTROLLER_ID)):
             self.wait_alive(kind, dev)

@@ -1,0 +1,204 @@
+"""Which BIS samples the controller acts on (pure: no Zenoh): time, rate and plausibility checks.
+
+The controller's model advances by time, never by message count. In wall clock a sample drives a
+control step only if at least the monitor's declared sample period (its DeviceInfo `dt_s`, less
+`tolerance`) has passed in case time since the last step (the sample's `t_s`), its sender stamp is
+newer than the last one's, and its case time does not run ahead of the pump's (the pump's status `t_s`
+is the loop's clock): a monitor's case time may lead the pump's by a constant (they started at
+different moments) but that lead may not grow by more than `lead_slack_periods` sample periods. A
+flood of samples, however their `t_s` is set, therefore advances the model no faster than the case
+clock. (In lockstep the step index does this: `controller.pairing`.)
+
+A sample that passes the time checks is still judged for plausibility: its BIS must lie in the range
+the monitor announces, and a valid BIS may not move by more than `jump_max_bis` per sample period
+from the previous valid one. An implausible sample is not acted on as a measurement: the control
+step runs on the model alone (open loop, or the algorithm's hold), with a medium alarm, until the
+samples are plausible again. A sample whose `t_s` goes backwards is not acted on at all.
+
+Why `jump_max_bis` = 35: the monitor's noise (std 3 BIS, correlation time 2 s) and the Struys 2004
+stimulation profile changed the displayed BIS by at most 12.9 BIS between two 1 s samples over all 13
+patients x 2 h (`mcps simulate --patient all --noise-seed 1 --disturbance struys --duration-min 120`);
+35 also admits a whole +20 stimulation step arriving within one sample on top of that. A spoofed
+BIS 100 on a patient at 50 moves by 50 and is caught. Because the reference is the previous valid
+sample judged (plausible or not), a genuine step is refused once and accepted from the next sample on,
+while samples alternating between two sources keep being refused.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+from mcps.core.errors import McpsError
+from mcps.core.messages import BisMeasurement
+
+JUMP_MAX_BIS = 35.0  # see the module docstring for the measurement behind it
+
+
+class InputConfigError(McpsError, ValueError):
+    """Input checks that cannot be built as configured."""
+
+    def __init__(self, what: str) -> None:
+        super().__init__(f"BIS input checks: {what}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class InputLimits:
+    """Time, rate and plausibility limits of the BIS input (units in the names; periods in the monitor's
+    declared sample period `dt_s`)."""
+
+    dt_s: float = 1.0
+    tolerance: float = 0.1  # a sample may come this fraction of a period early
+    lead_slack_periods: float = 2.0  # how far the monitor's case time may run ahead of the pump's, beyond its lead
+    jump_max_bis: float = JUMP_MAX_BIS
+    bis_min: float = 0.0
+    bis_max: float = 100.0
+    refusals_to_alarm: int = 3  # too-fast samples within `alarm_window` accepted ones that raise the rate alarm
+    alarm_window: int = 10
+
+    def __post_init__(self) -> None:
+        if not (self.dt_s > 0 and 0 <= self.tolerance < 1 and self.lead_slack_periods >= 0):
+            raise InputConfigError("need dt_s > 0, 0 <= tolerance < 1, lead_slack_periods >= 0")
+        if not (self.jump_max_bis > 0 and self.bis_min < self.bis_max):
+            raise InputConfigError("need jump_max_bis > 0 and bis_min < bis_max")
+        if not (1 <= self.refusals_to_alarm <= self.alarm_window):
+            raise InputConfigError("need 1 <= refusals_to_alarm <= alarm_window")
+
+
+class Verdict(Enum):
+    """What the controller does with a sample."""
+
+    ACCEPT = "accept"  # a control step on this measurement
+    IMPLAUSIBLE = "implausible"  # a control step on the model alone (the BIS is not used), medium alarm
+    TOO_FAST = "too-fast"  # no step: faster than the declared rate (counted; alarm if persistent)
+    BACKWARDS = "backwards"  # no step: t_s or stamp older than the last step's, medium alarm
+
+    @property
+    def steps(self) -> bool:
+        return self in (Verdict.ACCEPT, Verdict.IMPLAUSIBLE)
+
+
+@dataclass(frozen=True)
+class Judgement:
+    verdict: Verdict
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class AlarmState:
+    """The two input alarms as they should be now: implausible samples, too many samples."""
+
+    implausible: bool
+    too_fast: bool
+
+
+@dataclass
+class SampleGate:
+    """Judges each BIS sample of the selected monitor (wall clock); see the module docstring."""
+
+    limits: InputLimits = field(default_factory=InputLimits)
+    last_t_s: float | None = None  # case time of the last control step
+    last_stamp_ns: int = -1
+    pump_t_s: float | None = None  # the pump's latest case time
+    min_lead_s: float = math.inf  # smallest lead of the monitor's case time over the pump's seen at a step
+    ref_bis: float | None = None  # the previous valid sample judged
+    ref_t_s: float = 0.0
+    too_fast: int = 0  # counts, for the node's log and tests
+    backwards: int = 0
+    implausible: int = 0
+    _window_seen: int = 0
+    _window_refused: int = 0
+    _implausible_now: bool = False
+    _too_fast_now: bool = False
+
+    def on_pump_clock(self, t_s: float) -> None:
+        """The pump's status case time (its clock); a pump restarting from 0 starts the lead afresh."""
+        if self.pump_t_s is not None and t_s < self.pump_t_s:
+            self.min_lead_s = math.inf
+        self.pump_t_s = t_s
+
+    def reset(self) -> None:
+        """Forget the stream (the monitor or patient left or came back: its case time may start afresh)."""
+        self.last_t_s, self.last_stamp_ns, self.pump_t_s, self.min_lead_s = None, -1, None, math.inf
+        self.ref_bis = None
+        self._implausible_now = False
+
+    def judge(self, m: BisMeasurement) -> Judgement:
+        """The verdict on one sample; a sample that steps becomes the last step."""
+        lim = self.limits
+        if self.last_t_s is not None:
+            if m.t_s < self.last_t_s or m.stamp_ns <= self.last_stamp_ns:
+                self.backwards += 1
+                self._implausible_now = True
+                what = "case time" if m.t_s < self.last_t_s else "stamp"
+                return Judgement(Verdict.BACKWARDS, f"{what} goes backwards (t_s {m.t_s} after {self.last_t_s})")
+            if m.t_s - self.last_t_s < lim.dt_s * (1.0 - lim.tolerance):
+                return self._refuse_fast(f"t_s {m.t_s} only {m.t_s - self.last_t_s:.3g} s after the last step "
+                                         f"(declared period {lim.dt_s} s)")
+        if self.pump_t_s is not None:
+            lead = m.t_s - self.pump_t_s
+            if lead > self.min_lead_s + lim.lead_slack_periods * lim.dt_s:
+                return self._refuse_fast(f"case time {m.t_s} runs ahead of the pump's clock ({self.pump_t_s})")
+            self.min_lead_s = min(self.min_lead_s, lead)
+        self.last_t_s, self.last_stamp_ns = m.t_s, m.stamp_ns
+        self._count_step()
+        reason = self.plausibility(m)
+        return Judgement(Verdict.IMPLAUSIBLE, reason) if reason else Judgement(Verdict.ACCEPT)
+
+    def plausibility(self, m: BisMeasurement) -> str:
+        """Why a sample's value is implausible ("" if it is not); the sample becomes the jump reference.
+        (The wall clock's `judge` calls it after the time checks; lockstep calls it on each decided step.)"""
+        reason = self._implausibility(m)
+        if m.valid:
+            self.ref_bis, self.ref_t_s = m.bis, m.t_s
+        self._implausible_now = bool(reason)
+        if reason:
+            self.implausible += 1
+        return reason
+
+    def _implausibility(self, m: BisMeasurement) -> str:
+        lim = self.limits
+        if not lim.bis_min <= m.bis <= lim.bis_max:
+            return f"BIS {m.bis} outside the monitor's range {lim.bis_min}-{lim.bis_max}"
+        if m.valid and self.ref_bis is not None:
+            periods = max(1.0, (m.t_s - self.ref_t_s) / lim.dt_s)
+            if abs(m.bis - self.ref_bis) > lim.jump_max_bis * periods:
+                return (f"BIS jumped from {self.ref_bis:.1f} to {m.bis:.1f} in {m.t_s - self.ref_t_s:.3g} s "
+                        f"(at most {lim.jump_max_bis:g} per {lim.dt_s:g} s period)")
+        return ""
+
+    def _refuse_fast(self, reason: str) -> Judgement:
+        self.too_fast += 1
+        self._window_refused += 1
+        if self._window_refused >= self.limits.refusals_to_alarm:
+            self._too_fast_now = True
+        return Judgement(Verdict.TOO_FAST, reason)
+
+    def _count_step(self) -> None:
+        self._window_seen += 1
+        if self._window_seen >= self.limits.alarm_window:
+            if not self._window_refused:
+                self._too_fast_now = False  # a whole window without an extra sample
+            self._window_seen = self._window_refused = 0
+
+    @property
+    def alarms(self) -> AlarmState:
+        return AlarmState(self._implausible_now, self._too_fast_now)
+
+
+@dataclass
+class Tally:
+    """Samples ignored for one reason: counted, and logged at most every `every_s` (monotonic seconds)."""
+
+    every_s: float = 10.0
+    count: int = 0
+    _logged_s: float = -math.inf
+    _logged_count: int = 0
+
+    def add(self, now_s: float) -> int:
+        """Count one; the number to report now (those since the last report), or 0 to stay quiet."""
+        self.count += 1
+        if now_s - self._logged_s < self.every_s:
+            return 0
+        n, self._logged_s, self._logged_count = self.count - self._logged_count, now_s, self.count
+        return n

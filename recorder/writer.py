@@ -7,6 +7,15 @@ travelled, integer-ns `log_time` (received) beside `publish_time` (the sender's 
 messages that fail validation (raw bytes kept on an `application/octet-stream` channel marked
 invalid) are recorded as RecorderEvents. Chunks are flushed at least every `flush_s`, so a
 recorder killed with SIGKILL leaves a file whose older messages `mcps recover` reads back.
+
+Nothing it receives can break it. A file has at most `max_channels` channels for keys nobody announced
+(MCAP channel ids are 16-bit); beyond that budget the messages of new keys go to one catch-all channel
+per message encoding that keeps each message's key (`catch_all_payload`). The keys of devices whose
+liveliness token is valid in the room always get their own channels (up to MCAP's own limit). Its queue
+is bounded (messages and bytes: what does not fit is counted, not recorded), a payload larger than any
+message of the system is counted and dropped, device information is fetched without ever blocking the
+writer, and on SIGINT it stops draining after `stop_drain_s`: the file is always finished, and its
+`recorder` metadata accounts for everything not on a channel of its own.
 """
 from __future__ import annotations
 
@@ -20,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Literal
+from typing import Literal, cast
 
 import zenoh
 from mcap.records import MessageIndex
@@ -28,6 +37,7 @@ from mcap.writer import CompressionType, Writer
 
 from mcps.core import __version__, keys
 from mcps.core.messages import (
+    MAX_PAYLOAD_BYTES,
     MESSAGE_TYPES,
     DeviceInfo,
     MessageError,
@@ -38,6 +48,7 @@ from mcps.core.messages import (
     schema_name,
 )
 from mcps.core.net import Node, ZenohOptions, install_stop_handlers
+from mcps.core.ratelimit import RateLimitedLog
 
 log = logging.getLogger("mcps.recorder")
 
@@ -45,6 +56,30 @@ TYPES = {t.__name__: t for t in MESSAGE_TYPES}
 EventKind = Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started"]  # RecorderEvent.kind
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode 5, length, channel, sequence, log, publish
+
+MAX_CHANNELS = 4096  # channels per file for keys no valid device token announced (then: the catch-all)
+MCAP_CHANNEL_LIMIT = 65_000  # every channel of a file, announced devices' too (MCAP channel ids are 16-bit)
+CATCH_ALL_TOPIC = "(catch-all)"  # topic prefix of the catch-all channels; `/json` or `/octet-stream` follows
+CATCH_ALL_FRAMING = ('json: {"key": <key>, "data": <the message as it travelled>}; octet-stream: key length '
+                     '(4 bytes, little-endian), key (UTF-8), the payload as it travelled')
+_KEY_LEN = struct.Struct("<I")
+
+
+def catch_all_payload(key: str, data: bytes, valid: bool) -> bytes:
+    """A message of `key` as the catch-all channel of its encoding keeps it (CATCH_ALL_FRAMING)."""
+    k = key.encode()
+    if valid:  # data is a JSON object (it decoded as a message of ours)
+        return b'{"key":' + json.dumps(key).encode() + b',"data":' + data + b"}"
+    return _KEY_LEN.pack(len(k)) + k + data
+
+
+def split_catch_all(payload: bytes, valid: bool) -> tuple[str, bytes]:
+    """(key, payload as it travelled) of a catch-all channel's message (`catch_all_payload` undone)."""
+    if valid:
+        obj = json.loads(payload)
+        return obj["key"], json.dumps(obj["data"], separators=(",", ":")).encode()
+    (n,) = _KEY_LEN.unpack_from(payload)
+    return payload[4:4 + n].decode(), payload[4 + n:]
 
 
 def _fast_add_message(w: Writer):
@@ -139,6 +174,10 @@ class RecorderConfig:
     split_bytes: int | None = None
     case_config: str = "{}"
     net: ZenohOptions = field(default_factory=ZenohOptions)
+    max_channels: int = MAX_CHANNELS  # per file, for keys of no announced device (then the catch-all)
+    max_queue: int = 1_000_000  # samples waiting for the writer; beyond: counted, not recorded
+    max_queue_bytes: int = 256 << 20  # their payload bytes (approximate: counted from two threads)
+    stop_drain_s: float = 2.0  # on stop, how long the writer keeps draining what was queued
 
 
 class McapSession:
@@ -167,6 +206,9 @@ class McapSession:
         self.schemas: dict[str, int] = {}
         self.channels: dict[tuple[str, bool], int] = {}
         self._valid_cids: dict[str, int] = {}  # key -> id of its valid (json) channel
+        self._catch_all: dict[bool, int] = {}  # valid -> id of the catch-all channel of that encoding
+        self.unannounced = 0  # channels of keys no device token announced (at most cfg.max_channels)
+        self.accounted = False  # the recorder's `recorder` metadata is written
         self._add_message = _fast_add_message(self.w)  # (channel_id, log_time, data, publish_time, sequence)
         self._splits = bool(self.cfg.split_s or self.cfg.split_bytes)
         self.opened_ns = time.time_ns()
@@ -184,11 +226,33 @@ class McapSession:
         for name, data in self.meta:  # device information seen so far goes into every part
             self.w.add_metadata(name, data)
 
-    def channel(self, key: str, type_name: str | None, valid: bool) -> int:
-        """Channel id of (key, valid), registered (with its schema) on first use."""
+    def has_channel(self, key: str, valid: bool, announced: bool) -> bool:
+        """Whether (key, valid) has, or may now get, a channel of its own (else: the catch-all)."""
+        if (key, valid) in self.channels:
+            return True
+        n = len(self.channels) + len(self._catch_all)
+        return n < MCAP_CHANNEL_LIMIT and (announced or self.unannounced < self.cfg.max_channels)
+
+    def _catch_all_channel(self, valid: bool) -> int:
+        cid = self._catch_all.get(valid)
+        if cid is None:
+            enc = "json" if valid else "application/octet-stream"
+            cid = self._catch_all[valid] = self.w.register_channel(
+                topic=f"{CATCH_ALL_TOPIC}/{enc.rpartition('/')[2]}", message_encoding=enc, schema_id=0,
+                metadata={"catch_all": "true", "valid": str(valid).lower(), "framing": CATCH_ALL_FRAMING,
+                          "max_channels": str(self.cfg.max_channels)})
+        return cid
+
+    def channel(self, key: str, type_name: str | None, valid: bool, announced: bool = True) -> int:
+        """Channel id of (key, valid), registered (with its schema) on first use; the catch-all channel of
+        its encoding when it may not get one of its own (`has_channel`)."""
         ck = (key, valid)
         cid = self.channels.get(ck)
         if cid is None:
+            if not self.has_channel(key, valid, announced):
+                return self._catch_all_channel(valid)
+            if not announced:
+                self.unannounced += 1
             if valid and type_name:
                 sid = self.schemas.get(type_name)
                 if sid is None:
@@ -204,13 +268,19 @@ class McapSession:
             self.channels[ck] = cid
         return cid
 
-    def write(self, key: str, type_name: str | None, valid: bool, data: bytes, log_ns: int, pub_ns: int, seq: int) -> None:
+    def write(self, key: str, type_name: str | None, valid: bool, data: bytes, log_ns: int, pub_ns: int, seq: int,
+              announced: bool = True) -> bool:
+        """Record one message; False if it went to the catch-all channel (its key kept in the payload)."""
         cid = self._valid_cids.get(key) if valid else None  # hot path: one str-keyed lookup
+        own = True
         if cid is None:
-            cid = self.channel(key, type_name, valid)
+            cid = self.channel(key, type_name, valid, announced)
+            if cid == self._catch_all.get(valid):
+                data, own = catch_all_payload(key, data, valid and type_name is not None), False
         self._add_message(cid, log_ns, data, pub_ns, seq & 0xFFFFFFFF)
         if self._splits:
             self._maybe_split(log_ns)
+        return own
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self.meta.append((name, data))
@@ -255,17 +325,35 @@ class Recorder:
         except BaseException:
             self.mcap.finish()
             raise
-        self.next_seq: dict[tuple[str, str], int] = {}
+        self.next_seq: dict[tuple[str, str], int] = {}  # only for keys with a channel of their own: bounded
         self.counts: collections.Counter = collections.Counter()
-        self.pending_info: list[tuple[str, str, str]] = []
+        # devices to ask for their information (bounded: a flood of tokens forgets the oldest), asked at most
+        # INFO_GETS_PER_S a second without waiting: the replies come through the queue
+        self.pending_info: collections.deque[tuple[str, str, str]] = collections.deque(maxlen=1024)
+        self._info_budget = 0.0
+        self._info_at = time.monotonic()
+        self.present: dict[tuple[str, str, str], int] = {}  # devices whose valid token is alive (room, kind, id)
         self.event_key = keys.recorder_event(self.node.room, cfg.dev_id)
+        self.present[(self.node.room, "recorder", cfg.dev_id)] = 1  # its own events have their own channel
         self.event_seq = 0
+        self.refusals = RateLimitedLog(log)
+        self._queued_bytes = [0]  # payload bytes in the queue (updated from zenoh's threads and the writer)
         s = self.node.session
         q = self.q
+        counts, queued = self.counts, self._queued_bytes
+        max_items, max_bytes = cfg.max_queue, cfg.max_queue_bytes
 
         def on_sample(smp: zenoh.Sample, append=q.append, now_ns=time.time_ns) -> None:
             # zenoh's thread: only stamp and queue (the writer thread decodes and writes)
-            append(("msg", str(smp.key_expr), smp.payload.to_bytes(), now_ns()))
+            data = smp.payload.to_bytes()
+            n = len(data)
+            if n > MAX_PAYLOAD_BYTES:
+                counts["dropped-oversize"] += 1  # larger than any message of the system
+            elif len(q) >= max_items or queued[0] >= max_bytes:
+                counts["dropped-queue-full"] += 1
+            else:
+                queued[0] += n
+                append(("msg", str(smp.key_expr), data, now_ns()))
 
         with self.node.closing_on_error():
             try:
@@ -292,6 +380,7 @@ class Recorder:
 
     def close(self) -> None:
         """Finish the file (idempotent) and close the node."""
+        self._account()
         try:
             self.mcap.finish()
         finally:
@@ -305,6 +394,24 @@ class Recorder:
         self.mcap.write(self.event_key, "RecorderEvent", True, encode(ev), now, now, ev.seq)
         self.counts["events"] += 1
 
+    def _account(self) -> None:
+        """What was not recorded on a channel of its own, as `recorder` metadata of the file (once per file)."""
+        if self.mcap._finished or self.mcap.accounted:
+            return
+        self.mcap.accounted = True
+        c = self.counts
+        self.mcap.w.add_metadata("recorder", {
+            "messages": str(c["messages"]), "invalid": str(c["invalid"]), "foreign": str(c["foreign"]),
+            "catch_all": str(c["catch-all"]), "dropped_oversize": str(c["dropped-oversize"]),
+            "dropped_queue_full": str(c["dropped-queue-full"]), "not_recorded_at_stop": str(c["not-recorded-at-stop"]),
+            "errors": str(c["errors"]), "channels_unannounced": str(self.mcap.unannounced),
+            "max_channels": str(self.cfg.max_channels)})
+
+    def _announced(self, key: str) -> bool:
+        """Whether `key` belongs to a device whose valid liveliness token is alive in the room."""
+        d = keys.device_key(key)
+        return d is not None and d[:3] in self.present
+
     def _route(self, key: str) -> tuple[str | None, type | None]:
         """(type name, message type) of a key, worked out once per key (keys are few, messages many)."""
         r = self._routes.get(key)
@@ -315,19 +422,35 @@ class Recorder:
                 self._routes[key] = r
         return r
 
+    def _refuse(self, key: str, type_name: str | None, data: bytes, recv_ns: int, reason: str, count: str) -> None:
+        """Keep a payload that is not a valid message of its key (raw bytes, invalid channel or catch-all); an
+        event for each on a channel of its own, a count (and a rate-limited log line) for the catch-all's."""
+        self.counts[count] += 1
+        if self.mcap.write(key, type_name, False, data, recv_ns, recv_ns, 0, self._announced(key)):
+            self.event("invalid-message", key, reason)
+        else:
+            self.counts["catch-all"] += 1
+            self.refusals(count, logging.WARNING, "channel budget spent: %s message on %r kept on the catch-all "
+                          "channel (%s)", count, key[:200], reason)
+
     def _handle_msg(self, key: str, data: bytes, recv_ns: int) -> None:
+        self._queued_bytes[0] -= len(data)
         type_name, msg_type = self._route(key)
         if msg_type is None:
             if not key.endswith("/info"):
-                self.mcap.write(key, type_name, False, data, recv_ns, recv_ns, 0)
-                self.event("invalid-message", key, "not a data key of this system")
+                self._refuse(key, type_name, data, recv_ns, "not a data key of this system", "foreign")
             return
         try:
             msg = decode(data, msg_type, key)
         except MessageError as e:
-            self.mcap.write(key, type_name, False, data, recv_ns, recv_ns, 0)
-            self.counts["invalid"] += 1
-            self.event("invalid-message", key, e.reason)
+            self._refuse(key, type_name, data, recv_ns, e.reason, "invalid")
+            return
+        announced = self._announced(key)
+        if not self.mcap.has_channel(key, True, announced):
+            self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, msg.seq, announced)
+            self.counts["catch-all"] += 1
+            self.refusals("catch-all", logging.WARNING, "channel budget spent: messages on %r (and other keys no "
+                          "device announced) kept on the catch-all channel", key[:200])
             return
         seq = msg.seq
         stream = (key, msg.source)  # each publisher numbers its own messages (several may share a key)
@@ -339,19 +462,41 @@ class Recorder:
             else:
                 self.event("gap", key, f"publisher {msg.source} restarted: seq {seq} after {exp - 1}", -1, 0)
         self.next_seq[stream] = seq + 1
-        self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, seq)
+        self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, seq, announced)
         self._n_messages += 1
         if isinstance(msg, DeviceInfo):  # a configuration change (controller algorithm and parameters)
             self.mcap.add_metadata(f"config/{key}/{seq}", device_metadata(msg))
 
     def _handle_alive(self, key: str, alive: bool) -> None:
-        self.event("device-joined" if alive else "device-left", key)
+        d = keys.device_key(key)
+        if d is None or d[3] != "alive":  # e.g. `.../monitor/bad:id/alive`: no device of ours
+            self.counts["invalid-tokens"] += 1
+            self.refusals("invalid token", logging.WARNING, "ignoring liveliness token %r: not a device token of "
+                          "this system", key[:200])
+            return
+        dev = d[:3]
         if alive:
-            try:
-                room, kind, dev, _ = keys.parse(key)
-                self.pending_info.append((room, kind, dev))
-            except keys.InvalidKey:
-                pass
+            self.present[dev] = self.present.get(dev, 0) + 1
+            self.pending_info.append(dev)
+        elif dev in self.present:
+            self.present[dev] -= 1
+            if self.present[dev] <= 0:
+                del self.present[dev]
+        self.event("device-joined" if alive else "device-left", key)
+
+    def _handle_info(self, key: str, data: bytes | None) -> None:
+        """A reply to an information query (`_fetch_info`): the device's metadata, if it is valid."""
+        if data is None:
+            return
+        try:
+            info = cast(DeviceInfo, decode(data, DeviceInfo, key))  # decode checked its type
+        except MessageError as e:
+            self.refusals("invalid info", logging.WARNING, "%s", e)
+            return
+        d = keys.device_key(key)
+        if d is not None:
+            room, kind, dev, _ = d
+            self.mcap.add_metadata(f"device/{room}/{kind}/{dev}", device_metadata(info))
 
     def drain(self, max_items: int | None = None) -> int:
         """Handle queued samples (at most max_items, so a sustained flood still lets run() flush on time)."""
@@ -367,23 +512,43 @@ class Recorder:
                 try:
                     if item[0] == "msg":
                         handle_msg(item[1], item[2], item[3])
-                    else:
+                    elif item[0] == "alive":
                         self._handle_alive(item[1], item[2])
-                except Exception:  # one bad sample must not cost the rest of the recording
-                    log.exception("could not record a sample on %s", item[1])
+                    else:
+                        self._handle_info(item[1], item[2])
+                except Exception as e:  # one bad sample must not cost the rest of the recording
                     self.counts["errors"] += 1
+                    self.refusals(f"error {type(e).__name__}", logging.ERROR, "could not record a sample on %r: %r",
+                                  str(item[1])[:200], e)
         finally:
             if self._n_messages:
                 self.counts["messages"] += self._n_messages
                 self._n_messages = 0
+            if not q:
+                self._queued_bytes[0] = 0  # drift of the two threads' unlocked updates ends here
         return n
 
+    INFO_GETS_PER_S = 50.0
+
     def _fetch_info(self) -> None:
-        while self.pending_info:
-            room, kind, dev = self.pending_info.pop(0)
-            info = self.node.query_info(room, kind, dev, timeout_s=0.5)
-            if info is not None:
-                self.mcap.add_metadata(f"device/{room}/{kind}/{dev}", device_metadata(info))
+        """Ask devices that joined for their information, at most INFO_GETS_PER_S a second, without waiting:
+        each reply is queued for the writer (`_handle_info`)."""
+        now = time.monotonic()
+        self._info_budget = min(self.INFO_GETS_PER_S, self._info_budget + (now - self._info_at) * self.INFO_GETS_PER_S)
+        self._info_at = now
+        append = self.q.append
+        while self.pending_info and self._info_budget >= 1.0:
+            self._info_budget -= 1.0
+            room, kind, dev = self.pending_info.popleft()
+            key = keys.info(room, kind, dev)
+
+            def on_reply(reply: zenoh.Reply, key: str = key) -> None:
+                if reply.ok is not None:
+                    append(("info", key, reply.ok.payload.to_bytes()[:MAX_PAYLOAD_BYTES + 1], 0))
+            try:
+                self.node.session.get(key, on_reply, timeout=0.5)
+            except zenoh.ZError as e:
+                self.refusals("info query", logging.WARNING, "could not ask %s for its information: %s", key, e)
 
     def run(self) -> None:
         stop = self.node.stop
@@ -403,8 +568,14 @@ class Recorder:
             try:
                 for s in self._subs:
                     s.undeclare()
-                while self.drain():
+                deadline = time.monotonic() + self.cfg.stop_drain_s
+                while self.drain(self.DRAIN_BATCH) and time.monotonic() < deadline:
                     pass
+                if self.q:  # a flood outlasting the stop: counted, not recorded
+                    self.counts["not-recorded-at-stop"] += len(self.q)
+                    log.warning("stopped with %d sample(s) still queued: not recorded", len(self.q))
+                    self.q.clear()
+                self._account()
             finally:
                 self.mcap.finish()  # the summary is written whatever happened above
             log.info("recorded %s into %s", dict(self.counts), ", ".join(map(str, self.mcap.paths)))

@@ -42,6 +42,7 @@ class Summary:
     undecodable: int    # recorded as valid but do not decode now (a damaged or altered file)
     metrics: CaseMetrics | None
     session: dict
+    problem: str = ""   # why the recording is partial (where it ends), "" when complete
 
 
 def case_series(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -84,4 +85,4 @@ def summarise(rec: Recording) -> Summary:
     t, bis, rate, dt = case_series(rec)
     metrics = case_metrics(t, bis, rate, dt) if len(t) > MIN_METRIC_SAMPLES else None
     return Summary(dur, rec.complete, channels, gaps, [d.msg for d in rec.typed(Alarm)], presence, devices, invalid,
-                   len(rec.invalid()), metrics, rec.meta("session"))
+                   len(rec.invalid()), metrics, rec.meta("session"), rec.problem)

@@ -1,9 +1,16 @@
 """`mcps audit`: re-run the recorded controller on the recorded inputs and compare, sample by sample.
 
 The controller's algorithm, parameters and setup come from its recorded configuration (DeviceInfo on
-its config key). Each ControllerState names the BIS sample it acted on and the delivered infusion it
+its config key), and so does the warm start it joined the case with (its `warm_start` detail: the
+steps of pump history, E0 and a digest of the rates, which are the pump's recorded statuses, or zeros
+at a fresh start). Each ControllerState names the BIS sample it acted on and the delivered infusion it
 used; the audit checks those inputs against the recorded BIS and pump reports, re-computes the
-command, and compares it bit for bit with the recorded PumpCommand. Verified, or the first divergence.
+command, and compares it bit for bit with the recorded PumpCommand.
+
+Every message is read through the project's one typed decoder (`Recording.typed`). The result says how
+much was verified: samples re-computed of the controller states recorded, and their case-time span. It
+is "verified" only when the file is whole and every recorded state of the controller was re-computed;
+a partial file, a state that does not decode, or the first divergence make it "not verified".
 """
 from __future__ import annotations
 
@@ -13,98 +20,197 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.base import Controller, ControllerError, ControllerSetup, Observation, create, switch_algorithm
+from controller.node import warm_start_detail
 from mcps.core import keys
-from mcps.core.messages import Modes
+from mcps.core.messages import (
+    BisMeasurement,
+    ControllerState,
+    DeviceInfo,
+    Modes,
+    PumpCommand,
+    PumpStatus,
+)
 from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h
-from recorder.reading import Recording
+from recorder.reading import Decoded, Recording
 
 
 @dataclass(frozen=True)
 class AuditResult:
     verified: bool
-    samples: int
-    first_divergence: str = ""
+    samples: int                 # controller samples re-computed and found equal
+    first_divergence: str = ""   # why it is not verified ("" when it is)
+    states: int = 0              # ControllerState records of the audited controller in the file (valid or not)
+    first_t_s: float | None = None  # case time of the first and last sample re-computed
+    last_t_s: float | None = None
+
+    def describe(self) -> str:
+        """One line: what was verified, of how much, over which span; or why not."""
+        span = (f", case time {self.first_t_s:.1f}-{self.last_t_s:.1f} s"
+                if self.first_t_s is not None and self.last_t_s is not None else "")
+        if self.verified:
+            return (f"verified: {self.samples} of {self.states} recorded controller states re-computed bit for bit"
+                    f"{span}")
+        return f"NOT verified ({self.samples} of {self.states} recorded controller states agree{span}): " \
+               f"{self.first_divergence}"
 
 
-def _setup(detail: dict) -> tuple[ControllerSetup, dict, float]:
-    traits = PatientTraits(**json.loads(detail["patient"]))
+class _Divergence(Exception):
+    """The audit stops here: the recording does not show what the controller did, or disagrees with it."""
+
+
+def _topic_id(topic: str) -> tuple[str, str]:
+    """(kind, id) of a recorded key; ("", "") for a key that does not parse."""
+    try:
+        _, kind, dev, _ = keys.parse(topic)
+    except keys.InvalidKey:
+        return "", ""
+    return kind, dev
+
+
+def _setup(detail: dict[str, str]) -> tuple[ControllerSetup, dict, float]:
+    try:
+        traits = PatientTraits(**json.loads(detail["patient"]))
+        params = json.loads(detail["parameters"])
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+    if not isinstance(params, dict):
+        raise ValueError(f"parameters are not an object: {params!r:.80}")
     setup = ControllerSetup((traits,), float(detail["dt_s"]), float(detail["max_rate_mg_per_s"]))
-    return setup, json.loads(detail["parameters"]), float(detail["concentration_mg_per_ml"])
+    return setup, params, float(detail["concentration_mg_per_ml"])
 
 
 def audit(rec: Recording, controller_id: str | None = None) -> AuditResult:
-    configs = [m for m in rec.of_type("DeviceInfo") if keys.parse(m.topic)[1] == "controller"]
+    configs = [d for d in rec.typed(DeviceInfo) if _topic_id(d.rec.topic)[0] == "controller"]
     if controller_id is None:
         if not configs:
             return AuditResult(False, 0, "no controller configuration in the recording")
-        controller_id = keys.parse(configs[0].topic)[2]
-    configs = [m for m in configs if keys.parse(m.topic)[2] == controller_id]
-    states = [m for m in rec.of_type("ControllerState") if keys.parse(m.topic)[2] == controller_id]
-    commands = [json.loads(m.data) for m in rec.of_type("PumpCommand")]
-    commands = [c for c in commands if c["controller_id"] == controller_id and c["action"] == "rate"]
-    bis: dict[tuple[str, int], dict] = {}
-    for m in rec.of_type("BisMeasurement"):
-        d = json.loads(m.data)
-        bis[(d["source"], d["seq"])] = d
-    status: dict[tuple[str, int], dict] = {}
-    for m in rec.of_type("PumpStatus"):
-        d = json.loads(m.data)
-        status.setdefault((d["source"], d["step"]), d)
-    if not configs or not states:
-        return AuditResult(False, 0, f"no configuration or state recorded for controller {controller_id}")
-    by_time: dict[float, dict] = {}
-    for c in commands:
-        by_time.setdefault(c["t_s"], c)
-    events = sorted([(m.publish_time, 0, json.loads(m.data)) for m in configs] +
-                    [(m.publish_time, 1, json.loads(m.data)) for m in states], key=lambda e: (e[0], e[1]))
-    ctrl: Controller | None = None
-    conc, algorithm, pump_id, mon_id = 10.0, "", "", ""
-    n = 0
-    for _, kind, d in events:
-        if kind == 0:
-            detail = d["detail"]
-            try:
-                setup, params, conc = _setup(detail)
-                ctrl = _configure(ctrl, algorithm, detail["algorithm"], setup, params)
-            except (ControllerError, KeyError, TypeError, ValueError) as e:
-                return AuditResult(False, n, f"the recorded controller configuration cannot be rebuilt: {_why(e)}")
-            algorithm = detail["algorithm"]
-            pump_id, mon_id = detail.get("pump", ""), detail.get("monitor", "")
-            continue
-        if ctrl is None:
-            return AuditResult(False, n, "controller state recorded before its configuration")
-        b = bis.get((mon_id, d["input_bis_seq"]))
-        where = f"t={d['t_s']:.1f} s (step {d['step']})"
-        if b is None or b["bis"] != d["input_bis"] or b["valid"] != d["input_bis_valid"]:
-            return AuditResult(False, n, f"{where}: the BIS the controller acted on ({d['input_bis']!r}) is not the "
-                                         f"recorded sample {d['input_bis_seq']} ({b['bis'] if b else 'missing'!r})")
-        if d["step"] > 0:
-            st = status.get((pump_id, d["step"] - 1))
-            if st is not None and st["delivered_mg_per_s"] != d["input_delivered_mg_per_s"]:
-                return AuditResult(False, n, f"{where}: delivered infusion used {d['input_delivered_mg_per_s']!r} mg/s "
-                                             f"differs from the pump's report {st['delivered_mg_per_s']!r} mg/s")
-        cmd = ctrl.step(Observation(d["t_s"], np.array([d["input_bis"]]), np.array([d["input_bis_valid"]]),
-                                    np.array([d["input_delivered_mg_per_s"]])))
-        if d["mode"] == Modes.STANDBY:  # it tracked the active controller: go on from the state it published
-            if d.get("internal_state") is not None:
+        controller_id = _topic_id(configs[0].rec.topic)[1]
+    configs = [d for d in configs if _topic_id(d.rec.topic)[1] == controller_id]
+    recorded_states = sum(1 for m in rec.of_type("ControllerState") if _topic_id(m.topic) == ("controller", controller_id))
+    states = [d for d in rec.typed(ControllerState) if _topic_id(d.rec.topic) == ("controller", controller_id)]
+    run = _Run(rec, controller_id)
+    try:
+        if not configs or not states:
+            raise _Divergence(f"no configuration or state recorded for controller {controller_id}")
+        run.replay(configs, states)
+        if run.n == 0:
+            raise _Divergence("no controller sample to re-compute")
+        if len(states) != recorded_states:
+            raise _Divergence(f"{recorded_states - len(states)} of the controller's {recorded_states} recorded states "
+                              "do not decode (damaged or altered)")
+        if not rec.complete:
+            raise _Divergence(f"the recording is partial ({rec.problem}): the case may go on beyond it")
+    except _Divergence as e:
+        return run.result(False, str(e), recorded_states)
+    return run.result(True, "", recorded_states)
+
+
+class _Run:
+    """One audit: the recorded inputs by their identity, and the controller re-run on them."""
+
+    def __init__(self, rec: Recording, controller_id: str) -> None:
+        self.commands: dict[float, PumpCommand] = {}
+        for c in rec.typed(PumpCommand):
+            if c.msg.controller_id == controller_id and c.msg.action == "rate":
+                self.commands.setdefault(c.msg.t_s, c.msg)
+        self.bis: dict[tuple[str, int], BisMeasurement] = {(d.msg.source, d.msg.seq): d.msg
+                                                            for d in rec.typed(BisMeasurement)}
+        self.statuses = [d.msg for d in rec.typed(PumpStatus)]
+        self.status: dict[tuple[str, int], PumpStatus] = {}
+        for s in self.statuses:
+            self.status.setdefault((s.source, s.step), s)
+        self.n = 0
+        self.first_t: float | None = None
+        self.last_t: float | None = None
+
+    def result(self, verified: bool, why: str, states: int) -> AuditResult:
+        return AuditResult(verified and self.n > 0, self.n, why, states, self.first_t, self.last_t)
+
+    def replay(self, configs: list[Decoded[DeviceInfo]], states: list[Decoded[ControllerState]]) -> None:
+        events: list[tuple[int, int, DeviceInfo | ControllerState]] = sorted(
+            [(d.rec.publish_time, 0, d.msg) for d in configs] + [(d.rec.publish_time, 1, d.msg) for d in states],
+            key=lambda e: (e[0], e[1]))
+        ctrl: Controller | None = None
+        conc, algorithm, warm, pump_id, mon_id = 10.0, "", "", "", ""
+        for _, _, m in events:
+            if isinstance(m, DeviceInfo):
+                detail = m.detail
                 try:
-                    ctrl.import_state(ctrl.decode_state(d.get("state_schema", ""), d["internal_state"]))
+                    setup, params, conc = _setup(detail)
+                    w = detail.get("warm_start", "")
+                    if w != warm:  # a controller (re)started into a case under way: built afresh, warm-started
+                        ctrl = None
+                    ctrl = _configure(ctrl, algorithm, detail["algorithm"], setup, params)
+                    if w != warm:
+                        self._warm_start(ctrl, w, detail.get("pump", ""))
+                except (ControllerError, KeyError, TypeError, ValueError) as e:
+                    raise _Divergence("the recorded controller configuration cannot be rebuilt: "
+                                      f"{_why(e)}") from None
+                algorithm, warm = detail["algorithm"], w
+                pump_id, mon_id = detail.get("pump", ""), detail.get("monitor", "")
+                continue
+            if ctrl is None:
+                raise _Divergence("controller state recorded before its configuration")
+            self._sample(ctrl, m, conc, pump_id, mon_id)
+
+    def _warm_start(self, ctrl: Controller, record: str, pump_id: str) -> None:
+        """Repeat the recorded warm start: the history is zeros (a fresh start) or the pump's recorded
+        statuses, whichever matches the recorded digest."""
+        if not record:
+            return
+        try:
+            w = json.loads(record)
+            steps, e0, digest = int(w["steps"]), w["e0_bis"], str(w["sha256"])
+            e0 = None if e0 is None else float(e0)
+        except (RecursionError, KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"warm start record {record[:80]!r}: {_why(e)}") from None
+        if not 0 <= steps <= len(self.statuses) + 10_000_000:
+            raise ValueError(f"warm start of {steps} steps")
+        mine = [s.delivered_mg_per_s for s in self.statuses if s.source == pump_id]
+        for rates in (np.zeros(steps), np.array(mine[:steps], dtype=np.float64)):
+            if len(rates) == steps and json.loads(warm_start_detail(rates, e0))["sha256"] == digest:
+                ctrl.warm_start(rates, e0)
+                return
+        raise ValueError(f"the {steps} steps of pump history the controller warm-started from are not in the "
+                         "recording (neither zeros nor the pump's recorded statuses match their digest)")
+
+    def _sample(self, ctrl: Controller, d: ControllerState, conc: float, pump_id: str, mon_id: str) -> None:
+        b = self.bis.get((mon_id, d.input_bis_seq))
+        where = f"t={d.t_s:.1f} s (step {d.step})"
+        if b is None or b.bis != d.input_bis or b.valid != d.input_bis_valid:
+            raise _Divergence(f"{where}: the BIS the controller acted on ({d.input_bis!r}) is not the recorded "
+                              f"sample {d.input_bis_seq} ({b.bis if b else 'missing'!r})")
+        if d.step > 0:
+            st = self.status.get((pump_id, d.step - 1))
+            if st is not None and st.delivered_mg_per_s != d.input_delivered_mg_per_s:
+                raise _Divergence(f"{where}: delivered infusion used {d.input_delivered_mg_per_s!r} mg/s differs "
+                                  f"from the pump's report {st.delivered_mg_per_s!r} mg/s")
+        cmd = ctrl.step(Observation(d.t_s, np.array([d.input_bis]), np.array([d.input_bis_valid]),
+                                    np.array([d.input_delivered_mg_per_s])))
+        if d.mode == Modes.STANDBY:  # it tracked the active controller: go on from the state it published
+            if d.internal_state is not None:
+                try:
+                    ctrl.import_state(ctrl.decode_state(d.state_schema, d.internal_state))
                 except ControllerError as e:
-                    return AuditResult(False, n, f"{where}: the standby's recorded state is refused: {e}")
-            n += 1
-            continue
-        if d["mode"] == Modes.PAUSED:  # the pump got the rate held at the pause, not this sample's
-            n += 1
-            continue
+                    raise _Divergence(f"{where}: the standby's recorded state is refused: {e}") from None
+            self._count(d)
+            return
+        if d.mode == Modes.PAUSED:  # the pump got the rate held at the pause, not this sample's
+            self._count(d)
+            return
         expected = float(mg_per_s_to_ml_per_h(float(cmd.rate_mg_per_s[0]), conc))
-        rc = by_time.get(d["t_s"])
+        rc = self.commands.get(d.t_s)
         if rc is None:
-            return AuditResult(False, n, f"{where}: no recorded pump command")
-        if rc["rate_ml_per_h"] != expected:
-            return AuditResult(False, n, f"{where}: recorded command {rc['rate_ml_per_h']!r} mL/h, "
-                                         f"re-computed {expected!r} mL/h")
-        n += 1
-    return AuditResult(True, n)
+            raise _Divergence(f"{where}: no recorded pump command")
+        if rc.rate_ml_per_h != expected:
+            raise _Divergence(f"{where}: recorded command {rc.rate_ml_per_h!r} mL/h, re-computed {expected!r} mL/h")
+        self._count(d)
+
+    def _count(self, d: ControllerState) -> None:
+        self.n += 1
+        if self.first_t is None:
+            self.first_t = d.t_s
+        self.last_t = d.t_s
 
 
 # operator changes of a running algorithm that its recorded parameters show, and how to repeat them

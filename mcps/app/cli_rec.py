@@ -42,6 +42,7 @@ def record(
 def info(file: Path = typer.Argument(..., help="MCAP recording.")) -> None:
     """Duration, channels, gaps, alarms, devices and the case's metrics of a recording."""
     from rich.console import Console
+    from rich.markup import escape as rich_escape
     from rich.table import Table
 
     from mcps.app.report import metrics_table
@@ -50,7 +51,9 @@ def info(file: Path = typer.Argument(..., help="MCAP recording.")) -> None:
     s = summarise(load(file))
     c = Console()
     c.print(f"[bold]{file}[/bold]  session {s.session.get('session_id', '?')}  room {s.session.get('room', '?')}  "
-            f"duration {s.duration_s:.1f} s  {'complete' if s.complete else '[yellow]no summary (recovered read)[/yellow]'}")
+            f"duration {s.duration_s:.1f} s  {'complete' if s.complete else '[yellow]PARTIAL[/yellow]'}")
+    if not s.complete:
+        c.print(f"[yellow]partial recording:[/yellow] {rich_escape(s.problem)}; what came before it is shown")
     t = Table(title="channels")
     for col in ("topic", "type", "messages", "rate Hz"):
         t.add_column(col, justify="right" if col in ("messages", "rate Hz") else "left")
@@ -74,8 +77,9 @@ def recover(file: Path = typer.Argument(...), out: Optional[Path] = typer.Option
     """Rebuild a valid MCAP file from a recording whose writer was killed before finishing."""
     from recorder.reading import recover as do_recover
     dst = out or file.with_name(file.stem + "-recovered.mcap")
-    n, complete = do_recover(file, dst)
-    typer.echo(f"{n} messages written to {dst}" + ("" if not complete else " (source was already complete)"))
+    n, rec = do_recover(file, dst)
+    typer.echo(f"{n} messages written to {dst}" + (" (source was already complete)" if rec.complete else
+                                                    f"\n  partial source: {rec.problem}; written: what came before it"))
 
 
 @zenoh_options
@@ -103,6 +107,8 @@ def replay(
         from mcps.core import keys
         keys.room_all(room)  # InvalidKey (an McpsError) names what is wrong with it
     rec = load(file)
+    if not rec.complete:
+        typer.echo(f"partial recording: {rec.problem}; replaying what came before it", err=True)
     stop = threading.Event()
     install_stop_handlers(stop)
     n = do_replay(rec, ReplayOptions(speed=speed, start_s=start, end_s=end, key_filter=key, room=room, loop=loop,
@@ -115,10 +121,8 @@ def audit(file: Path = typer.Argument(...), controller_id: Optional[str] = typer
     from mcps.app.audit import audit as do_audit
     from recorder.reading import load
     res = do_audit(load(file), controller_id)
-    if res.verified:
-        typer.echo(f"verified: {res.samples} controller samples re-computed bit for bit")
-    else:
-        typer.echo(f"NOT verified after {res.samples} samples: {res.first_divergence}")
+    typer.echo(res.describe())
+    if not res.verified:
         raise typer.Exit(1)
 
 

@@ -7,6 +7,7 @@ fails is refused with `MessageError` and never acted on.
 """
 from __future__ import annotations
 
+import json
 from typing import Annotated, Any, Final, Literal, Union, get_args
 
 import msgspec
@@ -291,8 +292,34 @@ def decode(payload: bytes, expected: type[Message] | None = None, key: str = "?"
         msg = _any.decode(payload)  # the union needs the schema tag: no message without its version
     except (msgspec.ValidationError, msgspec.DecodeError) as e:
         raise MessageError(key, str(e)) from None
+    except RecursionError:  # nesting deeper than the interpreter's limit, inside a free-form field
+        raise MessageError(key, "JSON nested too deeply") from None
     if expected is not None and type(msg) is not expected:
         raise MessageError(key, f"expected {schema_name(expected)}, got {schema_name(type(msg))}")
+    return msg
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> None:
+    names = [k for k, _ in pairs]
+    if len(names) > 1 and len(set(names)) != len(names):
+        dup = next(k for i, k in enumerate(names) if k in names[:i])
+        raise ValueError(f"duplicate key {dup!r}")
+
+
+_pairs_check = json.JSONDecoder(object_pairs_hook=_unique_keys)
+
+
+def decode_recorded(payload: bytes, expected: type[Message] | None = None, key: str = "?") -> Message:
+    """`decode`, and refuse a payload with a duplicate key in any object (the wire decoder reads it
+    last-wins). For readers of recordings: the check costs about 4 us per message, so it stays off the
+    devices' hot path."""
+    msg = decode(payload, expected, key)
+    try:
+        _pairs_check.decode(payload.decode("utf-8"))
+    except RecursionError:
+        raise MessageError(key, "JSON nested too deeply") from None
+    except ValueError as e:  # a duplicate key (or what msgspec read and the standard library does not)
+        raise MessageError(key, str(e)) from None
     return msg
 
 

@@ -10,6 +10,7 @@ fig10_disturbance_noise.png Fig. 10: the same with BIS noise (std 3, seeded)
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +19,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from rich.progress import Progress  # noqa: E402
+from rich.progress import Progress, TaskID  # noqa: E402
 
 from devices.patient.model import hill_bis, table1  # noqa: E402
 from mcps.app.sim import CaseConfig, CaseResult, run_case  # noqa: E402
@@ -97,9 +98,9 @@ def fig7_8(out: Path) -> list[Path]:
 
 
 def fig9_10(out: Path, noise_seed: int) -> list[Path]:
-    base = dict(patient_ids=(13,), duration_s=1800.0, disturbance="step")
-    r9 = run_case(CaseConfig(**base))
-    r10 = run_case(CaseConfig(**base, noise_seed=noise_seed))
+    base = CaseConfig(patient_ids=(13,), duration_s=1800.0, disturbance="step")
+    r9 = run_case(base)
+    r10 = run_case(dataclasses.replace(base, noise_seed=noise_seed))
     return [_timeplots(r9, out / "fig9_disturbance.png", "Fig. 9: patient 13, +10 BIS from min 10 to 20"),
             _timeplots(r10, out / "fig10_disturbance_noise.png",
                        f"Fig. 10: the same with BIS noise (std 3, seed {noise_seed})")]
@@ -108,15 +109,16 @@ def fig9_10(out: Path, noise_seed: int) -> list[Path]:
 def figures_main(cfg: FigureConfig) -> tuple[list[Path], list[DegradationCurve]]:
     """Write all figures into cfg.out; returns the paths and the Fig. 6 curves."""
     cfg.out.mkdir(parents=True, exist_ok=True)
-    grid = np.asarray(cfg.tf2_values if cfg.tf2_values is not None else default_tf2_grid())
+    grid = [float(v) for v in (cfg.tf2_values if cfg.tf2_values is not None else default_tf2_grid())]
     variants = [(u, s) for u in ("s", "min") for s in (None, cfg.noise_seed)]
     curves: list[DegradationCurve] = []
     with Progress(disable=not cfg.show_progress, transient=True) as bar:
         for unit, seed in variants:
             task = bar.add_task(f"Fig. 6 sweep, Tf in {unit}, {'noise' if seed is not None else 'noise-free'}",
                                 total=len(grid))
-            curves.append(degradation_curve(grid, unit, seed,
-                                            progress=lambda k, n, task=task: bar.update(task, completed=k)))
+            def advance(k: int, n: int, task: TaskID = task) -> None:
+                bar.update(task, completed=k)
+            curves.append(degradation_curve(grid, unit, seed, progress=advance))
     written = [fig4(cfg.out), fig6(cfg.out, curves), *fig7_8(cfg.out), *fig9_10(cfg.out, cfg.noise_seed)]
     return written, curves
 

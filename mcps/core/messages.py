@@ -8,7 +8,7 @@ fails is refused with `MessageError` and never acted on.
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any, Final, Literal, Union, get_args
+from typing import Annotated, Any, Final, Literal, Union, cast, get_args
 
 import msgspec
 from msgspec import Meta
@@ -16,6 +16,8 @@ from msgspec import Meta
 from mcps.core.errors import McpsError
 
 SCHEMA_VERSION = 1
+
+Clock = Literal["wall", "sim"]  # wall: real time (paced by --speed); sim: lockstep
 
 Bis = Annotated[float, Meta(ge=0.0, le=100.0, description="Bispectral index, 0 (isoelectric) to 100 (awake)")]
 Conc = Annotated[float, Meta(ge=0.0, le=1000.0, description="concentration in ug/mL (= mg/L)")]
@@ -66,13 +68,13 @@ def _tag(name: str, version: int = SCHEMA_VERSION) -> str:
     return f"mcps.{name}/{version}"
 
 
-class DeviceInfo(Message, tag=_tag("DeviceInfo")):
+class DeviceInfo(Message, frozen=True, tag=_tag("DeviceInfo")):
     """Who a device is and what it can do; answered to queries on its info key."""
 
     kind: Literal["patient", "monitor", "pump", "controller", "recorder"]
     room: Id
     software_version: Annotated[str, Meta(max_length=64)]
-    clock: Literal["wall", "sim"]
+    clock: Clock
     dt_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="sample period in seconds")]
     schema_versions: dict[str, int]
     drug: Annotated[str, Meta(max_length=64)] = ""
@@ -82,7 +84,7 @@ class DeviceInfo(Message, tag=_tag("DeviceInfo")):
     detail: dict[str, str] = {}
 
 
-class PatientState(Message, tag=_tag("PatientState")):
+class PatientState(Message, frozen=True, tag=_tag("PatientState")):
     """Simulation truth from the virtual patient (not a measurement): concentrations and true BIS."""
 
     t_s: TimeS
@@ -94,7 +96,7 @@ class PatientState(Message, tag=_tag("PatientState")):
     end_of_case: bool = False
 
 
-class BisMeasurement(Message, tag=_tag("BisMeasurement")):
+class BisMeasurement(Message, frozen=True, tag=_tag("BisMeasurement")):
     """A BIS monitor reading; `valid` is false on electrode-off or artefact (signal quality < 50 %)."""
 
     t_s: TimeS
@@ -104,7 +106,7 @@ class BisMeasurement(Message, tag=_tag("BisMeasurement")):
     valid: bool
 
 
-class PumpCommand(Message, tag=_tag("PumpCommand")):
+class PumpCommand(Message, frozen=True, tag=_tag("PumpCommand")):
     """A controller's command to a pump: set a rate, give a bolus, or stop. Acknowledged by PumpAnswer."""
 
     controller_id: Id
@@ -119,7 +121,7 @@ class PumpCommand(Message, tag=_tag("PumpCommand")):
         "controller_id (mcps.core.signing); empty: unsigned"))] = ""
 
 
-class PumpAnswer(Message, tag=_tag("PumpAnswer")):
+class PumpAnswer(Message, frozen=True, tag=_tag("PumpAnswer")):
     """The pump's answer to one command: accepted with the applied rate, or refused with a reason."""
 
     command_source: Id
@@ -131,7 +133,7 @@ class PumpAnswer(Message, tag=_tag("PumpAnswer")):
     reason: Text = ""
 
 
-class PumpStatus(Message, tag=_tag("PumpStatus")):
+class PumpStatus(Message, frozen=True, tag=_tag("PumpStatus")):
     """What the pump is delivering and has delivered; `delivered_mg_per_s` is the average over the step."""
 
     t_s: TimeS
@@ -147,7 +149,7 @@ class PumpStatus(Message, tag=_tag("PumpStatus")):
     alarms: list[Annotated[str, Meta(max_length=64)]]
 
 
-class ControllerState(Message, tag=_tag("ControllerState", 2)):  # v2: typed mode, state as a tagged object
+class ControllerState(Message, frozen=True, tag=_tag("ControllerState", 2)):  # v2: typed mode, state as a tagged object
     """The controller's internal signals at one sample (seed Fig. 8) and the inputs it acted on
     (the BIS sample and the delivered infusion), so `mcps audit` can re-run it exactly."""
 
@@ -173,7 +175,7 @@ class ControllerState(Message, tag=_tag("ControllerState", 2)):  # v2: typed mod
                                                                  "(empty when there is none)")] = ""
 
 
-class Alarm(Message, tag=_tag("Alarm")):
+class Alarm(Message, frozen=True, tag=_tag("Alarm")):
     """An alarm condition (IEC 60601-1-8 priorities); active=false when it ends or is acknowledged."""
 
     t_s: TimeS
@@ -188,7 +190,7 @@ class Alarm(Message, tag=_tag("Alarm")):
         "escalated or cleared, not at every occurrence)"))] = 1
 
 
-class OperatorCommand(Message, tag=_tag("OperatorCommand")):
+class OperatorCommand(Message, frozen=True, tag=_tag("OperatorCommand")):
     """The anaesthetist's hand: target BIS, manual bolus, pause/resume, algorithm switch, alarm ack."""
 
     action: Literal["set-target-bis", "bolus", "pause", "resume", "switch-algorithm", "ack-alarm", "set-target-ce"]
@@ -197,7 +199,7 @@ class OperatorCommand(Message, tag=_tag("OperatorCommand")):
     alarm_id: Annotated[str, Meta(max_length=64)] = ""
 
 
-class FaultInjection(Message, tag=_tag("FaultInjection")):
+class FaultInjection(Message, frozen=True, tag=_tag("FaultInjection")):
     """A simulated device fault for testing (never sent in a clinical deployment)."""
 
     fault: Literal["electrode-off", "artefact", "occlusion", "syringe-empty"]
@@ -209,7 +211,7 @@ class FaultInjection(Message, tag=_tag("FaultInjection")):
 HISTORY_CHUNK_STEPS = 2000
 
 
-class DeliveryHistory(Message, tag=_tag("DeliveryHistory")):
+class DeliveryHistory(Message, frozen=True, tag=_tag("DeliveryHistory")):
     """The pump's delivered infusion, one average rate per step from `first_step` (answers history queries,
     in chunks of at most 2000 steps), so a restarted patient or a controller taking over can rebuild its
     drug state."""
@@ -217,7 +219,7 @@ class DeliveryHistory(Message, tag=_tag("DeliveryHistory")):
     dt_s: Annotated[float, Meta(gt=0.0, le=3600.0)]
     first_step: Annotated[int, Meta(ge=0)]
     delivered_mg_per_s: Annotated[list[RateMgS], Meta(max_length=HISTORY_CHUNK_STEPS)]
-    clock: Literal["wall", "sim"] = "wall"
+    clock: Clock = "wall"
     t_s: TimeS = 0.0
     total_steps: Annotated[int, Meta(ge=-1)] = -1  # steps in the whole history (-1: not given), so a lost last chunk shows
 
@@ -226,7 +228,7 @@ class DeliveryHistory(Message, tag=_tag("DeliveryHistory")):
 CONTROLLER_HISTORY_CHUNK_STEPS = 500
 
 
-class ControllerHistory(Message, tag=_tag("ControllerHistory")):
+class ControllerHistory(Message, frozen=True, tag=_tag("ControllerHistory")):
     """What the controller took in at each of its control decisions from entry `first_index` on: the case
     time and step, the measured BIS and the delivery over the step before (answers history queries, in
     chunks of at most 500 entries). The series of a case run without a recording, fetched once at the end
@@ -243,7 +245,7 @@ class ControllerHistory(Message, tag=_tag("ControllerHistory")):
     last_stamp_ns: StampNs = 0
 
 
-class RecorderEvent(Message, tag=_tag("RecorderEvent")):
+class RecorderEvent(Message, frozen=True, tag=_tag("RecorderEvent")):
     """What the recorder saw that is not a sample: presence changes, gaps, invalid messages."""
 
     kind: Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started"]
@@ -277,7 +279,7 @@ MAX_PAYLOAD_BYTES = 64 * 1024
 
 
 def schema_name(t: type[Message]) -> str:
-    return t.__struct_config__.tag
+    return str(t.__struct_config__.tag)
 
 
 def encode(msg: Message) -> bytes:
@@ -328,7 +330,7 @@ def history_chunks(source: str, dt_s: float, delivered_mg_per_s: list[float], cl
     """A delivery history as the replies of one history query: consecutive chunks (at least one)."""
     n = HISTORY_CHUNK_STEPS
     return [DeliveryHistory(source=source, seq=i // n, stamp_ns=stamp_ns, dt_s=dt_s, first_step=i,
-                            delivered_mg_per_s=delivered_mg_per_s[i:i + n], clock=clock, t_s=t_s,
+                            delivered_mg_per_s=delivered_mg_per_s[i:i + n], clock=cast(Clock, clock), t_s=t_s,
                             total_steps=len(delivered_mg_per_s))
             for i in range(0, max(len(delivered_mg_per_s), 1), n)]
 

@@ -7,9 +7,9 @@ a device process uses N = 1.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 from scipy.linalg import expm
@@ -70,6 +70,19 @@ def lean_body_mass_kg(weight_kg: float, height_cm: float, sex: str) -> float:
     return 1.07 * weight_kg - 148.0 * (weight_kg / height_cm) ** 2
 
 
+class Demographics(Protocol):
+    """What the Schnider PK model needs of a patient (PatientTraits, or any record with these fields)."""
+
+    @property
+    def age_yr(self) -> float: ...
+    @property
+    def height_cm(self) -> float: ...
+    @property
+    def weight_kg(self) -> float: ...
+    @property
+    def sex(self) -> str: ...
+
+
 @dataclass(frozen=True)
 class PKParameters:
     """Three-compartment propofol PK with an effect site; volumes in L, clearances in L/min."""
@@ -83,7 +96,7 @@ class PKParameters:
     ke0_per_min: float
 
 
-def schnider_parameters(t: PatientTraits | object) -> PKParameters:
+def schnider_parameters(t: Demographics) -> PKParameters:
     """Schnider et al. 1998 (Anesthesiology 88:1170) / 1999 (90:1502) propofol PK.
 
     V3 = 238 L and the 0.0456 / 0.0264 Cl1 coefficients are the published values; the seed paper
@@ -154,6 +167,7 @@ class DiscretePK:
     dt_s: float
     ad: np.ndarray  # (N, 4, 4)
     bd: np.ndarray  # (N, 4)
+    _c: np.ndarray = field(init=False, repr=False, compare=False)  # zoh_stack(ad, bd), built once
 
     @classmethod
     def build(cls, pks: list[PKParameters], dt_s: float) -> DiscretePK:

@@ -14,6 +14,7 @@ a partial file, a state that does not decode, or the first divergence make it "n
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 
@@ -80,6 +81,15 @@ def _setup(detail: dict[str, str]) -> tuple[ControllerSetup, dict, float]:
 
 
 def audit(rec: Recording, controller_id: str | None = None) -> AuditResult:
+    """Re-run the controller (the first configured one, or `controller_id`) on what the recording holds."""
+    res = _audit(rec, controller_id)
+    if rec.complete or "partial" in res.first_divergence:
+        return res
+    return dataclasses.replace(res, verified=False, first_divergence=f"the recording is partial ({rec.problem}); "
+                                                                     f"{res.first_divergence}")
+
+
+def _audit(rec: Recording, controller_id: str | None) -> AuditResult:
     configs = [d for d in rec.typed(DeviceInfo) if _topic_id(d.rec.topic)[0] == "controller"]
     if controller_id is None:
         if not configs:
@@ -177,9 +187,13 @@ class _Run:
     def _sample(self, ctrl: Controller, d: ControllerState, conc: float, pump_id: str, mon_id: str) -> None:
         b = self.bis.get((mon_id, d.input_bis_seq))
         where = f"t={d.t_s:.1f} s (step {d.step})"
-        if b is None or b.bis != d.input_bis or b.valid != d.input_bis_valid:
-            raise _Divergence(f"{where}: the BIS the controller acted on ({d.input_bis!r}) is not the recorded "
-                              f"sample {d.input_bis_seq} ({b.bis if b else 'missing'!r})")
+        # the controller may set a valid sample aside (implausible, or repeated on the pump's clock when BIS
+        # stops coming: step -1), never use an invalid one
+        if b is None or b.bis != d.input_bis or (d.input_bis_valid and not b.valid):
+            raise _Divergence(f"{where}: the BIS the controller acted on ({d.input_bis!r}, "
+                              f"{'valid' if d.input_bis_valid else 'invalid'}) is not the recorded sample "
+                              f"{d.input_bis_seq} ({'missing' if b is None else repr(b.bis)}"
+                              f"{'' if b is None else ', valid' if b.valid else ', invalid'})")
         if d.step > 0:
             st = self.status.get((pump_id, d.step - 1))
             if st is not None and st.delivered_mg_per_s != d.input_delivered_mg_per_s:

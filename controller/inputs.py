@@ -5,23 +5,27 @@ control step only if at least the monitor's declared sample period (its DeviceIn
 `tolerance`) has passed in case time since the last step (the sample's `t_s`), its sender stamp is
 newer than the last one's, and its case time does not run ahead of the pump's (the pump's status `t_s`
 is the loop's clock): a monitor's case time may lead the pump's by a constant (they started at
-different moments) but that lead may not grow by more than `lead_slack_periods` sample periods. A
-flood of samples, however their `t_s` is set, therefore advances the model no faster than the case
-clock. (In lockstep the step index does this: `controller.pairing`.)
+different moments), taken at the first step, but that lead may not grow by more than
+`lead_slack_periods` sample periods. A flood of samples, however their `t_s` is set, therefore
+advances the model no faster than the case clock. (The lead is taken afresh when no sample has
+stepped for `reanchor_periods` of the pump's clock, so a monitor that stalled and caught up is not
+refused for ever; a lone spoofer gains at most 1 + `lead_slack_periods` steps per such interval.)
+(In lockstep the step index does this: `controller.pairing`.)
 
 A sample that passes the time checks is still judged for plausibility: its BIS must lie in the range
 the monitor announces, and a valid BIS may not move by more than `jump_max_bis` per sample period
-from the previous valid one. An implausible sample is not acted on as a measurement: the control
-step runs on the model alone (open loop, or the algorithm's hold), with a medium alarm, until the
-samples are plausible again. A sample whose `t_s` goes backwards is not acted on at all.
+from the last plausible valid one. An implausible sample is not acted on as a measurement: the
+control step runs on the model alone (open loop, or the algorithm's hold), with a medium alarm, until
+the samples are plausible again. A sample whose `t_s` goes backwards is not acted on at all.
 
 Why `jump_max_bis` = 35: the monitor's noise (std 3 BIS, correlation time 2 s) and the Struys 2004
 stimulation profile changed the displayed BIS by at most 12.9 BIS between two 1 s samples over all 13
 patients x 2 h (`mcps simulate --patient all --noise-seed 1 --disturbance struys --duration-min 120`);
 35 also admits a whole +20 stimulation step arriving within one sample on top of that. A spoofed
-BIS 100 on a patient at 50 moves by 50 and is caught. Because the reference is the previous valid
-sample judged (plausible or not), a genuine step is refused once and accepted from the next sample on,
-while samples alternating between two sources keep being refused.
+BIS 100 on a patient at 50 moves by 50 and is caught. A genuine larger step (e.g. electrodes
+re-seated) is accepted as the new level once `new_level_samples` (5) consecutive stepping samples agree
+with one another: more than a spoofer's start-up burst can place (1 + `lead_slack_periods`), and
+samples alternating between two sources never agree.
 """
 from __future__ import annotations
 
@@ -50,6 +54,8 @@ class InputLimits:
     dt_s: float = 1.0
     tolerance: float = 0.1  # a sample may come this fraction of a period early
     lead_slack_periods: float = 2.0  # how far the monitor's case time may run ahead of the pump's, beyond its lead
+    reanchor_periods: float = 5.0  # no step for this long on the pump's clock: take the lead afresh
+    new_level_samples: int = 5  # consecutive mutually plausible samples that make a jump the new level
     jump_max_bis: float = JUMP_MAX_BIS
     bis_min: float = 0.0
     bis_max: float = 100.0
@@ -61,6 +67,8 @@ class InputLimits:
             raise InputConfigError("need dt_s > 0, 0 <= tolerance < 1, lead_slack_periods >= 0")
         if not (self.jump_max_bis > 0 and self.bis_min < self.bis_max):
             raise InputConfigError("need jump_max_bis > 0 and bis_min < bis_max")
+        if not (self.reanchor_periods > self.lead_slack_periods and self.new_level_samples >= 2):
+            raise InputConfigError("need reanchor_periods > lead_slack_periods and new_level_samples >= 2")
         if not (1 <= self.refusals_to_alarm <= self.alarm_window):
             raise InputConfigError("need 1 <= refusals_to_alarm <= alarm_window")
 
@@ -100,9 +108,11 @@ class SampleGate:
     last_t_s: float | None = None  # case time of the last control step
     last_stamp_ns: int = -1
     pump_t_s: float | None = None  # the pump's latest case time
-    min_lead_s: float = math.inf  # smallest lead of the monitor's case time over the pump's seen at a step
-    ref_bis: float | None = None  # the previous valid sample judged
-    ref_t_s: float = 0.0
+    lead_s: float | None = None  # the lead of the monitor's case time over the pump's, taken at a step
+    step_pump_t_s: float = -math.inf  # the pump's case time at the last step
+    ref_bis: float | None = None  # the last plausible valid sample
+    prev_valid_t_s: float = 0.0  # the last valid sample judged (plausible or not): the gap a jump is scaled by
+    candidate: list[tuple[float, float]] = field(default_factory=list)  # (t_s, BIS) of consecutive jumps
     too_fast: int = 0  # counts, for the node's log and tests
     backwards: int = 0
     implausible: int = 0
@@ -114,13 +124,15 @@ class SampleGate:
     def on_pump_clock(self, t_s: float) -> None:
         """The pump's status case time (its clock); a pump restarting from 0 starts the lead afresh."""
         if self.pump_t_s is not None and t_s < self.pump_t_s:
-            self.min_lead_s = math.inf
+            self.lead_s, self.step_pump_t_s = None, -math.inf
         self.pump_t_s = t_s
 
     def reset(self) -> None:
         """Forget the stream (the monitor or patient left or came back: its case time may start afresh)."""
-        self.last_t_s, self.last_stamp_ns, self.pump_t_s, self.min_lead_s = None, -1, None, math.inf
+        self.last_t_s, self.last_stamp_ns, self.pump_t_s = None, -1, None
+        self.lead_s, self.step_pump_t_s = None, -math.inf
         self.ref_bis = None
+        self.candidate.clear()
         self._implausible_now = False
 
     def judge(self, m: BisMeasurement) -> Judgement:
@@ -137,9 +149,11 @@ class SampleGate:
                                          f"(declared period {lim.dt_s} s)")
         if self.pump_t_s is not None:
             lead = m.t_s - self.pump_t_s
-            if lead > self.min_lead_s + lim.lead_slack_periods * lim.dt_s:
+            if self.lead_s is None or self.pump_t_s - self.step_pump_t_s > lim.reanchor_periods * lim.dt_s:
+                self.lead_s = lead
+            elif lead > self.lead_s + lim.lead_slack_periods * lim.dt_s:
                 return self._refuse_fast(f"case time {m.t_s} runs ahead of the pump's clock ({self.pump_t_s})")
-            self.min_lead_s = min(self.min_lead_s, lead)
+            self.step_pump_t_s = self.pump_t_s
         self.last_t_s, self.last_stamp_ns = m.t_s, m.stamp_ns
         self._count_step()
         reason = self.plausibility(m)
@@ -149,8 +163,13 @@ class SampleGate:
         """Why a sample's value is implausible ("" if it is not); the sample becomes the jump reference.
         (The wall clock's `judge` calls it after the time checks; lockstep calls it on each decided step.)"""
         reason = self._implausibility(m)
+        if reason and m.valid and lim_ok(self.limits, m.bis) and self._new_level(m):
+            reason = ""  # the same new level for new_level_samples samples: a genuine step
+        if m.valid and not reason:
+            self.ref_bis = m.bis
+            self.candidate.clear()
         if m.valid:
-            self.ref_bis, self.ref_t_s = m.bis, m.t_s
+            self.prev_valid_t_s = m.t_s
         self._implausible_now = bool(reason)
         if reason:
             self.implausible += 1
@@ -161,11 +180,21 @@ class SampleGate:
         if not lim.bis_min <= m.bis <= lim.bis_max:
             return f"BIS {m.bis} outside the monitor's range {lim.bis_min}-{lim.bis_max}"
         if m.valid and self.ref_bis is not None:
-            periods = max(1.0, (m.t_s - self.ref_t_s) / lim.dt_s)
-            if abs(m.bis - self.ref_bis) > lim.jump_max_bis * periods:
-                return (f"BIS jumped from {self.ref_bis:.1f} to {m.bis:.1f} in {m.t_s - self.ref_t_s:.3g} s "
+            gap_s = m.t_s - self.prev_valid_t_s
+            if abs(m.bis - self.ref_bis) > lim.jump_max_bis * max(1.0, gap_s / lim.dt_s):
+                return (f"BIS jumped from {self.ref_bis:.1f} to {m.bis:.1f} in {gap_s:.3g} s "
                         f"(at most {lim.jump_max_bis:g} per {lim.dt_s:g} s period)")
         return ""
+
+    def _new_level(self, m: BisMeasurement) -> bool:
+        """Whether this jump agrees with the jumps just before it often enough to be the new level."""
+        lim = self.limits
+        if self.candidate:
+            t, b = self.candidate[-1]
+            if abs(m.bis - b) > lim.jump_max_bis * max(1.0, (m.t_s - t) / lim.dt_s):
+                self.candidate.clear()
+        self.candidate.append((m.t_s, m.bis))
+        return len(self.candidate) >= lim.new_level_samples
 
     def _refuse_fast(self, reason: str) -> Judgement:
         self.too_fast += 1
@@ -184,6 +213,10 @@ class SampleGate:
     @property
     def alarms(self) -> AlarmState:
         return AlarmState(self._implausible_now, self._too_fast_now)
+
+
+def lim_ok(limits: InputLimits, bis: float) -> bool:
+    return limits.bis_min <= bis <= limits.bis_max
 
 
 @dataclass

@@ -120,6 +120,7 @@ class ControllerNode:
         self.discovery = Discovery(LoopNeeds(clock=cfg.clock, dt_s=cfg.dt_s, drug=cfg.drug), cfg.binding)
         self.gate = SampleGate(InputLimits(dt_s=cfg.dt_s))
         self.ignored = Tally()  # BIS samples of another monitor
+        self.judged = {v: Tally() for v in Verdict}  # samples not acted on as measurements, per verdict (logged)
         self.bolus_times_s: list[float] = []
         self._waiting: dict[str, str] = {}  # kind -> why none is selected (alarm when ambiguous)
         self._input_alarms = (False, False)
@@ -356,8 +357,9 @@ class ControllerNode:
                 self._run_sim()
         else:
             j = self.gate.judge(m)
-            if j.verdict is not Verdict.ACCEPT:
-                log.warning("BIS sample %d of %s %s: %s", m.seq, m.source, j.verdict.value, j.reason)
+            if j.verdict is not Verdict.ACCEPT and (n := self.judged[j.verdict].add(time.monotonic())):
+                log.warning("%d BIS sample(s) of %s %s, the latest (seq %d): %s", n, m.source, j.verdict.value,
+                            m.seq, j.reason)
             self._input_alarm(m.t_s, j.reason)
             if not j.verdict.steps:
                 return

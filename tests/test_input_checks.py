@@ -283,13 +283,15 @@ def test_spoofed_bis_at_10_hz_and_a_flood_are_refused_and_operator_commands_stay
     session, room = hub[1], "spoof"
     key_file, _ = SigningKey.generate("controller1").save_pair(tmp_path / "keys")
     wall = ["--room", room, "--clock", "wall"]
-    procs.start("pump", "pump", *wall, "--speed", "2", "--keys", str(key_file.parent))
+    procs.start("pump", "pump", *wall, "--speed", "5", "--keys", str(key_file.parent))
     procs.start("monitor", "monitor", *wall, "--patient", "patient1")
     procs.start("controller", "controller", *wall, "--patient", "patient1", "--monitor", "monitor1", "--pump", "pump1",
                 "--signing-key", str(key_file))
-    procs.start("patient", "patient", *wall, "--speed", "2", "--duration-min", "600")
+    procs.start("patient", "patient", *wall, "--speed", "5", "--duration-min", "600")
     w = Watch(session, room)
     wait_for(lambda: closed_loop(w, n=20), what="closed loop on signed commands", timeout_s=90)
+    # induced (BIS near its target of 50), so that a spoofed awake value is far from the truth
+    wait_for(lambda: w.bis and w.bis[-1]["bis"] < 65.0, what="induction", timeout_s=120)
     assert any(s["lease_holder"] == "controller1" for s in w.status)  # the pump obeys the signed commands
 
     pub = session.declare_publisher(keys.bis(room, "monitor1"))

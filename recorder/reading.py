@@ -59,7 +59,7 @@ class ReadLimits:
     messages_per_file_byte: float = 0.125    # at least 8 bytes of file per message (genuine: about 35)
     floor_messages: int = 200_000
     max_messages: int = 50_000_000
-    max_channels: int = 4096
+    max_channels: int = 16_384  # the recorder: up to 4096 for unannounced keys, plus every announced device's
     max_schemas: int = 1024
     max_metadata_records: int = 65_536
     max_attachment_bytes: int = 64 * MIB
@@ -74,7 +74,7 @@ class ReadLimits:
 DEFAULT_LIMITS = ReadLimits()
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class Rec:
     topic: str
     encoding: str

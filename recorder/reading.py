@@ -36,6 +36,7 @@ from mcps.core.messages import MESSAGE_TYPES, MessageError, decode_recorded, jso
 from mcps.core.messages import Message as McpsMessage
 
 MAGIC = b"\x89MCAP0\r\n"
+RECOVERED = "recovered"  # metadata of a file `recover` wrote from a partial one: {"source", "problem"}
 MIB = 1 << 20
 
 
@@ -433,7 +434,11 @@ def recover(src: str | Path, dst: str | Path) -> tuple[int, Recording]:
     """Rewrite every readable message of `src` (up to its end or its first damage) into a valid, finished MCAP
     file `dst`: (messages written, the recording read)."""
     rec = load(src, partial_ok=True)
-    return rewrite(rec, dst, schema_data=rec.schemas), rec
+    out = rec
+    if not rec.complete:  # the new file says it holds only part of a session (audit never verifies it whole)
+        out = Recording(rec.path, rec.messages, [*rec.metadata, (RECOVERED, {"source": str(src), "problem": rec.problem})],
+                        rec.attachments, rec.complete, rec.problem, rec.damaged, rec.schemas)
+    return rewrite(out, dst, schema_data=rec.schemas), rec
 
 
 def rewrite(rec: Recording, dst: str | Path, transform: Callable[[Rec], bytes] | None = None,

@@ -183,6 +183,8 @@ def test_a_flipped_bit_is_refused_naming_the_chunk_and_recover_keeps_what_came_b
     assert n == len(part.messages) == len(fixed.messages) and fixed.complete and src.damaged
     res = audit(part)
     assert not res.verified and "partial" in res.first_divergence
+    res = audit(fixed)  # a finished file, but of part of a session: never verified whole
+    assert not res.verified and "recovered from" in res.first_divergence
 
 
 def test_bombs_and_floods_are_refused_before_they_cost_memory(hostile):

@@ -32,7 +32,7 @@ from mcps.core.messages import (
     PumpStatus,
 )
 from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h
-from recorder.reading import Decoded, Recording
+from recorder.reading import RECOVERED, Decoded, Recording
 
 
 @dataclass(frozen=True)
@@ -83,10 +83,13 @@ def _setup(detail: dict[str, str]) -> tuple[ControllerSetup, dict, float]:
 def audit(rec: Recording, controller_id: str | None = None) -> AuditResult:
     """Re-run the controller (the first configured one, or `controller_id`) on what the recording holds."""
     res = _audit(rec, controller_id)
-    if rec.complete or "partial" in res.first_divergence:
+    recovered = rec.meta(RECOVERED)
+    problem = rec.problem or (f"recovered from {recovered.get('source', '?')}: {recovered.get('problem', '?')}"
+                              if recovered else "")
+    if not problem or "partial" in res.first_divergence:
         return res
-    return dataclasses.replace(res, verified=False, first_divergence=f"the recording is partial ({rec.problem}); "
-                                                                     f"{res.first_divergence}")
+    return dataclasses.replace(res, verified=False, first_divergence=f"the recording is partial ({problem}); "
+                                                                     f"{res.first_divergence or 'the case may go on beyond it'}")
 
 
 def _audit(rec: Recording, controller_id: str | None) -> AuditResult:

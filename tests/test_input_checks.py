@@ -180,9 +180,10 @@ def test_a_monitor_measures_its_configured_patient_or_the_rooms_single_one():
     b = PatientBinding("patient1")
     assert b.presence("patient2", True) == "" and b.measures("patient1") and not b.measures("patient2")
     single = PatientBinding()
-    assert not single.measures("patient1")  # nobody yet
     assert single.presence("patient1", True) == "patient1" and single.measures("patient1")
     assert single.presence("patient2", True) == "" and not single.measures("patient2")  # the first one stays
+    tokenless = PatientBinding()  # no patient token seen: the first patient whose state arrives
+    assert tokenless.measures("patient1") and not tokenless.measures("patient2")
     crowded = PatientBinding(alive={"patient1", "patient2"})
     assert crowded.presence("patient3", True) == "" and crowded.bound == "" and not crowded.measures("patient1")
 

@@ -219,4 +219,8 @@ class PatientBinding:
         return ""
 
     def measures(self, patient_id: str) -> bool:
+        """Whether to measure a state of `patient_id`. Unbound, with no patient token seen at all, the first
+        patient whose state arrives is bound (a patient without liveliness, e.g. a replay or a test)."""
+        if not self.bound and not self.alive:
+            self.bound = patient_id
         return bool(self.bound) and patient_id == self.bound

@@ -91,6 +91,8 @@ class MonitorNode:
                 log.warning("ignoring the state of %s (measuring %s): %d ignored", keys.parse(key)[2],
                             self.binding.bound or "no patient yet", self.ignored)
             return
+        if "patient" not in self.node.detail:  # bound by its first state (no patient token seen)
+            self.node.set_detail(patient=self.binding.bound)
         if st.step % self.cfg.decimate:
             return
         if self.last is not None and self.last[0] == st.step:

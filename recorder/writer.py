@@ -12,9 +12,9 @@ Nothing it receives can break it. A file has at most `max_channels` channels for
 (MCAP channel ids are 16-bit); beyond that budget the messages of new keys go to one catch-all channel
 per message encoding that keeps each message's key (`catch_all_payload`). The keys of devices whose
 liveliness token is valid in the room always get their own channels (up to MCAP's own limit). Its queue
-is bounded (messages and bytes: what does not fit is counted, not recorded), a payload larger than any
-message of the system is counted and dropped, device information is fetched without ever blocking the
-writer, and on SIGINT it stops draining after `stop_drain_s`: the file is always finished, and its
+is bounded (messages and bytes: what does not fit is counted, not recorded; no payload is larger than
+Zenoh's max message size, `mcps.core.net.MAX_MESSAGE_BYTES`), device information is fetched without ever
+blocking the writer, and on SIGINT it stops draining after `stop_drain_s`: the file is always finished, and its
 `recorder` metadata accounts for everything not on a channel of its own.
 """
 from __future__ import annotations
@@ -345,11 +345,9 @@ class Recorder:
 
         def on_sample(smp: zenoh.Sample, append=q.append, now_ns=time.time_ns) -> None:
             # zenoh's thread: only stamp and queue (the writer thread decodes and writes)
-            data = smp.payload.to_bytes()
+            data = smp.payload.to_bytes()  # at most Zenoh's max message size (mcps.core.net.MAX_MESSAGE_BYTES)
             n = len(data)
-            if n > MAX_PAYLOAD_BYTES:
-                counts["dropped-oversize"] += 1  # larger than any message of the system
-            elif len(q) >= max_items or queued[0] >= max_bytes:
+            if len(q) >= max_items or queued[0] >= max_bytes:
                 counts["dropped-queue-full"] += 1
             else:
                 queued[0] += n
@@ -402,8 +400,7 @@ class Recorder:
         c = self.counts
         self.mcap.w.add_metadata("recorder", {
             "messages": str(c["messages"]), "invalid": str(c["invalid"]), "foreign": str(c["foreign"]),
-            "catch_all": str(c["catch-all"]), "dropped_oversize": str(c["dropped-oversize"]),
-            "dropped_queue_full": str(c["dropped-queue-full"]), "not_recorded_at_stop": str(c["not-recorded-at-stop"]),
+            "catch_all": str(c["catch-all"]), "dropped_queue_full": str(c["dropped-queue-full"]), "not_recorded_at_stop": str(c["not-recorded-at-stop"]),
             "errors": str(c["errors"]), "channels_unannounced": str(self.mcap.unannounced),
             "max_channels": str(self.cfg.max_channels)})
 

@@ -122,4 +122,4 @@ def test_70000_keys_then_announced_devices_file_finishes_and_accounts_for_everyt
     on_own = sum(1 for k in sent if k in topics)
     assert int(acct["catch_all"]) == N_JUNK - on_own > 60_000
     assert int(acct["channels_unannounced"]) == MAX_CHANNELS
-    assert int(acct["dropped_queue_full"]) == int(acct["dropped_oversize"]) == int(acct["not_recorded_at_stop"]) == 0
+    assert int(acct["dropped_queue_full"]) == int(acct["not_recorded_at_stop"]) == 0

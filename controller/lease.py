@@ -1,6 +1,7 @@
 """Who commands the pump (pure): the pump's lease holder as its status reports it, and whether this
-controller stands by. A holder counts only while its liveliness token is there, so a controller that
-dies hands the loop to the standby at once (the pump releases the lease on the same token).
+controller stands by. A holder counts until its liveliness token is seen to go, so a controller that
+dies hands the loop to the standby at once (the pump releases the lease on the same token), and a
+controller that has not yet heard the pump's report of its holder does not command (wall clock).
 
 A standby imports only the holder's states (the holder the pump's status names, while alive); at the
 takeover the imported model is checked against the pump's delivery history (`state_disagreement`):
@@ -18,6 +19,8 @@ class Lease:
     holder: str = ""  # the other controller holding the pump's lease ("" : none, or we hold it)
     standby: bool = False
     controllers_alive: set[str] = field(default_factory=set)  # other controllers of the room
+    gone: set[str] = field(default_factory=set)  # controllers whose token disappeared (and has not come back)
+    status_seen: bool = False  # the pump has reported its lease holder at least once
 
     def presence(self, dev: str, alive: bool) -> bool:
         """Another controller's liveliness; True when it was the holder and has gone (take over)."""
@@ -25,8 +28,10 @@ class Lease:
             return False
         if alive:
             self.controllers_alive.add(dev)
+            self.gone.discard(dev)
             return False
         self.controllers_alive.discard(dev)
+        self.gone.add(dev)
         if dev == self.holder:
             self.holder = ""
             self.standby = False
@@ -34,9 +39,12 @@ class Lease:
         return False
 
     def on_status(self, lease_holder: str) -> None:
-        """The pump's report of its lease holder."""
-        self.holder = lease_holder if lease_holder in self.controllers_alive else ""
-        self.standby = bool(self.holder) and self.holder != self.own_id
+        """The pump's report of its lease holder. Another holder is believed unless its token is known to
+        have gone (the pump may not have noticed yet): its presence need not have reached us yet, and a
+        controller that commanded meanwhile would fight the holder for the pump."""
+        self.status_seen = True
+        self.holder = lease_holder if lease_holder and lease_holder != self.own_id and lease_holder not in self.gone else ""
+        self.standby = bool(self.holder)
 
     def tracks(self, source: str, algorithm: str, own_algorithm: str) -> bool:
         """Whether a peer's published state is the active controller's, to track while standing by."""

@@ -162,8 +162,10 @@ class ControllerNode:
 
     @property
     def ready(self) -> bool:
-        """The loop can run: controller built and a pump to command (the monitor may be absent: fallback)."""
-        return self.loop is not None and "pump" in self.discovery.selected
+        """The loop can run: controller built and a pump to command (the monitor may be absent: fallback);
+        in wall clock only once the pump has said who holds its lease (a standby never commands)."""
+        return (self.loop is not None and "pump" in self.discovery.selected
+                and (self.cfg.clock == "sim" or self.lease.status_seen))
 
     def _history(self) -> list[Message]:
         return [*controller_history_chunks(self.cfg.dev_id, list(self.taken), (self.taken_stamps_ns[0],

@@ -132,14 +132,20 @@ def test_device_absence_alarms_are_raised_and_cleared_under_one_id():
 # -- lease ----------------------------------------------------------------------------------------------------------
 def test_standby_while_another_live_controller_holds_the_lease_and_take_over_when_it_goes():
     ls = Lease("controller2")
+    assert not ls.status_seen  # (the node commands only once the pump has named its holder)
     ls.on_status("controller1")
-    assert not ls.standby  # a holder without a liveliness token does not count
+    assert ls.status_seen and ls.standby  # the pump's holder counts before its liveliness token reaches us
     ls.presence("controller1", True)
     ls.on_status("controller1")
     assert ls.standby and ls.tracks("controller1", "model-based", "model-based")
     assert not ls.tracks("controller1", "pid", "model-based") and not ls.tracks("controller3", "model-based",
                                                                                  "model-based")
     assert ls.presence("controller1", False) is True and not ls.standby and ls.holder == ""
+    ls.on_status("controller1")
+    assert not ls.standby  # the pump has not noticed yet: a holder whose token went does not count
+    ls.presence("controller1", True)
+    ls.on_status("controller1")
+    assert ls.standby  # it came back
     ls.on_status("controller2")
     assert not ls.standby  # we hold it ourselves
 

@@ -18,7 +18,7 @@ from mcps.core.messages import Modes, OperatorCommand, encode
 from recorder.reading import load
 
 PLUGIN = str(Path(__file__).with_name("example_controller.py"))
-CONTROLLER = ["controller", "--plugin", PLUGIN, "--algorithm", "proportional"]
+CONTROLLER = ["controller", "--plugin", PLUGIN, "--algorithm", "proportional", "--operator", "optest"]
 
 
 class Watch:
@@ -62,7 +62,7 @@ def test_plugin_in_wall_clock_operator_commands_standby_takeover_and_audit(procs
     procs.start("recorder", "record", "--out", str(mcap))
     wait_for(lambda: alive(session, "or1", "recorder", "recorder1"), what="recorder")
     procs.start("monitor", "monitor", *wall, "--await-recorder")
-    procs.start("pump", "pump", *wall, *speed, "--await-recorder")
+    procs.start("pump", "pump", *wall, *speed, "--standby-controller", "controller2", "--await-recorder")
     procs.start("controller", *CONTROLLER, *wall, "--await-recorder")
     procs.start("patient", "patient", *wall, *speed, "--duration-min", "600", "--await-recorder")
     wait_for(lambda: sum(s["mode"] == Modes.CLOSED_LOOP and s["algorithm"] == "proportional"

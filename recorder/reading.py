@@ -203,7 +203,7 @@ def _parse(opcode: int, body: bytes, reader: Callable[[ReadDataStream], object],
     stream = ReadDataStream(BytesIO(body))
     try:
         rec = reader(stream)
-    except (McapError, struct.error, ValueError) as e:  # EndOfFile, short fields, bad UTF-8
+    except (McapError, struct.error, ValueError, OverflowError) as e:  # EndOfFile, short fields, bad UTF-8, huge counts
         raise _Damage(f"malformed {Opcode(opcode).name.lower()} record at {where}: {e or type(e).__name__}") from None
     if stream.count > len(body):
         raise _Damage(f"malformed {Opcode(opcode).name.lower()} record at {where}: fields run past its length")
@@ -419,6 +419,8 @@ def load(path: str | Path, limits: ReadLimits = DEFAULT_LIMITS, partial_ok: bool
             problem, damaged = f"damaged: {e}", True
         except MemoryError:
             raise RecordingError(path, "refused: not enough memory to read it") from None
+        except OverflowError as e:  # a corrupted length or count beyond what the platform can hold
+            problem, damaged = f"damaged: a field out of range ({e})", True
     if not walk.msgs and not walk.meta:
         raise RecordingError(path, "no readable records (empty, corrupted or truncated before the first chunk"
                                    + (f"; {problem}" if problem else "") + ")")

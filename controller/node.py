@@ -11,7 +11,10 @@ mode machine (`controller.modes`) says which mode each state carries and which a
 controller stands by while another holds the pump's lease, tracking its published state
 (`controller.lease`), and takes over when the active one disappears; operator commands are decided in
 `controller.operator` (operator role and clinical ranges; a refusal is published as an alarm). With
-`signing_key`, every pump command is signed (mcps.core.signing).
+`signing_key`, every pump command is signed, and so is every state that carries the internal model (wall
+clock; mcps.core.signing). With `trusted_keys_dir` (keyed mode) a standby imports a state only if it
+verifies as the lease holder's, and an operator command is obeyed only if it verifies as a configured
+operator's; without it (open mode) identities are only claimed.
 """
 from __future__ import annotations
 
@@ -57,7 +60,7 @@ from mcps.core.messages import (
 )
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
-from mcps.core.signing import SigningKey
+from mcps.core.signing import SigningKey, Verifier
 
 log = logging.getLogger("mcps.controller")
 
@@ -80,7 +83,8 @@ class ControllerNodeConfig:
     await_recorder: bool = False
     binding: Binding = field(default_factory=Binding)  # configured patient, monitor and pump ids
     limits: ops.ClinicalLimits = field(default_factory=ops.ClinicalLimits)  # operator role, clinical ranges
-    signing_key: str = ""  # <dev_id>.key: sign every pump command (the pump verifies it)
+    signing_key: str = ""  # <dev_id>.key: sign every pump command (the pump verifies it) and model-carrying state
+    trusted_keys_dir: str = ""  # <id>.pub of peer controllers and operators: verify their states and commands
 
 
 @dataclass
@@ -117,6 +121,8 @@ class ControllerNode:
         if self.signer is not None and self.signer.controller_id != cfg.dev_id:
             raise ControllerError(f"signing key {cfg.signing_key} is {self.signer.controller_id!r}'s, "
                                   f"not this controller's ({cfg.dev_id!r})")
+        self.verifier = Verifier.load_dir(cfg.trusted_keys_dir) if cfg.trusted_keys_dir else None
+        self.unverified_states = Tally()  # the holder's states refused in keyed mode: not authenticated
         self.discovery = Discovery(LoopNeeds(clock=cfg.clock, dt_s=cfg.dt_s, drug=cfg.drug), cfg.binding)
         self.gate = SampleGate(InputLimits(dt_s=cfg.dt_s))
         self.ignored = Tally()  # BIS samples of another monitor
@@ -321,6 +327,12 @@ class ControllerNode:
         ctrl = self.ctrl
         if ctrl is None or st.internal_state is None or not self.lease.tracks(st.source, st.algorithm, self.algorithm):
             return
+        if self.verifier is not None and (why := self.verifier.verify(st)):
+            # keyed mode: not the authenticated holder's; at a takeover the model is checked against (and if
+            # need be rebuilt from) the pump's delivery history
+            if n := self.unverified_states.add(time.monotonic()):
+                log.error("not importing %d state(s) on the key of %s (latest seq %d): %s", n, st.source, st.seq, why)
+            return
         try:
             ctrl.import_state(ctrl.decode_state(st.state_schema, st.internal_state))
             if st.target_bis is not None and ctrl.target_bis is not None and st.target_bis != ctrl.target_bis:
@@ -418,8 +430,11 @@ class ControllerNode:
         if self.cfg.clock == "wall" and (exported := lp.ctrl.export_state()) is not None:
             state, schema = encode_state(exported)
         self.taken.append((m.t_s, m.step, m.bis, delivered))
+        make: type[Message] = ControllerState
+        if state is not None and (signer := self.signer) is not None:  # only a state a standby may import
+            make = cast(type[Message], lambda **kw: signer.sign(ControllerState(**kw)))
         published = self.node.publish(
-            self.state_key, ControllerState, t_s=m.t_s, step=m.step, algorithm=self.algorithm, mode=d.published,
+            self.state_key, make, t_s=m.t_s, step=m.step, algorithm=self.algorithm, mode=d.published,
             target_bis=lp.ctrl.target_bis, requested_rate_mg_per_s=rate,
             target_ce_ug_per_ml=_finite(cmd.target_ce_ug_per_ml), model_ce_ug_per_ml=_finite(cmd.model_ce_ug_per_ml),
             innovation_ug_per_ml=_finite(cmd.innovation_ug_per_ml), input_bis=m.bis, input_bis_valid=m.valid,
@@ -457,6 +472,8 @@ class ControllerNode:
         if op.action == "ack-alarm":
             return  # the node scaffold acknowledges alarms
         who = ops.sender_refusal(op, keys.parse(key)[2], self.cfg.limits)
+        if not who and self.verifier is not None:  # keyed mode: the operator role needs the operator's key
+            who = self.verifier.verify(op) or ""
         action = ops.Refused(op.action, who) if who else ops.decide(op, self.situation(), self.cfg.limits)
         if not isinstance(action, ops.Ignore):
             log.info("operator: %s %s %s", op.action, op.value, op.algorithm)

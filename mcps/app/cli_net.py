@@ -139,7 +139,11 @@ def controller(
                                     help="Operator boluses allowed in any window of --bolus-window-s case time."),
     bolus_window_s: float = typer.Option(ClinicalLimits.bolus_window_s, "--bolus-window-s"),
     signing_key: str = typer.Option(ControllerNodeConfig.signing_key, "--signing-key",
-                                    help="<id>.key file: sign every pump command (mcps keygen)."),
+                                    help="<id>.key file: sign every pump command and state (mcps keygen)."),
+    keys_dir: str = typer.Option(ControllerNodeConfig.trusted_keys_dir, "--keys",
+                                 help="Directory of trusted public keys (<id>.pub) of peer controllers and operators: "
+                                      "a standby imports only the holder's signed states, operator commands must be "
+                                      "signed by a configured operator. Without it: open mode."),
     verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt, *, net: ZenohOptions,
 ) -> None:
     """Run the plug-and-play controller: finds its room's devices and closes the loop."""
@@ -162,7 +166,7 @@ def controller(
     main(ControllerNodeConfig(algorithm=algorithm, params=params, room=room, dev_id=dev_id, clock=clock, dt_s=dt,
                               net=net, await_recorder=await_recorder,
                               binding=Binding(patient=patient_id, monitor=monitor_id, pump=pump_id), limits=limits,
-                              signing_key=signing_key))
+                              signing_key=signing_key, trusted_keys_dir=keys_dir))
 
 
 @zenoh_options
@@ -170,11 +174,15 @@ def cmd(
     action: str = typer.Argument(..., help="set-target-bis VALUE | set-target-ce VALUE | bolus MG | pause | resume | "
                                            "switch-algorithm NAME | ack-alarm ID | fault KIND/ID FAULT on|off"),
     args: Optional[list[str]] = typer.Argument(None),
-    room: str = RoomOpt, dev_id: str = typer.Option("operator1", "--id"), *, net: ZenohOptions,
+    room: str = RoomOpt, dev_id: Optional[str] = typer.Option(None, "--id", help="Operator id (default: the "
+                                                                "signing key's id, else operator1)."),
+    signing_key: str = typer.Option("", "--signing-key", help="<id>.key file: sign the command (a controller "
+                                    "started with --keys obeys only signed commands of its operators)."),
+    *, net: ZenohOptions,
 ) -> None:
     """The anaesthetist's hand: send one operator command to the room's controller."""
     from mcps.app.operator import send
-    send(action, list(args or []), room, dev_id, net)
+    send(action, list(args or []), room, dev_id, net, signing_key=signing_key)
 
 
 def schemas(check: bool = typer.Option(False, "--check", help="Only check that schemas/ is current."),

@@ -1,4 +1,9 @@
-"""`mcps cmd`: one operator command, published for the room's controller (or a simulated fault)."""
+"""`mcps cmd`: one operator command, published for the room's controller (or a simulated fault).
+
+With `--signing-key <id>.key` the command is signed (mcps.core.signing) in that operator's name; a
+controller started with `--keys DIR` obeys only commands signed by one of its configured operators
+(and publishes the refusal of any other as an `operator-command-refused` alarm). Fault injections are
+a test facility and are not signed."""
 from __future__ import annotations
 
 import time
@@ -10,6 +15,9 @@ from mcps.core import keys
 from mcps.core.errors import McpsError
 from mcps.core.messages import FaultInjection, Message, OperatorCommand, encode
 from mcps.core.net import ZenohOptions, open_session
+from mcps.core.signing import SigningKey
+
+DEFAULT_OPERATOR = "operator1"
 
 ACTIONS = ("set-target-bis", "set-target-ce", "bolus", "pause", "resume", "switch-algorithm", "ack-alarm", "fault")
 
@@ -55,8 +63,23 @@ def build(action: str, args: list[str], dev_id: str) -> tuple[str, Message]:
     return "operator", OperatorCommand(source=dev_id, seq=0, stamp_ns=now, action=cast(Any, action), **fields)
 
 
-def send(action: str, args: list[str], room: str, dev_id: str, net: ZenohOptions) -> None:
+def operator_id(dev_id: str | None, signer: SigningKey | None) -> str:
+    """The id the command is sent as: `--id`, else the signing key's, else operator1; a key of another id
+    cannot sign it (OperatorError)."""
+    if signer is None:
+        return dev_id or DEFAULT_OPERATOR
+    if dev_id and dev_id != signer.key_id:
+        raise OperatorError(f"the signing key is {signer.key_id!r}'s: it cannot sign commands of {dev_id!r}")
+    return signer.key_id
+
+
+def send(action: str, args: list[str], room: str, dev_id: str | None, net: ZenohOptions,
+         signing_key: str = "") -> None:
+    signer = SigningKey.load(signing_key) if signing_key else None  # KeyFileError (an McpsError) if unusable
+    dev_id = operator_id(dev_id, signer)
     target, msg = build(action, args, dev_id)
+    if signer is not None and isinstance(msg, OperatorCommand):
+        msg = signer.sign(msg)
     if target == "operator":
         key = keys.operator_command(room, dev_id)
         receiver = keys.alive(room, "controller", "*")

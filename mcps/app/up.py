@@ -70,6 +70,7 @@ class CaseSpec:
 
 LOOP = ("patient", "monitor", "pump", "controller")
 CONTROLLER_ID = ControllerNodeConfig.dev_id  # the controller this runner starts (and asks for progress and the series)
+OPERATOR_ID = "operator1"  # the case's operator: its key signs `mcps cmd`, the controller obeys only it
 
 
 def loop_cpus(spec: CaseSpec) -> tuple[str | None, str | None]:
@@ -118,6 +119,7 @@ class CaseRunner:
         self.hub = open_session(replace(net, listen=(*net.listen, hub), connect=(*net.connect, *join)))
         self.child_net = ZenohOptions(connect=(hub,), listen=("tcp/127.0.0.1:0",), cfg=net.cfg)
         self.children: list[Child] = []
+        self.operator_key: Path | None = None  # <run dir>/keys-*/operator1.key once started
         self.alive: set[str] = set()
         self.cv = threading.Condition()
         self._step = 0
@@ -209,14 +211,22 @@ class CaseRunner:
         if s.noise_seed is not None:
             mon += ["--noise-seed", str(s.noise_seed)]
         self.spawn("monitor", mon)
-        # a command-signing key pair for this case's controller: the pump obeys only commands it signed
+        # signing key pairs for this case's controller and operator (mcps.core.signing): the pump trusts only
+        # the controller's key (pump-trusts/), the controller its operator's (and its own: controller-trusts/)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         key_dir = Path(tempfile.mkdtemp(prefix="keys-", dir=self.run_dir))  # its own, even in a shared run dir
-        key_file, _ = SigningKey.generate(CONTROLLER_ID).save_pair(key_dir)
-        self.spawn("pump", ["pump", *clock, "--speed", str(s.speed), "--keys", str(key_file.parent)])
+        key_file, ctrl_pub = SigningKey.generate(CONTROLLER_ID).save_pair(key_dir)
+        self.operator_key, op_pub = SigningKey.generate(OPERATOR_ID).save_pair(key_dir)
+        pump_trusts, ctrl_trusts = key_dir / "pump-trusts", key_dir / "controller-trusts"
+        for trust_dir, pubs in ((pump_trusts, (ctrl_pub,)), (ctrl_trusts, (ctrl_pub, op_pub))):
+            trust_dir.mkdir(mode=0o700)
+            for pub in pubs:
+                (trust_dir / pub.name).write_bytes(pub.read_bytes())
+        self.spawn("pump", ["pump", *clock, "--speed", str(s.speed), "--keys", str(pump_trusts)])
         self.spawn("controller", ["controller", *clock, "--algorithm", s.algorithm, "--id", CONTROLLER_ID,
                                   "--patient", patient_id, "--monitor", monitor_id, "--pump", pump_id,
-                                  "--signing-key", str(key_file)])
+                                  "--signing-key", str(key_file), "--keys", str(ctrl_trusts),
+                                  "--operator", OPERATOR_ID])
         for kind, dev in (("monitor", MonitorNodeConfig.dev_id), ("pump", PumpNodeConfig.dev_id),
                           ("controller", CONTROLLER_ID)):
             self.wait_alive(kind, dev)
@@ -358,6 +368,10 @@ def up(
                       TimeElapsedColumn(), console=console) as prog:
             task = prog.add_task("case", total=duration_min * 60)
             runner.start()
+            if runner.operator_key is not None:
+                prog.console.print(f"operator: {_mcps_exe()} cmd --signing-key {runner.operator_key} "
+                                   f"--room {room} --connect tcp/127.0.0.1:{runner.port} set-target-bis 45",
+                                   soft_wrap=True)
             runner.wait_end(lambda k, n: prog.update(task, completed=k, total=n))
     except KeyboardInterrupt:
         interrupted = True
@@ -378,13 +392,18 @@ def up(
                                                               "(metrics on the measured BIS)"))
     console.print(f"processes stopped (exit codes {codes}); logs in {runner.run_dir}")
     if record:
-        exe = Path(sys.executable).parent / "mcps"
-        name = str(exe) if exe.exists() and os.path.relpath(exe).startswith("..") else (
-            os.path.relpath(exe) if exe.exists() else "mcps")
+        name = _mcps_exe()
         console.print(f"recording: {runner.mcap_path}\n  view it:  {name} view {runner.mcap_path}\n"
                       f"  inspect:  {name} info {runner.mcap_path}")
     if interrupted:
         raise typer.Exit(130)
+
+
+def _mcps_exe() -> str:
+    """How to call `mcps` from here: the venv's, relative when that is shorter."""
+    exe = Path(sys.executable).parent / "mcps"
+    return str(exe) if exe.exists() and os.path.relpath(exe).startswith("..") else (
+        os.path.relpath(exe) if exe.exists() else "mcps")
 
 
 COMMANDS = {"up": up}

@@ -173,6 +173,9 @@ class ControllerState(Message, frozen=True, tag=_tag("ControllerState", 2)):  # 
                     "takeover; null when not published")] = None
     state_schema: Annotated[str, Meta(max_length=64, description="tag of internal_state: '<algorithm>/<version>' "
                                                                  "(empty when there is none)")] = ""
+    signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
+        "Ed25519 signature (base64) of this state encoded with an empty signature, by the key of source "
+        "(mcps.core.signing); empty: unsigned (states without internal_state are not signed)"))] = ""
 
 
 class Alarm(Message, frozen=True, tag=_tag("Alarm")):
@@ -197,6 +200,9 @@ class OperatorCommand(Message, frozen=True, tag=_tag("OperatorCommand")):
     value: Annotated[float, Meta(ge=0.0, le=1000.0)] = 0.0
     algorithm: Annotated[str, Meta(max_length=64)] = ""
     alarm_id: Annotated[str, Meta(max_length=64)] = ""
+    signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
+        "Ed25519 signature (base64) of this command encoded with an empty signature, by the key of source "
+        "(mcps.core.signing); empty: unsigned"))] = ""
 
 
 class FaultInjection(Message, frozen=True, tag=_tag("FaultInjection")):

@@ -9,13 +9,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from conftest import stop_groups, wait_for
+from conftest import wait_for
+from netns_hosts import Hosts, NsProcs
 
 from recorder.reading import load
 
@@ -27,61 +26,9 @@ HOSTS = {"pump": 1, "bedside": 2, "ctl": 3, "rec": 4}  # host -> subnet index
 SPEED, WATCHDOG_S, HOLD_S = "5", 5.0, 5.0
 
 
-def sh(*args: str) -> None:
-    subprocess.run(args, check=True, capture_output=True)
-
-
-class Hosts:
-    def __init__(self, tag: str) -> None:
-        self.tag = tag
-        self.ns = {h: f"mcps{tag}{h}" for h in ["router", *HOSTS]}
-        for ns in self.ns.values():
-            sh("ip", "netns", "add", ns)
-            sh("ip", "-n", ns, "link", "set", "lo", "up")
-        for h, i in HOSTS.items():
-            a, b = f"v{tag}r{i}", f"v{tag}h{i}"
-            sh("ip", "link", "add", a, "type", "veth", "peer", "name", b)
-            sh("ip", "link", "set", a, "netns", self.ns["router"])
-            sh("ip", "link", "set", b, "netns", self.ns[h])
-            sh("ip", "-n", self.ns["router"], "addr", "add", f"10.231.{i}.1/30", "dev", a)
-            sh("ip", "-n", self.ns[h], "addr", "add", f"10.231.{i}.2/30", "dev", b)
-            sh("ip", "-n", self.ns["router"], "link", "set", a, "up")
-            sh("ip", "-n", self.ns[h], "link", "set", b, "up")
-
-    def link(self, host: str, up: bool) -> None:
-        sh("ip", "-n", self.ns[host], "link", "set", f"v{self.tag}h{HOSTS[host]}", "up" if up else "down")
-
-    def router_endpoint(self, host: str) -> str:
-        return f"tcp/10.231.{HOSTS[host]}.1:7447"
-
-    def close(self) -> None:
-        for ns in self.ns.values():
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
-
-
-class NsProcs:
-    def __init__(self, hosts: Hosts, tmp: Path) -> None:
-        self.hosts, self.tmp, self.procs = hosts, tmp, {}
-
-    def start(self, name: str, host: str, *args: str, client: bool = True) -> None:
-        net = ["--listen", "tcp/0.0.0.0:7447"] if host == "router" else \
-            ["--mode", "client", "--connect", self.hosts.router_endpoint(host)]
-        log = open(self.tmp / f"{name}.log", "ab")
-        self.procs[name] = subprocess.Popen(
-            ["ip", "netns", "exec", self.hosts.ns[host], sys.executable, "-m", "mcps", *args, *net],
-            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-
-    def log(self, name: str) -> str:
-        return (self.tmp / f"{name}.log").read_text(errors="replace")
-
-    def stop_all(self) -> None:
-        stop_groups(self.procs.values())
-
-
 @pytest.fixture
 def net(tmp_path):
-    hosts = Hosts(str(os.getpid() % 10000))
+    hosts = Hosts(str(os.getpid() % 10000), HOSTS)
     procs = NsProcs(hosts, tmp_path)
     yield hosts, procs
     procs.stop_all()

@@ -218,7 +218,8 @@ def test_a_keyed_standby_imports_only_the_authenticated_holders_state(procs, hub
         for st in forged:
             pub.put(encode(st))
         wait_for(lambda k=k: len(w.of("controller2", n0)) >= 2 * (k + 1), what="standby states after the forgeries")
-    log2 = wait_for(lambda: (s := procs.log("controller2")) if "not importing" in s else "", what="refusal logged")
+    wait_for(lambda: "not importing" in procs.log("controller2"), what="refusal logged")
+    log2 = procs.log("controller2")
     assert "controller state not signed" in log2 or "bad signature" in log2
     after = w.of("controller2", n0)
     # the standby's own model went on from the holder's last genuine state (the poisoned one would start from 0)
@@ -228,7 +229,11 @@ def test_a_keyed_standby_imports_only_the_authenticated_holders_state(procs, hub
     n = len(w.states)
     wait_for(lambda: any(s["mode"] != Modes.STANDBY for s in w.of("controller2", n)), what="takeover", timeout_s=30)
     took = next(s for s in w.of("controller2", n) if s["mode"] != Modes.STANDBY)
-    assert took["model_ce_ug_per_ml"] is not None and abs(took["model_ce_ug_per_ml"] - real["model_ce_ug_per_ml"]) < 0.5
+    # bumpless from its own tracking (the model went on rising during induction; a poisoned one would be near 0)
+    mine = w.of("controller2", n0)
+    last = mine[next(i for i, s in enumerate(mine) if s is took) - 1]  # its last state standing by
+    assert took["model_ce_ug_per_ml"] is not None and took["model_ce_ug_per_ml"] > 0.5 * real["model_ce_ug_per_ml"]
+    assert abs(took["model_ce_ug_per_ml"] - last["model_ce_ug_per_ml"]) < 0.5
     assert "differs from the pump's delivery history" not in procs.log("controller2")  # nothing poisoned got in
     pub.undeclare()
     w.close()

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +77,8 @@ def command(**over: Any) -> PumpCommand:
     return PumpCommand(**fields)
 
 
-KINDS = {"command": (command, C1), "state": (state, C1), "operator": (operator, OP1)}
+KINDS: dict[str, tuple[Callable[..., Any], SigningKey]] = {"command": (command, C1), "state": (state, C1),
+                                                            "operator": (operator, OP1)}
 
 
 def received(msg: Any) -> Any:
@@ -152,7 +154,8 @@ def test_a_key_signs_only_its_own_identity_and_only_signed_kinds():
     assert issubclass(UnsignableError, McpsError) and issubclass(WrongSignerError, McpsError)
     assert set(IDENTITY) == {PumpCommand, ControllerState, OperatorCommand}
     for t in IDENTITY:
-        assert "signature" in t.__struct_fields__ and IDENTITY[t].field in t.__struct_fields__
+        fields = getattr(t, "__struct_fields__")  # noqa: B009 (a msgspec class attribute mypy does not see on type)
+        assert "signature" in fields and IDENTITY[t].field in fields
 
 
 def test_one_directory_trusts_controllers_and_operators(tmp_path):
@@ -214,10 +217,12 @@ def test_a_keyed_standby_imports_only_the_authenticated_holders_state(procs, hub
     forged = [poison(0), impostor.sign(poison(1)),
               msgspec.structs.replace(poison(2), signature=C2.sign(msgspec.structs.replace(
                   poison(2), source="controller2")).signature)]  # another trusted key's signature
+    def standby_states(n: int) -> Callable[[], bool]:
+        return lambda: len(w.of("controller2", n0)) >= n
     for k in range(3):  # repeated: the standby steps on each of its samples after these
         for st in forged:
             pub.put(encode(st))
-        wait_for(lambda k=k: len(w.of("controller2", n0)) >= 2 * (k + 1), what="standby states after the forgeries")
+        wait_for(standby_states(2 * (k + 1)), what="standby states after the forgeries")
     wait_for(lambda: "not importing" in procs.log("controller2"), what="refusal logged")
     log2 = procs.log("controller2")
     assert "controller state not signed" in log2 or "bad signature" in log2

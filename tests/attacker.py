@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cfg", action="append", default=[])
     a = ap.parse_args(argv)
     cfg = tuple(tuple(c.split(":", 1)) for c in a.cfg)
-    opts = ZenohOptions(mode="client", connect=tuple(a.connect), config_file=a.config, cfg=cfg)  # type: ignore[arg-type]
+    opts = ZenohOptions(mode="client", connect=tuple(a.connect), config_file=a.config, cfg=cfg)
     session = open_session(opts)
     try:
         serve(Agent(session, a.room))

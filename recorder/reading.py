@@ -32,7 +32,14 @@ from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Footer, Metadata, Schema
 
 from mcps.core.errors import McpsError
-from mcps.core.messages import MESSAGE_TYPES, MessageError, decode_recorded, json_schema, schema_name
+from mcps.core.messages import (
+    MAX_RECORDING_CHANNELS,
+    MESSAGE_TYPES,
+    MessageError,
+    decode_recorded,
+    json_schema,
+    schema_name,
+)
 from mcps.core.messages import Message as McpsMessage
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -60,7 +67,7 @@ class ReadLimits:
     messages_per_file_byte: float = 0.125    # at least 8 bytes of file per message (genuine: about 35)
     floor_messages: int = 200_000
     max_messages: int = 50_000_000
-    max_channels: int = 16_384  # the recorder: up to 4096 for unannounced keys, plus every announced device's
+    max_channels: int = MAX_RECORDING_CHANNELS  # what the recorder writes at most (catch-all channels included)
     max_schemas: int = 1024
     max_metadata_records: int = 65_536
     max_attachment_bytes: int = 64 * MIB

@@ -8,10 +8,15 @@ messages that fail validation (raw bytes kept on an `application/octet-stream` c
 invalid) are recorded as RecorderEvents. Chunks are flushed at least every `flush_s`, so a
 recorder killed with SIGKILL leaves a file whose older messages `mcps recover` reads back.
 
-Nothing it receives can break it. A file has at most `max_channels` channels for keys nobody announced
-(MCAP channel ids are 16-bit); beyond that budget the messages of new keys go to one catch-all channel
-per message encoding that keeps each message's key (`catch_all_payload`). The keys of devices whose
-liveliness token is valid in the room always get their own channels (up to MCAP's own limit). Its queue
+Nothing it receives can break it, and it writes nothing its own reader (`recorder.reading`) refuses. A
+file has at most `max_channels` channels for keys nobody announced; beyond that budget the messages of
+new keys go to one catch-all channel per message encoding that keeps each message's key
+(`catch_all_payload`). The keys of devices whose liveliness token is valid in the room get their own
+channels up to the file's limit, `mcps.core.messages.MAX_RECORDING_CHANNELS` (what the reader accepts,
+the catch-all channels included), then the catch-all too. Device information and configuration changes
+are kept as metadata records (carried into every part of a split series) up to `MAX_METADATA_RECORDS`,
+and sequence gaps are tracked for at most `MAX_SEQ_STREAMS` publisher streams; beyond either, what is
+not kept is counted in the `recorder` metadata. Its queue
 is bounded (messages and bytes: what does not fit is counted, not recorded; no payload is larger than
 Zenoh's max message size, `mcps.core.net.MAX_MESSAGE_BYTES`), device information is fetched without ever
 blocking the writer, and on SIGINT it stops draining after `stop_drain_s`: the file is always finished, and its
@@ -38,6 +43,7 @@ from mcap.writer import CompressionType, Writer
 from mcps.core import __version__, keys
 from mcps.core.messages import (
     MAX_PAYLOAD_BYTES,
+    MAX_RECORDING_CHANNELS,
     MESSAGE_TYPES,
     DeviceInfo,
     MessageError,
@@ -58,7 +64,10 @@ EventKind = Literal["device-joined", "device-left", "gap", "invalid-message", "r
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode 5, length, channel, sequence, log, publish
 
 MAX_CHANNELS = 4096  # channels per file for keys no valid device token announced (then: the catch-all)
-MCAP_CHANNEL_LIMIT = 65_000  # every channel of a file, announced devices' too (MCAP channel ids are 16-bit)
+MCAP_CHANNEL_LIMIT = MAX_RECORDING_CHANNELS  # every channel of a file, announced devices' and catch-alls too
+CATCH_ALL_ENCODINGS = 2  # json and octet-stream: channels reserved within MCAP_CHANNEL_LIMIT
+MAX_METADATA_RECORDS = 4096  # device/config metadata kept per session (well within the reader's 65,536)
+MAX_SEQ_STREAMS = 65_536  # (key, source) publisher streams whose sequence gaps are tracked
 CATCH_ALL_TOPIC = "(catch-all)"  # topic prefix of the catch-all channels; `/json` or `/octet-stream` follows
 CATCH_ALL_FRAMING = ('json: {"key": <key>, "data": <the message as it travelled>}; octet-stream: key length '
                      '(4 bytes, little-endian), key (UTF-8), the payload as it travelled')
@@ -188,7 +197,8 @@ class McapSession:
         self.part = 0
         self.paths: list[Path] = []
         self.session_id = f"{cfg.room.replace('*', 'all')}-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}"
-        self.meta: list[tuple[str, dict[str, str]]] = []
+        self.meta: list[tuple[str, dict[str, str]]] = []  # at most MAX_METADATA_RECORDS
+        self.meta_not_kept = 0  # metadata records beyond MAX_METADATA_RECORDS: counted, not written
         self._finished = True
         self._open()
 
@@ -230,8 +240,8 @@ class McapSession:
         """Whether (key, valid) has, or may now get, a channel of its own (else: the catch-all)."""
         if (key, valid) in self.channels:
             return True
-        n = len(self.channels) + len(self._catch_all)
-        return n < MCAP_CHANNEL_LIMIT and (announced or self.unannounced < self.cfg.max_channels)
+        return (len(self.channels) < MCAP_CHANNEL_LIMIT - CATCH_ALL_ENCODINGS
+                and (announced or self.unannounced < self.cfg.max_channels))
 
     def _catch_all_channel(self, valid: bool) -> int:
         cid = self._catch_all.get(valid)
@@ -282,9 +292,14 @@ class McapSession:
             self._maybe_split(log_ns)
         return own
 
-    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+    def add_metadata(self, name: str, data: dict[str, str]) -> bool:
+        """Keep a metadata record (in this part and every later one); False (counted) beyond the cap."""
+        if len(self.meta) >= MAX_METADATA_RECORDS:
+            self.meta_not_kept += 1
+            return False
         self.meta.append((name, data))
         self.w.add_metadata(name, data)
+        return True
 
     def _maybe_split(self, now_ns: int) -> None:
         c = self.cfg
@@ -325,7 +340,7 @@ class Recorder:
         except BaseException:
             self.mcap.finish()
             raise
-        self.next_seq: dict[tuple[str, str], int] = {}  # only for keys with a channel of their own: bounded
+        self.next_seq: dict[tuple[str, str], int] = {}  # keys with a channel of their own; at most MAX_SEQ_STREAMS
         self.counts: collections.Counter = collections.Counter()
         # devices to ask for their information (bounded: a flood of tokens forgets the oldest), asked at most
         # INFO_GETS_PER_S a second without waiting: the replies come through the queue
@@ -402,7 +417,8 @@ class Recorder:
             "messages": str(c["messages"]), "invalid": str(c["invalid"]), "foreign": str(c["foreign"]),
             "catch_all": str(c["catch-all"]), "dropped_queue_full": str(c["dropped-queue-full"]), "not_recorded_at_stop": str(c["not-recorded-at-stop"]),
             "errors": str(c["errors"]), "channels_unannounced": str(self.mcap.unannounced),
-            "max_channels": str(self.cfg.max_channels)})
+            "max_channels": str(self.cfg.max_channels), "metadata_not_kept": str(self.mcap.meta_not_kept),
+            "seq_streams_untracked": str(c["seq-streams-untracked"])})
 
     def _announced(self, key: str) -> bool:
         """Whether `key` belongs to a device whose valid liveliness token is alive in the room."""
@@ -451,14 +467,19 @@ class Recorder:
             return
         seq = msg.seq
         stream = (key, msg.source)  # each publisher numbers its own messages (several may share a key)
-        exp = self.next_seq.get(stream, 0)  # publishers count from 0: a first message > 0 is a gap too
-        if seq != exp:
-            if seq > exp:
-                self.event("gap", key, f"missing {seq - exp} message(s) from seq {exp} of {msg.source}", exp, seq - exp)
-                self.counts["gaps"] += 1
-            else:
-                self.event("gap", key, f"publisher {msg.source} restarted: seq {seq} after {exp - 1}", -1, 0)
-        self.next_seq[stream] = seq + 1
+        exp = self.next_seq.get(stream)
+        if exp is None and len(self.next_seq) >= MAX_SEQ_STREAMS:
+            self.counts["seq-streams-untracked"] += 1  # recorded, its gaps not tracked
+        else:
+            exp = exp or 0  # publishers count from 0: a first message > 0 is a gap too
+            if seq != exp:
+                if seq > exp:
+                    self.event("gap", key, f"missing {seq - exp} message(s) from seq {exp} of {msg.source}", exp,
+                               seq - exp)
+                    self.counts["gaps"] += 1
+                else:
+                    self.event("gap", key, f"publisher {msg.source} restarted: seq {seq} after {exp - 1}", -1, 0)
+            self.next_seq[stream] = seq + 1
         self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, seq, announced)
         self._n_messages += 1
         if isinstance(msg, DeviceInfo):  # a configuration change (controller algorithm and parameters)

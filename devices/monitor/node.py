@@ -3,7 +3,13 @@ publishes a BisMeasurement. A re-sent patient state for a step already measured 
 measurement again (noise is drawn once per step), so lockstep runs stay deterministic. It measures
 only its patient (`--patient ID`, else the room's single patient: `PatientBinding`) and announces it
 in its DeviceInfo (detail `patient`, with the BIS range `bis_min`/`bis_max`), which is how a
-controller binds to the monitor of its patient; states of any other patient are ignored."""
+controller binds to the monitor of its patient; states of any other patient, or on its patient's key
+naming another source, are ignored (counted, a rate-limited log line).
+
+The end of the case (a state with `end_of_case`) stops the monitor only when it continues what the
+monitor has seen of its patient: the latest step seen of it or the one after, which must have come
+before (a monitor does not know the case's length; a stray or replayed state cannot end the case early,
+a forger would have to walk the case step by step to its end, feeding the monitor every state)."""
 from __future__ import annotations
 
 import logging
@@ -21,6 +27,7 @@ from devices.monitor.model import (
 from mcps.core import keys
 from mcps.core.messages import BisMeasurement, FaultInjection, PatientState
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
+from mcps.core.ratelimit import RateLimitedLog
 
 log = logging.getLogger("mcps.monitor")
 
@@ -54,7 +61,8 @@ class MonitorNode:
         self.last: tuple[int, dict] | None = None
         self.key = keys.bis(cfg.room, cfg.dev_id)
         self.binding = PatientBinding(cfg.patient_id)
-        self.ignored = 0  # states of another patient
+        self.ignored = RateLimitedLog(log)  # states of another patient
+        self.latest_step: int | None = None  # the latest step of its patient's states seen (measured or not)
         self.node = Node("monitor", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s * cfg.decimate,
                          await_recorder=cfg.await_recorder,
                          detail={"bis_min": "0.0", "bis_max": "100.0",
@@ -85,15 +93,21 @@ class MonitorNode:
             self.node.set_detail(patient=bound)
 
     def _on_state(self, key: str, st: PatientState) -> None:
-        if not self.binding.measures(keys.parse(key)[2]):
-            self.ignored += 1
-            if self.ignored == 1 or self.ignored % 1000 == 0:
-                log.warning("ignoring the state of %s (measuring %s): %d ignored", keys.parse(key)[2],
-                            self.binding.bound or "no patient yet", self.ignored)
+        dev = keys.parse(key)[2]
+        if not self.binding.measures(dev) or st.source != dev:
+            self.ignored("other patient", logging.WARNING, "ignoring the state of %s on %s (measuring %s)",
+                         st.source[:64], key[:200], self.binding.bound or "no patient yet")
             return
+        ends = st.end_of_case and self.latest_step is not None and self.latest_step <= st.step <= self.latest_step + 1
+        if st.end_of_case and not ends:
+            self.ignored("early end", logging.WARNING, "not ending at the end of case of step %d (latest step seen: %s)",
+                         st.step, self.latest_step)
+        self.latest_step = st.step if self.latest_step is None else max(self.latest_step, st.step)
         if "patient" not in self.node.detail:  # bound by its first state (no patient token seen)
             self.node.set_detail(patient=self.binding.bound)
         if st.step % self.cfg.decimate:
+            if ends:
+                self.node.stop.set()
             return
         if self.last is not None and self.last[0] == st.step:
             fields = self.last[1]  # a re-sent state: same reading
@@ -107,7 +121,7 @@ class MonitorNode:
             fields = dict(t_s=st.t_s, step=st.step, bis=r.bis, signal_quality_pct=r.signal_quality_pct, valid=r.valid)
             self.last = (st.step, fields)
         self.node.publish(self.key, BisMeasurement, **fields)
-        if st.end_of_case:
+        if ends:
             self.node.stop.set()
 
     def run(self) -> None:

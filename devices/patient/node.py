@@ -4,6 +4,10 @@ Publishes PatientState (simulation truth) and steps on the infusion the pump rep
 sim clock: step k+1 only once the pump's status for step k has arrived (lockstep; the state is
 re-sent every 0.2 s while waiting, so late joiners catch up). wall clock: a timer at dt/speed
 uses the latest delivered rate (0 while no pump is present).
+
+It follows one pump (`--pump ID`, else the room's single pump: `PumpBinding`); statuses on any other
+pump's key, or naming another source, are ignored (counted, a rate-limited log line). Only statuses for
+steps from the next one to `DELIVERED_WINDOW_STEPS` ahead are kept: the network cannot grow its memory.
 """
 from __future__ import annotations
 
@@ -18,10 +22,12 @@ from devices.patient.model import PatientBatch, PatientTraits
 from mcps.core import keys
 from mcps.core.messages import PatientState, PumpStatus
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
+from mcps.core.ratelimit import RateLimitedLog
 
 log = logging.getLogger("mcps.patient")
 
 DEFAULT_DURATION_S = 1200.0  # a case's length unless told otherwise: the seed paper's 20 minutes
+DELIVERED_WINDOW_STEPS = 8  # sim: pump statuses kept for steps k .. k + this - 1 (the pump is at most one ahead)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -38,6 +44,36 @@ class PatientNodeConfig:
     net: ZenohOptions = field(default_factory=ZenohOptions)
     await_recorder: bool = False
     resend_s: float = 0.2
+    pump_id: str = ""  # the pump it follows ("": the room's single pump)
+
+
+@dataclass
+class PumpBinding:
+    """Which pump's delivery the patient follows: the configured id, else the room's single pump.
+
+    Without a configured id it binds to a pump once that is the only one alive in the room and keeps it
+    (a second pump appearing later does not take it over); while two or more are there and none is
+    bound, it follows none. Without any pump token seen, the first pump whose status arrives is bound."""
+
+    configured: str = ""
+    alive: set[str] = field(default_factory=set)
+    bound: str = ""
+
+    def __post_init__(self) -> None:
+        self.bound = self.configured
+
+    def presence(self, pump_id: str, is_alive: bool) -> str:
+        """A pump's liveliness; returns the id newly bound ("" when the binding did not change)."""
+        (self.alive.add if is_alive else self.alive.discard)(pump_id)
+        if not self.bound and len(self.alive) == 1:
+            self.bound = next(iter(self.alive))
+            return self.bound
+        return ""
+
+    def follows(self, pump_id: str) -> bool:
+        if not self.bound and not self.alive:
+            self.bound = pump_id
+        return bool(self.bound) and pump_id == self.bound
 
 
 def demographics(t: PatientTraits) -> dict[str, str]:
@@ -58,6 +94,8 @@ class PatientNode:
         self.delivered: dict[int, float] = {}  # sim: step -> mg/s delivered over [k, k+1]
         self.latest_rate = 0.0
         self.pumps_alive: set[str] = set()
+        self.binding = PumpBinding(cfg.pump_id)
+        self.ignored = RateLimitedLog(log)  # statuses of another pump, or for steps out of the window
         self.t0 = time.monotonic()
         self.last_sent = 0.0
         self.node = Node("patient", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s,
@@ -83,7 +121,7 @@ class PatientNode:
         while time.monotonic() < deadline and not any(
                 r.ok is not None for r in self.node.session.liveliness().get(keys.alive(self.cfg.room, "pump", "*"), timeout=0.5)):
             time.sleep(0.05)
-        hist = self.node.query_history(keys.pump_history(self.cfg.room, "*"), timeout_s=1.0)
+        hist = self.node.query_history(keys.pump_history(self.cfg.room, self.cfg.pump_id or "*"), timeout_s=1.0)
         if hist is None or not any(hist.delivered_mg_per_s) or abs(hist.dt_s - self.cfg.dt_s) > 1e-9:
             return  # no case under way (nothing delivered yet)
         for r in hist.delivered_mg_per_s:
@@ -93,13 +131,25 @@ class PatientNode:
         log.warning("resumed the case at step %d from the pump's delivery history", self.k)
 
     def _on_presence(self, key: str, alive: bool) -> None:
-        (self.pumps_alive.add if alive else self.pumps_alive.discard)(key)
-        if not self.pumps_alive:
+        dev = keys.parse(key)[2]
+        if bound := self.binding.presence(dev, alive):
+            log.info("following pump %s", bound)
+        (self.pumps_alive.add if alive else self.pumps_alive.discard)(dev)
+        if self.binding.bound not in self.pumps_alive:
             self.latest_rate = 0.0  # a pump that is gone delivers nothing
 
     def _on_pump(self, key: str, st: PumpStatus) -> None:
+        dev = keys.parse(key)[2]
+        if not self.binding.follows(dev) or st.source != dev:
+            self.ignored("other pump", logging.WARNING, "ignoring the status of %s on %s (following %s)",
+                         st.source[:64], key[:200], self.binding.bound or "no pump yet")
+            return
         self.latest_rate = st.delivered_mg_per_s
         if self.cfg.clock == "sim" and st.step >= self.k:
+            if st.step >= self.k + DELIVERED_WINDOW_STEPS:
+                self.ignored("out of window", logging.WARNING, "ignoring the pump's status for step %d (at step %d)",
+                             st.step, self.k)
+                return
             self.delivered[st.step] = st.delivered_mg_per_s
             self._advance_sim()
 

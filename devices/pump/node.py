@@ -1,8 +1,11 @@
 """Infusion pump device process: the pump core behind the command gate, on Zenoh.
 
 Every command gets a PumpAnswer (accepted with the applied rate, or refused with the reason); every
-step a PumpStatus with what was delivered. sim clock: one step per command of the controlling
-controller for the current step. wall clock: a timer at dt/speed delivers, and a watchdog takes
+step a PumpStatus with what was delivered. sim clock: one step per command for the current step that
+the gate accepts or refuses only for what it asks (`Decision.attributed`: its sender passed identity,
+lease and freshness), so a forged or lease-less command never uses up a step; a command for the step
+just delivered is a re-send (the status and answer go out again, nothing changes), one for an older
+step is refused as stale. wall clock: a timer at dt/speed delivers, and a watchdog takes
 the pump to its safe state if the lease holder falls silent or its liveliness token disappears.
 """
 from __future__ import annotations
@@ -11,11 +14,12 @@ import logging
 import time
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 
 from devices.pump.model import DrugLibraryEntry, PumpCore, PumpError
-from devices.pump.safety import CommandGate, SafetyConfig, Watchdog
+from devices.pump.safety import PRIORITY, CommandGate, SafetyConfig, Watchdog
 from mcps.core import keys
 from mcps.core.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, history_chunks
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
@@ -23,10 +27,6 @@ from mcps.core.ratelimit import RateLimitedLog
 from mcps.core.signing import Verifier
 
 log = logging.getLogger("mcps.pump")
-
-ALARM_PRIORITY = {"rate-limit": "medium", "bolus-limit": "medium", "dose-limit": "high",
-                  "command-without-lease": "medium", "command-out-of-sequence": "low", "stale-command": "medium",
-                  "controller-silent": "high", "syringe-empty": "high", "occlusion": "high"}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,6 +61,7 @@ class PumpNode:
         self.k = 0
         self.t0 = time.monotonic()
         self.last_status: dict | None = None
+        self.last_answer: dict[str, Any] | None = None  # sim: the answer to the command that delivered step k-1
         self.last_valid_s = 0.0
         self.supervised = False
         self.holder_present = True
@@ -108,7 +109,7 @@ class PumpNode:
         dev = keys.parse(key)[2]
         (self.alive_controllers.add if alive else self.alive_controllers.discard)(dev)
         if alive:
-            self.gate.new_incarnation(dev)  # a new incarnation numbers its commands from 0 again
+            self.gate.new_incarnation(dev)  # a new incarnation may number its commands from 0 again
         self.holder_present = (not self.gate.lease_holder) or self.gate.lease_holder in self.alive_controllers
         if not alive and dev == self.gate.lease_holder and self.cfg.clock == "wall":
             log.warning("lease holder %s disappeared", dev)
@@ -126,8 +127,19 @@ class PumpNode:
     def _on_command(self, key: str, cmd: PumpCommand) -> None:
         now = self.now_s()
         if self.cfg.clock == "sim" and cmd.step < self.k:
-            if self.last_status is not None and cmd.step == self.k - 1:  # a re-sent command: re-send the outcome
+            la = self.last_answer
+            if (self.last_status is not None and la is not None and cmd.step == self.k - 1
+                    and (cmd.controller_id, cmd.seq) == (la["command_source"], la["command_seq"])):
+                # the command that delivered this step, re-sent: re-send its outcome, change nothing
                 self.node.publish(self.status_key, PumpStatus, **self.last_status)
+                self.node.publish(self.answer_key, PumpAnswer, **la)
+                return
+            why = f"stale command: step {cmd.step} already delivered (the pump is at step {self.k})"
+            self.refusal_log("stale-step", logging.WARNING, "refused command %d from %s: %s", cmd.seq,
+                             cmd.controller_id[:64], why)
+            self.node.publish(self.answer_key, PumpAnswer, command_source=cmd.controller_id, command_seq=cmd.seq,
+                              t_s=now, step=cmd.step, accepted=False,
+                              applied_rate_ml_per_h=float(self.core.rate_ml_per_h[0]), reason=why)
             return
         age = (time.time_ns() - cmd.stamp_ns) / 1e9  # negative: stamped in the future (refused beyond 1 s)
         dec = self.gate.check_command(cmd, age_s=0.0 if self.cfg.clock == "sim" else age, now_s=now,
@@ -155,15 +167,17 @@ class PumpNode:
             self.refusal_log(dec.alarm or "refused", logging.WARNING, "refused command %d from %s: %s", cmd.seq,
                              cmd.controller_id[:64], dec.reason)
         applied = float(self.core.rate_ml_per_h[0])
-        # lockstep: the controlling controller's command for this step advances the pump one step
-        # (an unleased pump steps for whoever asked, so a refused first command does not stall it);
-        # the status goes out first: it is what the patient waits for
-        if self.cfg.clock == "sim" and cmd.step == self.k and self.gate.lease_holder in (cmd.controller_id, ""):
+        answer: dict[str, Any] = dict(command_source=cmd.controller_id, command_seq=cmd.seq, t_s=now,
+                      step=cmd.step if self.cfg.clock == "sim" else -1, accepted=dec.accepted,
+                      applied_rate_ml_per_h=applied, reason=dec.reason)
+        # lockstep: its sender's command for this step (accepted, or refused only for what it asks, e.g. at
+        # the dose limit) advances the pump one step; a forged, lease-less or stale one does not. The status
+        # goes out first: it is what the patient waits for
+        if self.cfg.clock == "sim" and cmd.step == self.k and dec.attributed:
+            self.last_answer = answer
             self._deliver()
         self._publish_alarms()  # latched: a flood of refused commands raises one alarm
-        self.node.publish(self.answer_key, PumpAnswer, command_source=cmd.controller_id, command_seq=cmd.seq,
-                          t_s=now, step=cmd.step if self.cfg.clock == "sim" else -1, accepted=dec.accepted,
-                          applied_rate_ml_per_h=applied, reason=dec.reason)
+        self.node.publish(self.answer_key, PumpAnswer, **answer)
 
     # -- delivery -------------------------------------------------------------------------------
     def _publish_alarms(self) -> None:
@@ -183,13 +197,11 @@ class PumpNode:
             return
         if not transient:
             (self.active_alarms.add if active else self.active_alarms.discard)(condition)
-        self.node.raise_alarm(f"{self.cfg.dev_id}.{condition}", ALARM_PRIORITY.get(condition, "medium"),
+        self.node.raise_alarm(f"{self.cfg.dev_id}.{condition}", PRIORITY.get(condition, "medium"),
                               condition, text, self.now_s(), active)
 
     def _supervise(self) -> None:
         now = self.now_s()
-        if self.supervised and self.gate.lease_holder and now - self.gate.lease_renewed_s > self.cfg.safety.lease_s:
-            pass  # the lease expires by time inside the gate
         before = self.watchdog.state
         state = self.watchdog.update(now, self.last_valid_s, self.holder_present, self.supervised,
                                      holder=self.gate.lease_holder)

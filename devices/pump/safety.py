@@ -17,10 +17,13 @@ Checks, in order:
 4. staleness: a command stamped more than 1 s in the future, older than its time-to-live (capped at
    the watchdog time), or, on the sim clock, for another step;
 5. the drug library's fixed limits (rate, bolus including what is still pending);
-6. sequence numbers, per controller incarnation: strictly after the last accepted one and at most
-   `MAX_SEQ_STEP` after it (the first command of an incarnation: below `MAX_SEQ_STEP`). A command
+6. sequence numbers, per controller: strictly after the last accepted one and at most
+   `MAX_SEQ_STEP` after it (the first command of a controller: below `MAX_SEQ_STEP`). A command
    refused up to here never changes `last_seq`, so a made-up sequence number never locks out the real
-   holder;
+   holder. When a controller's liveliness token (re)appears (`new_incarnation`) its numbering may
+   restart: the first command that reaches this check afterwards restarts it if its number is below
+   `MAX_SEQ_STEP`, else the old numbering goes on (a link flap, or a token declared by anyone with the
+   holder's id, does not lock out the holder);
 7. the rolling one-hour dose. An in-order command of the holder refused here does use up its sequence
    number (a controller refused for a long dose-limited spell is not then locked out by its own count).
 
@@ -62,6 +65,8 @@ PRIORITY: dict[str, Priority] = {
     "dose-limit": "high",
     "lease-takeover": "high",
     "controller-silent": "high",
+    "syringe-empty": "high",                # device faults the pump node raises itself
+    "occlusion": "high",
 }
 
 
@@ -98,6 +103,9 @@ class Decision:
     reason: str = ""
     alarm: str = ""  # the condition this command raised or counted ("" for none)
     priority: Priority | Literal[""] = ""  # that condition's priority for this command
+    # the command passed identity, lease and freshness: it is its sender's command for now, refused (if at
+    # all) for what it asks (library limits, sequence, dose); always True when accepted
+    attributed: bool = False
 
 
 # -- alarms -------------------------------------------------------------------------------------
@@ -131,7 +139,7 @@ class AlarmLatch:
     `update` ends transient conditions without an occurrence for `clear_s`. Every raise, escalation
     and clear is queued as an `AlarmChange` for `drain`; nothing else is."""
 
-    clear_s: float = 5.0
+    clear_s: float
     active: dict[str, ActiveAlarm] = field(default_factory=dict)
     _changes: deque[AlarmChange] = field(default_factory=lambda: deque(maxlen=1024))
 
@@ -191,13 +199,14 @@ class CommandGate:
     _dose_window: deque = field(default_factory=deque)  # (t_s, mg)
     _dose_sum: float = 0.0
     dose_limited: bool = False
-    alarms: AlarmLatch = field(default_factory=AlarmLatch)
+    alarms: AlarmLatch = field(init=False)  # built from cfg (alarm_clear_s)
+    restartable: set[str] = field(default_factory=set)  # controllers whose token (re)appeared: see new_incarnation
     previous_holder: str = ""  # the holder whose lease ended by its death (not by release)
     vacated_s: float = 0.0  # when that lease ended
     takeover_by: str = ""  # a controller that took a dead holder's lease after the grace period
 
     def __post_init__(self) -> None:
-        self.alarms.clear_s = self.cfg.alarm_clear_s
+        self.alarms = AlarmLatch(self.cfg.alarm_clear_s)
 
     @property
     def signed(self) -> bool:
@@ -224,10 +233,15 @@ class CommandGate:
         self.previous_holder = self.lease_holder
         self.vacated_s = ran_out_s if now_s is None else min(now_s, ran_out_s)
         self.lease_holder = ""
+        if self.previous_holder == self.takeover_by:  # the controller that took over is gone: so is the condition
+            self._end_takeover(self.vacated_s)
 
     def new_incarnation(self, controller: str) -> None:
-        """A controller (re)appeared: its commands are numbered from 0 again."""
-        self.last_seq.pop(controller, None)
+        """A controller's token (re)appeared: a new incarnation may number its commands from 0 again. Its
+        last sequence number is kept: the first command of it that reaches the sequence check restarts the
+        numbering only if its number is below MAX_SEQ_STEP, else the old numbering goes on."""
+        if controller in self.last_seq:
+            self.restartable.add(controller)
 
     def vacancy(self, now_s: float) -> tuple[str, float] | None:
         """(dead holder, since when) while the lease is vacant after a holder's death; None while it is
@@ -244,12 +258,13 @@ class CommandGate:
         """Whose identity a forger would most want: the holder, or the one whose lease is vacant."""
         return self.lease_holder or self.previous_holder
 
-    def _refuse(self, now_s: float, reason: str, condition: str = "", priority: Priority | None = None) -> Decision:
+    def _refuse(self, now_s: float, reason: str, condition: str = "", priority: Priority | None = None,
+                attributed: bool = False) -> Decision:
         if not condition:
-            return Decision(False, reason)
+            return Decision(False, reason, attributed=attributed)
         p: Priority = priority or PRIORITY[condition]
         self.alarms.occur(condition, p, reason, now_s)
-        return Decision(False, reason, condition, p)
+        return Decision(False, reason, condition, p, attributed)
 
     def check_command(self, cmd: PumpCommand, *, age_s: float, now_s: float, step_ok: bool = True,
                       pending_bolus_ml: float = 0.0) -> Decision:
@@ -308,40 +323,45 @@ class CommandGate:
         # the drug library's fixed limits
         if action == "rate" and rate_ml_per_h > self.drug.max_rate_ml_per_h:
             return self._refuse(now_s, f"rate {rate_ml_per_h:.1f} mL/h exceeds the drug library maximum "
-                                       f"{self.drug.max_rate_ml_per_h:.1f} mL/h", "rate-limit")
+                                       f"{self.drug.max_rate_ml_per_h:.1f} mL/h", "rate-limit", attributed=True)
         if action == "bolus" and bolus_ml + pending_bolus_ml > self.drug.max_bolus_ml:
             return self._refuse(now_s, f"bolus {bolus_ml:.1f} mL (+{pending_bolus_ml:.1f} mL pending) exceeds the "
-                                       f"drug library maximum {self.drug.max_bolus_ml:.1f} mL", "bolus-limit")
+                                       f"drug library maximum {self.drug.max_bolus_ml:.1f} mL", "bolus-limit",
+                                attributed=True)
         # sequence: strictly after the last accepted one, and not far ahead of it
         last = self.last_seq.get(controller)
+        if controller in self.restartable:  # the first command since its token (re)appeared decides
+            self.restartable.discard(controller)
+            if seq < MAX_SEQ_STEP:
+                last = None  # a new incarnation: numbered from 0 again
         if last is not None and seq <= last:
-            return self._refuse(now_s, f"sequence {seq} not after {last}", "command-out-of-sequence")
+            return self._refuse(now_s, f"sequence {seq} not after {last}", "command-out-of-sequence", attributed=True)
         limit = (last if last is not None else -1) + MAX_SEQ_STEP
         if seq > limit:
             claims = controller == self.claimed_holder()
             where = f"more than {MAX_SEQ_STEP} after {last}" if last is not None else \
                 f"too high for the first command of {controller} (at most {limit})"
             return self._refuse(now_s, f"sequence {seq} {where}", "command-sequence-jump",
-                                "high" if claims else "medium")
+                                "high" if claims else "medium", attributed=True)
         # the rolling hour: an in-order command of its sender, refused here, uses up its number
         conc = self.drug.concentration_mg_per_ml
         if self.dose_limited and (action == "bolus" or (action == "rate" and rate_ml_per_h > 0)):
             self.last_seq[controller] = seq
-            return self._refuse(now_s, "maximum dose per hour reached: infusion stopped", "dose-limit")
+            return self._refuse(now_s, "maximum dose per hour reached: infusion stopped", "dose-limit", attributed=True)
         if action == "bolus" and self._dose_sum + (bolus_ml + pending_bolus_ml) * conc > self.drug.max_dose_mg_per_h:
             self.last_seq[controller] = seq
-            return self._refuse(now_s, "bolus would exceed the maximum dose per hour", "dose-limit")
+            return self._refuse(now_s, "bolus would exceed the maximum dose per hour", "dose-limit", attributed=True)
         # accepted
         self.last_seq[controller] = seq
         if action == "release":
             self.release(controller)
-            return Decision(True)
+            return Decision(True, attributed=True)
         if controller != self.lease_holder or not self.lease_valid(now_s):
             self._grant(controller, now_s, takeover)
         self.lease_renewed_s = now_s
         if takeover:
-            return Decision(True, "", "lease-takeover", "high")
-        return Decision(True)
+            return Decision(True, "", "lease-takeover", "high", True)
+        return Decision(True, attributed=True)
 
     def _grant(self, controller: str, now_s: float, takeover: bool) -> None:
         dead = self.previous_holder or self.lease_holder
@@ -391,10 +411,7 @@ class Watchdog:
     cfg: SafetyConfig
     state: str = "running"
     since_s: float = 0.0
-    alarms: AlarmLatch = field(default_factory=AlarmLatch)
-
-    def __post_init__(self) -> None:
-        self.alarms.clear_s = self.cfg.alarm_clear_s
+    alarms: AlarmLatch = field(kw_only=True)  # the gate's latch (built from the same SafetyConfig)
 
     def update(self, now_s: float, last_valid_s: float, holder_present: bool, supervised: bool,
                holder: str = "") -> str:

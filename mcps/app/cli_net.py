@@ -47,6 +47,8 @@ def patient(
     dev_id: str = typer.Option(PatientNodeConfig.dev_id, "--id"), room: str = RoomOpt, clock: str = ClockOpt,
     speed: float = SpeedOpt, dt: float = DtOpt,
     duration_min: float = typer.Option(PatientNodeConfig.duration_s / 60.0, "--duration-min"),
+    pump_id: str = typer.Option(PatientNodeConfig.pump_id, "--pump",
+                                help="Id of the pump whose delivery it follows (default: the room's single pump)."),
     verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt, *, net: ZenohOptions,
 ) -> None:
     """Run the virtual patient device (Schnider PK + Hill PD)."""
@@ -55,7 +57,7 @@ def patient(
     setup_logging(verbose)
     check_clock(clock, speed)
     main(PatientNodeConfig(patient_by_id(patient_id), room=room, dev_id=dev_id, dt_s=dt, clock=clock, speed=speed,
-                           duration_s=duration_min * 60.0, net=net, await_recorder=await_recorder))
+                           duration_s=duration_min * 60.0, net=net, await_recorder=await_recorder, pump_id=pump_id))
 
 
 @zenoh_options

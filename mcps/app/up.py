@@ -231,7 +231,7 @@ class CaseRunner:
                           ("controller", CONTROLLER_ID)):
             self.wait_alive(kind, dev)
         self.spawn("patient", ["patient", *clock, "--speed", str(s.speed), "--patient", str(s.patient),
-                               "--duration-min", str(s.duration_min)])
+                               "--duration-min", str(s.duration_min), "--pump", pump_id])
 
     def case_config_json(self) -> str:
         import json

@@ -282,6 +282,9 @@ _encoder = msgspec.json.Encoder()
 _any = msgspec.json.Decoder(AnyMessage)
 
 MAX_PAYLOAD_BYTES = 64 * 1024
+# channels in one recording file: the recorder writes at most this many (catch-all channels included),
+# the reader accepts this many
+MAX_RECORDING_CHANNELS = 16_384
 
 
 def schema_name(t: type[Message]) -> str:

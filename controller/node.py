@@ -406,6 +406,7 @@ class ControllerNode:
     def _control(self, m: BisMeasurement, delivered: float) -> None:
         assert self.loop is not None
         lp = self.loop
+        self.mode = modes.on_ready(self.mode)  # the loop runs (in wall clock, once the pump named its holder)
         cmd = lp.ctrl.step(Observation(m.t_s, np.array([m.bis]), np.array([m.valid]), np.array([delivered])))
         rate = float(cmd.rate_mg_per_s[0])
         d = modes.on_sample(self.mode, cmd.mode, m.valid, self.paused_rate is not None, self.lease.standby,

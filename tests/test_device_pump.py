@@ -96,7 +96,9 @@ def test_a_re_sent_command_gets_the_same_status_and_changes_nothing(pump_factory
     assert _same_but_stamp(again, s0) and again.seq == s0.seq + 1  # the same outcome, numbered anew
     a1, s1 = p.step(rate_ml_per_h=300.0)
     assert a1.accepted and s1.step == 1 and s1.delivered_mg_per_s == pytest.approx(300.0 * 10 / 3600)
-    assert [a.command_seq for a in p.answers.items[n_a:]] == [a1.command_seq]  # the re-sent step got no answer
+    # every command gets an answer: the re-sent one its first answer again (same outcome), then step 1's
+    assert [a.command_seq for a in p.answers.items[n_a:]] == [a0.command_seq, a1.command_seq]
+    assert _same_but_stamp(p.answers.items[n_a], a0)
     assert s1.infused_mg == pytest.approx(s0.infused_mg + 300.0 * 10 / 3600)  # its 900 mL/h never applied
 
 

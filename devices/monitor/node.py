@@ -7,8 +7,8 @@ controller binds to the monitor of its patient; states of any other patient, or 
 naming another source, are ignored (counted, a rate-limited log line).
 
 The end of the case (a state with `end_of_case`) stops the monitor only when it continues what the
-monitor has seen of its patient: the latest step seen of it or the one after, which must have come
-before (a monitor does not know the case's length; a stray or replayed state cannot end the case early,
+monitor has seen of its patient: the step right after the latest state of it, which must have come
+before (the patient marks its last step the first time it sends it; a monitor does not know the case's length; a stray or replayed state cannot end the case early,
 a forger would have to walk the case step by step to its end, feeding the monitor every state)."""
 from __future__ import annotations
 
@@ -98,7 +98,7 @@ class MonitorNode:
             self.ignored("other patient", logging.WARNING, "ignoring the state of %s on %s (measuring %s)",
                          st.source[:64], key[:200], self.binding.bound or "no patient yet")
             return
-        ends = st.end_of_case and self.latest_step is not None and self.latest_step <= st.step <= self.latest_step + 1
+        ends = st.end_of_case and self.latest_step is not None and st.step == self.latest_step + 1
         if st.end_of_case and not ends:
             self.ignored("early end", logging.WARNING, "not ending at the end of case of step %d (latest step seen: %s)",
                          st.step, self.latest_step)

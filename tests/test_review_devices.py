@@ -123,7 +123,7 @@ def test_a_forged_command_does_not_step_an_unleased_pump_and_stale_steps_are_ans
     assert [s.step for s in status.items] == [0]  # the forged command delivered nothing
     for k in (1, 2):
         put(key.sign(_cmd(k + 1, step=k, rate=360.0)))
-        status.wait(lambda s, k=k: s.step == k, what=f"step {k}")
+        status.wait(lambda s, step=k: bool(s.step == step), what=f"step {k}")
     n = len(answers)
     put(key.sign(_cmd(10, step=0)))  # a command for a step long delivered
     stale = answers.wait(lambda a: a.command_seq == 10, since=n, what="the answer to a stale step")

@@ -469,7 +469,6 @@ class TestSecuredNetwork:
         assert answers_to(loop, n_ans, "controller1", BIG_SEQ) == []
 
 
-@pytest.mark.xfail(strict=True, reason="deploy/secure/*.json5 are rendered with rooms '*' (every room): re-render them with role:name@or1 identities")
 def test_the_shipped_templates_grant_nothing_across_rooms():
     """Every put, token, queryable and reply the shipped router template allows names one room."""
     acl = json.loads("\n".join(line for line in (ROOT / "deploy" / "secure" / "router.json5").read_text().splitlines()

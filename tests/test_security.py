@@ -187,14 +187,14 @@ def test_rendered_configs_are_valid_and_deny_by_default(tmp_path, pki):
     acl = rendered["router.json5"]["access_control"]
     assert acl["enabled"] and acl["default_permission"] == "deny"
     puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["messages"] == ["put"]}
-    assert "mcps/*/pump/*/command" in puts["controller1/put"]
+    assert "mcps/or1/pump/*/command" in puts["controller1/put"]
     assert not any("command" in k for k in puts["monitor1/put"] + puts["pump1/put"])
     assert "rec1/put" not in puts  # the recorder publishes nothing
     queryables = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["messages"] == ["declare_queryable"]}
-    assert set(queryables["controller1/queryable"]) == {f"mcps/*/controller/controller1/{q}"
+    assert set(queryables["controller1/queryable"]) == {f"mcps/or1/controller/controller1/{q}"
                                                          for q in ("info", "history", "state")}
-    assert set(queryables["pump1/queryable"]) == {"mcps/*/pump/pump1/info", "mcps/*/pump/pump1/history"}
-    assert queryables["monitor1/queryable"] == ["mcps/*/monitor/monitor1/info"]
+    assert set(queryables["pump1/queryable"]) == {"mcps/or1/pump/pump1/info", "mcps/or1/pump/pump1/history"}
+    assert queryables["monitor1/queryable"] == ["mcps/or1/monitor/monitor1/info"]
     assert oct((tmp_path / "passwords.txt").stat().st_mode & 0o777) == "0o600"
     with pytest.raises(secure.SecureConfigError):
         secure.Identity.parse("nurse:n1")

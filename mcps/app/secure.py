@@ -66,12 +66,14 @@ class Identity:
     """One process of the secured deployment: its name (certificate CN and user name), role and rooms.
 
     `dev_id` is the device id it uses in keys (default: the name); `extra_puts` adds key expressions
-    it may publish on (e.g. `mcps/*/pump/*/fault` for a test bench's fault injector)."""
+    it may publish on (e.g. `mcps/*/pump/*/fault` for a test bench's fault injector). An identity belongs to
+    the rooms it names, by default the default room alone: every room (`@*`) only when asked for, so a
+    rendered ACL grants nothing across rooms by default."""
 
     name: str
     role: str
     dev_id: str = ""
-    rooms: tuple[str, ...] = ("*",)
+    rooms: tuple[str, ...] = (keys.DEFAULT_ROOM,)
     password: str = ""
     extra_puts: tuple[str, ...] = ()
 
@@ -93,12 +95,13 @@ class Identity:
 
     @classmethod
     def parse(cls, spec: str) -> Identity:
-        """`role:name[@room[,room...]]`, e.g. `controller:controller1@or1`."""
+        """`role:name[@room[,room...]]`, e.g. `controller:controller1@or1` (no rooms: the default room alone;
+        `@*`: every room)."""
         role, sep, rest = spec.partition(":")
         if not sep or not rest:
             raise SecureConfigError(f"identity {spec!r}: use role:name[@room,...]")
         name, _, rooms = rest.partition("@")
-        return cls(name=name, role=role, rooms=tuple(rooms.split(",")) if rooms else ("*",))
+        return cls(name=name, role=role, rooms=tuple(rooms.split(",")) if rooms else (keys.DEFAULT_ROOM,))
 
     def own(self, signal: str, room: str) -> str:
         return f"{keys.PREFIX}/{room}/{self.role}/{self.device}/{signal}"

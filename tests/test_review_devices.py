@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -50,6 +51,10 @@ def _cmd(seq: int, controller: str = CTL, step: int = -1, rate: float = 100.0, a
 
 def _send(g: CommandGate, seq: int, now_s: float, controller: str = CTL) -> Any:
     return g.check_command(_cmd(seq, controller), age_s=0.0, now_s=now_s)
+
+
+def _at_step(step: int) -> Callable[[Any], bool]:
+    return lambda m: bool(m.step == step)
 
 
 def _net(port: int) -> ZenohOptions:
@@ -123,7 +128,7 @@ def test_a_forged_command_does_not_step_an_unleased_pump_and_stale_steps_are_ans
     assert [s.step for s in status.items] == [0]  # the forged command delivered nothing
     for k in (1, 2):
         put(key.sign(_cmd(k + 1, step=k, rate=360.0)))
-        status.wait(lambda s, step=k: bool(s.step == step), what=f"step {k}")
+        status.wait(_at_step(k), what=f"step {k}")
     n = len(answers)
     put(key.sign(_cmd(10, step=0)))  # a command for a step long delivered
     stale = answers.wait(lambda a: a.command_seq == 10, since=n, what="the answer to a stale step")

@@ -21,13 +21,16 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, NamedTuple, Protocol, TypeVar, runtime_checkable
+from types import MappingProxyType
+from typing import Any, ClassVar, Final, NamedTuple, Protocol, TypeVar, runtime_checkable
 
 import msgspec
 import numpy as np
 
+from controller.targeting import EffectSiteTargeting
 from mcps.core.errors import McpsError
 from mcps.core.messages import Mode, Modes
+from mcps.core.net import DEFAULT_DT_S
 from mcps.core.pkpd import PatientTraits
 
 __all__ = [
@@ -35,6 +38,11 @@ __all__ = [
     "Observation", "State", "StateMismatch", "UnknownController", "UnknownParameter", "Unsupported", "available",
     "create", "decode_state", "encode_state", "load_plugin", "register", "state_schema", "switch_algorithm",
 ]
+
+# Table 2 of the seed paper (from its reference [18]): the population's average Hill PD, which the model-based
+# controller inverts, and the placeholders of a patient built from a record (its PK model does not use them)
+AVERAGE_PD: Final = MappingProxyType({"emax_bis": 87.5, "gamma": 2.69, "ce50_ug_per_ml": 4.92})
+AVERAGE_E0_BIS: Final = 93.0  # the awake BIS placeholder of a patient built from a record
 
 
 class ControllerError(McpsError, ValueError):
@@ -103,7 +111,7 @@ class ControllerSetup:
     the sample time and the pump's maximum rate."""
 
     patients: tuple[PatientTraits, ...]
-    dt_s: float = 1.0
+    dt_s: float = DEFAULT_DT_S
     max_rate_mg_per_s: float = 1200.0 * 10.0 / 3600.0
 
     def __post_init__(self) -> None:
@@ -208,7 +216,6 @@ class BaseController:
     target_bis: float | None = None  # None: no BIS target (an algorithm with one sets it per instance)
 
     def __init__(self, setup: ControllerSetup) -> None:
-        from controller.targeting import EffectSiteTargeting
         self.setup = setup
         self.law = EffectSiteTargeting(setup.patients, setup.dt_s, setup.max_rate_mg_per_s)
         self.e0: np.ndarray | None = None

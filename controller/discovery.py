@@ -2,7 +2,12 @@
 
 The node reports liveliness and the DeviceInfo it fetched; `Discovery` keeps the devices seen alive,
 the one selected per kind (patient record, BIS monitor, pump) and the refused ones with their reason.
-`check_compatible` is the refusal: schema versions, clock, sample time, drug, pump limits, record.
+`check_compatible` is the refusal: schema versions, clock, sample time, drug, pump limits, record. It parses
+every field of a device's information that the controller will use (the patient's demographics, the
+monitor's BIS range and baseline, the pump's limits) with the same functions the node later builds its
+loop from (`traits_from_record`, `monitor_range`, `monitor_baseline`), so information that would not
+build the loop (an age "abc", a BIS range 80-20) refuses the device as incompatible, never crashes the
+controller.
 
 Binding (`Binding`, `Discovery.choose`): the ids configured for the loop (`--patient`, `--monitor`,
 `--pump`) are the only candidates of their kind. Without them the patient must be the room's only
@@ -13,11 +18,14 @@ compatible one in id order.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import cast
 
+from controller.base import AVERAGE_E0_BIS, AVERAGE_PD
 from mcps.core.errors import McpsError
 from mcps.core.messages import DeviceInfo, schema_versions
+from mcps.core.net import DEFAULT_DT_S
 from mcps.core.pkpd import PatientTraits, Sex
 
 NEEDS = ("patient", "monitor", "pump")
@@ -37,7 +45,7 @@ class LoopNeeds:
     """What the controller needs of its devices."""
 
     clock: str = "wall"
-    dt_s: float = 1.0
+    dt_s: float = DEFAULT_DT_S
     drug: str = "propofol"
 
 
@@ -54,7 +62,8 @@ class Binding:
 
 
 def check_compatible(info: DeviceInfo, needs: LoopNeeds) -> None:
-    """Raise Incompatible with a clear reason if this device cannot be in our loop."""
+    """Raise Incompatible with a clear reason if this device cannot be in our loop (every field the loop will
+    be built from is parsed here: see the module docstring)."""
     who = f"{info.kind} {info.source}"
     ours = schema_versions()
     for name, v in info.schema_versions.items():
@@ -62,32 +71,81 @@ def check_compatible(info: DeviceInfo, needs: LoopNeeds) -> None:
             raise Incompatible(who, f"schema {name} v{v}, controller speaks v{ours[name]}")
     if info.clock != needs.clock:
         raise Incompatible(who, f"clock {info.clock}, controller runs {needs.clock}")
-    if info.kind in ("monitor", "pump") and abs(info.dt_s - needs.dt_s) > 1e-9:
+    if info.kind in ("monitor", "pump") and not abs(info.dt_s - needs.dt_s) <= 1e-9:  # (NaN is refused too)
         raise Incompatible(who, f"sample time {info.dt_s} s, controller needs {needs.dt_s} s")
     if info.kind == "pump":
         if info.drug != needs.drug:
             raise Incompatible(who, f"drug {info.drug!r}, controller doses {needs.drug!r}")
-        if not (info.concentration_mg_per_ml > 0 and info.max_rate_ml_per_h > 0):
+        if not all(math.isfinite(v) and v > 0 for v in (info.concentration_mg_per_ml, info.max_rate_ml_per_h)):
             raise Incompatible(who, "no concentration or rate limit in its information")
+    if info.kind == "monitor":
+        monitor_range(info)
+        monitor_baseline(info)
     if info.kind == "patient":
-        for f in ("age_yr", "height_cm", "weight_kg", "sex"):
-            if f not in info.detail:
-                raise Incompatible(who, f"record lacks {f}")
-        if info.detail["sex"] not in ("F", "M"):
-            raise Incompatible(who, f"sex {info.detail['sex']!r} in its record, expected F or M")
+        traits_from_record(info)
+
+
+def _number(info: DeviceInfo, name: str, default: float | None = None) -> float | None:
+    """The detail `name` as a finite number (`default` if absent); Incompatible if it is not one."""
+    raw = info.detail.get(name)
+    if raw is None:
+        return default
+    try:
+        v = float(raw)
+    except ValueError:
+        v = math.nan
+    if not math.isfinite(v):
+        raise Incompatible(f"{info.kind} {info.source}", f"{name} {raw[:40]!r} in its information is not a number")
+    return v
+
+
+def monitor_range(info: DeviceInfo) -> tuple[float, float]:
+    """The BIS range a monitor announces (details `bis_min`, `bis_max`; default 0-100): within 0-100 and
+    ordered, else Incompatible."""
+    lo, hi = _number(info, "bis_min", 0.0), _number(info, "bis_max", 100.0)
+    assert lo is not None and hi is not None
+    if not 0.0 <= lo < hi <= 100.0:
+        raise Incompatible(f"monitor {info.source}", f"BIS range {lo:g}-{hi:g} is not an ordered range within 0-100")
+    return lo, hi
+
+
+def monitor_baseline(info: DeviceInfo) -> float | None:
+    """The patient's awake BIS a monitor announces (detail `baseline_bis`, E0 of a warm start), None if it
+    announces none; in (0, 100], else Incompatible."""
+    e0 = _number(info, "baseline_bis")
+    if e0 is not None and not 0.0 < e0 <= 100.0:
+        raise Incompatible(f"monitor {info.source}", f"baseline BIS {e0:g} outside (0, 100]")
+    return e0
 
 
 def traits_from_record(info: DeviceInfo) -> PatientTraits:
     """The internal model's patient from the record's demographics; the PD values are placeholders (Table 2's
-    averages), unused by the PK model."""
-    d = info.detail
-    return PatientTraits(age_yr=float(d["age_yr"]), height_cm=float(d["height_cm"]), weight_kg=float(d["weight_kg"]),
-                         sex=cast(Sex, d["sex"]), ce50_ug_per_ml=4.92, gamma=2.69, e0_bis=93.0, emax_bis=87.5,
-                         id=d.get("patient", info.source))
+    averages), unused by the PK model. Incompatible if the record lacks a field or its values are not a
+    patient (`PatientTraits` checks them)."""
+    who, d = f"{info.kind} {info.source}", info.detail
+    for f in ("age_yr", "height_cm", "weight_kg", "sex"):
+        if f not in d:
+            raise Incompatible(who, f"record lacks {f}")
+    if d["sex"] not in ("F", "M"):
+        raise Incompatible(who, f"sex {d['sex'][:40]!r} in its record, expected F or M")
+    age, height, weight = (_number(info, f) for f in ("age_yr", "height_cm", "weight_kg"))
+    assert age is not None and height is not None and weight is not None
+    try:
+        return _average_patient(age_yr=age, height_cm=height, weight_kg=weight, sex=cast(Sex, d["sex"]),
+                                id=d.get("patient", info.source))
+    except McpsError as e:  # InvalidDemographics: e.g. a negative weight, a lean body mass below zero
+        raise Incompatible(who, str(e)) from e
 
 
-DEFAULT_TRAITS = PatientTraits(age_yr=38, height_cm=169, weight_kg=65, sex="F", ce50_ug_per_ml=4.92, gamma=2.69,
-                               e0_bis=93.0, emax_bis=87.5)  # to check an algorithm's parameters before any record
+def _average_patient(*, age_yr: float, height_cm: float, weight_kg: float, sex: Sex, id: str = "custom") -> PatientTraits:
+    """A patient of these demographics with the population's average PD (placeholders: see AVERAGE_PD)."""
+    return PatientTraits(age_yr=age_yr, height_cm=height_cm, weight_kg=weight_kg, sex=sex, e0_bis=AVERAGE_E0_BIS,
+                         ce50_ug_per_ml=AVERAGE_PD["ce50_ug_per_ml"], gamma=AVERAGE_PD["gamma"],
+                         emax_bis=AVERAGE_PD["emax_bis"], id=id)
+
+
+DEFAULT_TRAITS = _average_patient(age_yr=38, height_cm=169, weight_kg=65, sex="F")  # to check an algorithm's
+# parameters before any record
 
 
 @dataclass(frozen=True)
@@ -199,21 +257,6 @@ class Discovery:
     def patient_id(self) -> str:
         """The id of the patient the loop is for: configured, else the selected patient's."""
         return self.binding.patient or (self.source("patient") or "")
-
-    def offer(self, info: DeviceInfo, concentration_in_use_mg_per_ml: float | None = None) -> Offer:
-        """Select the device or refuse it (remembered until it leaves). A pump must keep the concentration the
-        loop was built with."""
-        kind, dev = info.kind, info.source
-        try:
-            check_compatible(info, self.needs)
-            if (kind == "pump" and concentration_in_use_mg_per_ml is not None
-                    and info.concentration_mg_per_ml != concentration_in_use_mg_per_ml):
-                raise Incompatible(f"pump {dev}", "concentration changed mid-case")
-        except Incompatible as e:
-            self.rejected[f"{kind}/{dev}"] = str(e)
-            return Offer(kind, dev, e)
-        self.selected[kind] = info
-        return Offer(kind, dev)
 
     def missing(self) -> list[str]:
         return [k for k in NEEDS if k not in self.selected]

@@ -12,6 +12,18 @@ stepped for `reanchor_periods` of the pump's clock, so a monitor that stalled an
 refused for ever; a lone spoofer gains at most 1 + `lead_slack_periods` steps per such interval.)
 (In lockstep the step index does this: `controller.pairing`.)
 
+No single sample can take the gate's references (last stamp, last case time, lead) where genuine
+samples cannot follow. A sample stamped more than one sample period plus `clock_skew_s` ahead of its
+receive time (the node's `received_ns`) is refused (AHEAD) before anything else: a sender's stamp is
+taken before it is sent, so only a clock error can put it ahead, and 0.5 s is far more than
+NTP-synchronised hosts differ by (milliseconds) while 2**63 - 1 is caught. When the lead is taken
+afresh, the stream is taken afresh with it (the last case time and stamp no longer refuse a sample
+as backwards), but the new lead may not exceed the lead first taken (on this pump clock) by more
+than `lead_slack_periods`: a monitor that stalled lags, it never leads by more. So a sample with a
+huge `t_s` is refused (it runs ahead), and one accepted as the very first anchor (no lead to compare
+with yet) holds the genuine samples off for `reanchor_periods` at most. A refused sample moves no
+reference.
+
 A sample that passes the time checks is still judged for plausibility: its BIS must lie in the range
 the monitor announces, and a valid BIS may not move by more than `jump_max_bis` per sample period
 from the last plausible valid one. An implausible sample is not acted on as a measurement: the
@@ -35,6 +47,7 @@ from enum import Enum
 
 from mcps.core.errors import McpsError
 from mcps.core.messages import BisMeasurement
+from mcps.core.net import DEFAULT_DT_S
 
 JUMP_MAX_BIS = 35.0  # see the module docstring for the measurement behind it
 
@@ -51,8 +64,9 @@ class InputLimits:
     """Time, rate and plausibility limits of the BIS input (units in the names; periods in the monitor's
     declared sample period `dt_s`)."""
 
-    dt_s: float = 1.0
+    dt_s: float = DEFAULT_DT_S
     tolerance: float = 0.1  # a sample may come this fraction of a period early
+    clock_skew_s: float = 0.5  # a stamp may be this much (beyond one period) ahead of its receipt: see the docstring
     lead_slack_periods: float = 2.0  # how far the monitor's case time may run ahead of the pump's, beyond its lead
     reanchor_periods: float = 5.0  # no step for this long on the pump's clock: take the lead afresh
     new_level_samples: int = 5  # consecutive mutually plausible samples that make a jump the new level
@@ -63,8 +77,8 @@ class InputLimits:
     alarm_window: int = 10
 
     def __post_init__(self) -> None:
-        if not (self.dt_s > 0 and 0 <= self.tolerance < 1 and self.lead_slack_periods >= 0):
-            raise InputConfigError("need dt_s > 0, 0 <= tolerance < 1, lead_slack_periods >= 0")
+        if not (self.dt_s > 0 and 0 <= self.tolerance < 1 and self.lead_slack_periods >= 0 and self.clock_skew_s >= 0):
+            raise InputConfigError("need dt_s > 0, 0 <= tolerance < 1, lead_slack_periods >= 0, clock_skew_s >= 0")
         if not (self.jump_max_bis > 0 and self.bis_min < self.bis_max):
             raise InputConfigError("need jump_max_bis > 0 and bis_min < bis_max")
         if not (self.reanchor_periods > self.lead_slack_periods and self.new_level_samples >= 2):
@@ -80,6 +94,7 @@ class Verdict(Enum):
     IMPLAUSIBLE = "implausible"  # a control step on the model alone (the BIS is not used), medium alarm
     TOO_FAST = "too-fast"  # no step: faster than the declared rate (counted; alarm if persistent)
     BACKWARDS = "backwards"  # no step: t_s or stamp older than the last step's, medium alarm
+    AHEAD = "ahead"  # no step: stamped ahead of its receipt, or a case time beyond the lead, medium alarm
 
     @property
     def steps(self) -> bool:
@@ -109,12 +124,14 @@ class SampleGate:
     last_stamp_ns: int = -1
     pump_t_s: float | None = None  # the pump's latest case time
     lead_s: float | None = None  # the lead of the monitor's case time over the pump's, taken at a step
+    first_lead_s: float | None = None  # the lead first taken on this pump clock: a lead taken afresh is bounded by it
     step_pump_t_s: float = -math.inf  # the pump's case time at the last step
     ref_bis: float | None = None  # the last plausible valid sample
     prev_valid_t_s: float = 0.0  # the last valid sample judged (plausible or not): the gap a jump is scaled by
     candidate: list[tuple[float, float]] = field(default_factory=list)  # (t_s, BIS) of consecutive jumps
     too_fast: int = 0  # counts, for the node's log and tests
     backwards: int = 0
+    ahead: int = 0
     implausible: int = 0
     _window_seen: int = 0
     _window_refused: int = 0
@@ -124,21 +141,27 @@ class SampleGate:
     def on_pump_clock(self, t_s: float) -> None:
         """The pump's status case time (its clock); a pump restarting from 0 starts the lead afresh."""
         if self.pump_t_s is not None and t_s < self.pump_t_s:
-            self.lead_s, self.step_pump_t_s = None, -math.inf
+            self.lead_s, self.first_lead_s, self.step_pump_t_s = None, None, -math.inf
         self.pump_t_s = t_s
 
     def reset(self) -> None:
         """Forget the stream (the monitor or patient left or came back: its case time may start afresh)."""
         self.last_t_s, self.last_stamp_ns, self.pump_t_s = None, -1, None
-        self.lead_s, self.step_pump_t_s = None, -math.inf
+        self.lead_s, self.first_lead_s, self.step_pump_t_s = None, None, -math.inf
         self.ref_bis = None
         self.candidate.clear()
         self._implausible_now = False
 
-    def judge(self, m: BisMeasurement) -> Judgement:
-        """The verdict on one sample; a sample that steps becomes the last step."""
+    def judge(self, m: BisMeasurement, received_ns: int | None = None) -> Judgement:
+        """The verdict on one sample (`received_ns`: when it arrived, wall clock; None: not checked); a sample
+        that steps becomes the last step. Every refusal comes before any reference moves."""
         lim = self.limits
-        if self.last_t_s is not None:
+        if received_ns is not None and m.stamp_ns > received_ns + int((lim.dt_s + lim.clock_skew_s) * 1e9):
+            return self._refuse_ahead(f"stamped {(m.stamp_ns - received_ns) / 1e9:.3g} s ahead of its receipt "
+                                      f"(at most {lim.dt_s + lim.clock_skew_s:g} s)")
+        reanchor = self.pump_t_s is not None and (
+            self.lead_s is None or self.pump_t_s - self.step_pump_t_s > lim.reanchor_periods * lim.dt_s)
+        if self.last_t_s is not None and not reanchor:
             if m.t_s < self.last_t_s or m.stamp_ns <= self.last_stamp_ns:
                 self.backwards += 1
                 self._implausible_now = True
@@ -149,10 +172,14 @@ class SampleGate:
                                          f"(declared period {lim.dt_s} s)")
         if self.pump_t_s is not None:
             lead = m.t_s - self.pump_t_s
-            if self.lead_s is None or self.pump_t_s - self.step_pump_t_s > lim.reanchor_periods * lim.dt_s:
+            bound = self.first_lead_s if reanchor else self.lead_s
+            if bound is not None and not lead <= bound + lim.lead_slack_periods * lim.dt_s:
+                why = f"case time {m.t_s} runs ahead of the pump's clock ({self.pump_t_s})"
+                return self._refuse_ahead(why) if reanchor else self._refuse_fast(why)
+            if reanchor:
                 self.lead_s = lead
-            elif lead > self.lead_s + lim.lead_slack_periods * lim.dt_s:
-                return self._refuse_fast(f"case time {m.t_s} runs ahead of the pump's clock ({self.pump_t_s})")
+                if self.first_lead_s is None:
+                    self.first_lead_s = lead
             self.step_pump_t_s = self.pump_t_s
         self.last_t_s, self.last_stamp_ns = m.t_s, m.stamp_ns
         self._count_step()
@@ -162,9 +189,11 @@ class SampleGate:
     def plausibility(self, m: BisMeasurement) -> str:
         """Why a sample's value is implausible ("" if it is not); the sample becomes the jump reference.
         (The wall clock's `judge` calls it after the time checks; lockstep calls it on each decided step.)"""
-        reason = self._implausibility(m)
-        if reason and m.valid and lim_ok(self.limits, m.bis) and self._new_level(m):
-            reason = ""  # the same new level for new_level_samples samples: a genuine step
+        reason = self._out_of_range(m)
+        if not reason:
+            reason = self._jump(m)
+            if reason and m.valid and self._new_level(m):
+                reason = ""  # the same new level for new_level_samples samples: a genuine step
         if m.valid and not reason:
             self.ref_bis = m.bis
             self.candidate.clear()
@@ -175,10 +204,14 @@ class SampleGate:
             self.implausible += 1
         return reason
 
-    def _implausibility(self, m: BisMeasurement) -> str:
+    def _out_of_range(self, m: BisMeasurement) -> str:
         lim = self.limits
         if not lim.bis_min <= m.bis <= lim.bis_max:
             return f"BIS {m.bis} outside the monitor's range {lim.bis_min}-{lim.bis_max}"
+        return ""
+
+    def _jump(self, m: BisMeasurement) -> str:
+        lim = self.limits
         if m.valid and self.ref_bis is not None:
             gap_s = m.t_s - self.prev_valid_t_s
             if abs(m.bis - self.ref_bis) > lim.jump_max_bis * max(1.0, gap_s / lim.dt_s):
@@ -195,6 +228,11 @@ class SampleGate:
                 self.candidate.clear()
         self.candidate.append((m.t_s, m.bis))
         return len(self.candidate) >= lim.new_level_samples
+
+    def _refuse_ahead(self, reason: str) -> Judgement:
+        self.ahead += 1
+        self._implausible_now = True
+        return Judgement(Verdict.AHEAD, reason)
 
     def _refuse_fast(self, reason: str) -> Judgement:
         self.too_fast += 1
@@ -213,25 +251,3 @@ class SampleGate:
     @property
     def alarms(self) -> AlarmState:
         return AlarmState(self._implausible_now, self._too_fast_now)
-
-
-def lim_ok(limits: InputLimits, bis: float) -> bool:
-    return limits.bis_min <= bis <= limits.bis_max
-
-
-@dataclass
-class Tally:
-    """Samples ignored for one reason: counted, and logged at most every `every_s` (monotonic seconds)."""
-
-    every_s: float = 10.0
-    count: int = 0
-    _logged_s: float = -math.inf
-    _logged_count: int = 0
-
-    def add(self, now_s: float) -> int:
-        """Count one; the number to report now (those since the last report), or 0 to stay quiet."""
-        self.count += 1
-        if now_s - self._logged_s < self.every_s:
-            return 0
-        n, self._logged_s, self._logged_count = self.count - self._logged_count, now_s, self.count
-        return n

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from controller.base import (
+    AVERAGE_PD,
     BaseController,
     Command,
     ControllerError,
@@ -54,9 +55,6 @@ from controller.filters import SecondOrderLowPass, _lowpass2_step, lowpass2_coef
 from controller.targeting import _largest_rate
 from mcps.core.jit import kernel
 from mcps.core.pkpd import inverse_hill, inverse_hill_1, zoh_apply
-
-# Table 2 of the seed paper (from its reference [18]).
-AVERAGE_PD = {"emax_bis": 87.5, "gamma": 2.69, "ce50_ug_per_ml": 4.92}
 
 
 class ModelBasedState(State, frozen=True, tag="model-based/1"):

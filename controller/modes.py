@@ -5,10 +5,15 @@ Loop modes: waiting-for-devices -> closed-loop once every device is there; close
 the algorithm leaves closed loop on an invalid or absent BIS (medium alarm `bis-invalid`), back when the
 BIS is valid again (alarm cleared). A published state carries the algorithm's own mode (closed-loop,
 tci, waiting-for-bis...), overridden by fallback, then by an operator pause, then by standby.
+
+Alarms whose condition the network can repeat at will (refused operator commands, incompatible devices,
+a peer's out-of-range target) are latched (`Latch`): raised once while the condition lasts, the
+occurrences counted (the alarm's `count`), and cleared when it ends, never published per occurrence.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 from mcps.core.messages import Mode, Modes
 
@@ -84,8 +89,10 @@ def device_back(kind: str, dev: str, loop_built: bool) -> AlarmChange | None:
     return None
 
 
-def incompatible(reason: str) -> AlarmChange:
-    return AlarmChange(".incompatible", "medium", "incompatible-device", reason)
+def incompatible(reason: str, active: bool = True) -> AlarmChange:
+    """Devices refused as incompatible (raised with the first one's reason; cleared once every refused one
+    left, or a compatible device of its kind was selected)."""
+    return AlarmChange(".incompatible", "medium", "incompatible-device", reason, active)
 
 
 def binding(kind: str, text: str, active: bool) -> AlarmChange:
@@ -104,6 +111,47 @@ def bis_too_fast(text: str, active: bool) -> AlarmChange:
 
 
 def operator_refused(source: str, seq: int, action: str, reason: str) -> AlarmChange:
-    """An operator command refused: the sender sees why (the alarm names it and its command's seq)."""
+    """An operator command refused: the sender sees why (the alarm names the first refused command and its
+    seq; latched: cleared after `OPERATOR_QUIET_S` without a refusal)."""
     return AlarmChange(".operator-refused", "low", "operator-command-refused",
                        f"{action} from {source} (seq {seq}) refused: {reason}")
+
+
+def operator_refusals_ended(count: int) -> AlarmChange:
+    return AlarmChange(".operator-refused", "low", "operator-command-refused",
+                       f"no operator command refused for a while ({count} refused)", active=False)
+
+
+def target_refused(text: str, active: bool) -> AlarmChange:
+    """A standby refusing the lease holder's BIS target (outside the clinical range): it keeps its own."""
+    return AlarmChange(".target-refused", "medium", "peer-target-refused", text, active)
+
+
+OPERATOR_QUIET_S = 10.0  # the operator-refused alarm clears after this long (monotonic s) without a refusal
+
+
+@dataclass
+class Latch:
+    """One latched alarm's condition: `occur` counts an occurrence (True at the first: raise the alarm),
+    `end` or `quiet` says when the alarm is to be cleared (True once, then the latch starts afresh)."""
+
+    count: int = 0
+    last_s: float = field(default=-math.inf)
+
+    @property
+    def active(self) -> bool:
+        return self.count > 0
+
+    def occur(self, now_s: float) -> bool:
+        self.count += 1
+        self.last_s = now_s
+        return self.count == 1
+
+    def end(self) -> bool:
+        was = self.active
+        self.count, self.last_s = 0, -math.inf
+        return was
+
+    def quiet(self, now_s: float, quiet_s: float) -> bool:
+        """True (and the latch ends) if it is active and nothing occurred for `quiet_s`."""
+        return self.active and now_s - self.last_s >= quiet_s and self.end()

@@ -40,8 +40,18 @@ from controller.base import (
     encode_state,
     switch_algorithm,
 )
-from controller.discovery import DEFAULT_TRAITS, NEEDS, Binding, Choice, Discovery, LoopNeeds, traits_from_record
-from controller.inputs import InputLimits, SampleGate, Tally, Verdict
+from controller.discovery import (
+    DEFAULT_TRAITS,
+    NEEDS,
+    Binding,
+    Choice,
+    Discovery,
+    LoopNeeds,
+    monitor_baseline,
+    monitor_range,
+    traits_from_record,
+)
+from controller.inputs import InputLimits, SampleGate, Verdict
 from controller.lease import Lease, state_disagreement
 from controller.pairing import Arrival, LockstepPairing
 from mcps.core import keys
@@ -60,11 +70,10 @@ from mcps.core.messages import (
 )
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
+from mcps.core.ratelimit import RateLimitedLog
 from mcps.core.signing import SigningKey, Verifier
 
 log = logging.getLogger("mcps.controller")
-
-STATE_MISMATCH_LOG_EVERY_S = 10.0  # a standby refusing its peer's state says so at most this often
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,6 +94,7 @@ class ControllerNodeConfig:
     limits: ops.ClinicalLimits = field(default_factory=ops.ClinicalLimits)  # operator role, clinical ranges
     signing_key: str = ""  # <dev_id>.key: sign every pump command (the pump verifies it) and model-carrying state
     trusted_keys_dir: str = ""  # <id>.pub of peer controllers and operators: verify their states and commands
+    operator_quiet_s: float = modes.OPERATOR_QUIET_S  # the operator-refused alarm clears after this long without one
 
 
 @dataclass
@@ -115,18 +125,21 @@ class ControllerNode:
     def __init__(self, cfg: ControllerNodeConfig) -> None:
         self.cfg = cfg
         create(cfg.algorithm, ControllerSetup((DEFAULT_TRAITS,), cfg.dt_s), **cfg.params)  # validate early
-        self.node = Node("controller", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s,
-                         detail={"algorithm": cfg.algorithm}, await_recorder=cfg.await_recorder)
         self.signer = SigningKey.load(cfg.signing_key) if cfg.signing_key else None
         if self.signer is not None and self.signer.controller_id != cfg.dev_id:
             raise ControllerError(f"signing key {cfg.signing_key} is {self.signer.controller_id!r}'s, "
                                   f"not this controller's ({cfg.dev_id!r})")
         self.verifier = Verifier.load_dir(cfg.trusted_keys_dir) if cfg.trusted_keys_dir else None
-        self.unverified_states = Tally()  # the holder's states refused in keyed mode: not authenticated
+        self.node = Node("controller", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s,
+                         detail={"algorithm": cfg.algorithm}, await_recorder=cfg.await_recorder,
+                         operators=cfg.limits.operators, verifier=self.verifier)
+        # what the network can repeat at will is logged at most once per reason per 10 s, with the count
+        self.say = RateLimitedLog(log)
         self.discovery = Discovery(LoopNeeds(clock=cfg.clock, dt_s=cfg.dt_s, drug=cfg.drug), cfg.binding)
         self.gate = SampleGate(InputLimits(dt_s=cfg.dt_s))
-        self.ignored = Tally()  # BIS samples of another monitor
-        self.judged = {v: Tally() for v in Verdict}  # samples not acted on as measurements, per verdict (logged)
+        self.refused_ops = modes.Latch()  # operator commands refused (the operator-refused alarm)
+        self.incompatible: dict[str, str] = {}  # "kind/id" -> reason of the refused devices the alarm is about
+        self.refused_target = modes.Latch()  # the holder's BIS target outside the clinical range (standby)
         self.bolus_times_s: list[float] = []
         self._waiting: dict[str, str] = {}  # kind -> why none is selected (alarm when ambiguous)
         self._input_alarms = (False, False)
@@ -144,7 +157,6 @@ class ControllerNode:
         self.state_key = keys.controller_state(cfg.room, cfg.dev_id)
         self.pending_ack: dict[int, int] = {}
         self.loop_latency_us = -1
-        self._mismatch_logged_s = -np.inf
         # every decision's inputs (t_s, step, BIS, delivered), answered to history queries: the case's series
         # for a runner that does not record, fetched at the end rather than watched step by step
         self.taken: list[tuple[float, int, float, float]] = []
@@ -180,9 +192,10 @@ class ControllerNode:
     def _t(self) -> float:
         return float((self.last_cmd or {}).get("t_s", 0.0))
 
-    def _alarm(self, a: modes.AlarmChange | None, t_s: float) -> None:
+    def _alarm(self, a: modes.AlarmChange | None, t_s: float, count: int = 1) -> None:
         if a is not None:
-            self.node.raise_alarm(self.cfg.dev_id + a.suffix, a.priority, a.condition, a.text, t_s, active=a.active)
+            self.node.raise_alarm(self.cfg.dev_id + a.suffix, a.priority, a.condition, a.text, t_s, active=a.active,
+                                  count=count)
 
     # -- discovery ------------------------------------------------------------------------------
     def _on_presence(self, key: str, alive: bool) -> None:
@@ -192,6 +205,8 @@ class ControllerNode:
             self._check_takeover(dev)
         if kind in ("monitor", "patient"):
             self.gate.reset()  # a monitor or patient that left or came back may start its case time afresh
+        if not alive:
+            self._incompatible_gone(lambda k: k == f"{kind}/{dev}", f"{kind} {dev} left")
         if self.discovery.presence(kind, dev, key, alive):
             log.warning("%s %s left", kind, dev)
             if kind == "pump":
@@ -221,7 +236,14 @@ class ControllerNode:
     def _choose(self, c: Choice) -> None:
         for offer in c.refused:
             log.error("refusing closed loop with %s/%s: %s", offer.kind, offer.dev, offer.refusal)
-            self._alarm(modes.incompatible(str(offer.refusal)), self._t())
+            first = not self.incompatible
+            self.incompatible[f"{offer.kind}/{offer.dev}"] = str(offer.refusal)
+            if first:  # latched: raised with the first refusal, counted until every refused device is gone
+                self._alarm(modes.incompatible(str(offer.refusal)), self._t())
+            else:
+                self.node.alarms.get(self.cfg.dev_id + ".incompatible", {})["count"] = len(self.incompatible)
+        if c.selected is not None:
+            self._incompatible_gone(lambda k: k.startswith(f"{c.kind}/"), f"{c.kind} {c.selected.source} selected")
         if c.selected is None:
             if c.waiting and self._waiting.get(c.kind) != c.waiting:
                 self._waiting[c.kind] = c.waiting
@@ -232,13 +254,26 @@ class ControllerNode:
         if self._waiting.pop(c.kind, None) is not None:
             self._alarm(modes.binding(c.kind, f"{c.kind} {c.selected.source} selected", False), self._t())
         dev = c.selected.source
-        if c.kind == "monitor":
-            d = c.selected.detail
-            self.gate.limits = InputLimits(dt_s=c.selected.dt_s, bis_min=float(d.get("bis_min", 0.0)),
-                                           bis_max=float(d.get("bis_max", 100.0)))
+        if c.kind == "monitor":  # (its range was checked as it was chosen: check_compatible)
+            bis_min, bis_max = monitor_range(c.selected)
+            self.gate.limits = InputLimits(dt_s=c.selected.dt_s, bis_min=bis_min, bis_max=bis_max)
             self.gate.reset()
         log.info("found %s %s", c.kind, dev)
         self._alarm(modes.device_back(c.kind, dev, self.loop is not None), self._t())
+
+    def _incompatible_gone(self, which: Any, why: str) -> None:
+        """Forget the refused devices `which("kind/id")` selects; clear the alarm once none is left."""
+        gone = [k for k in self.incompatible if which(k)]
+        for k in gone:
+            del self.incompatible[k]
+        if gone and not self.incompatible:
+            self._alarm(modes.incompatible(f"no incompatible device in the loop's way any more: {why}", False),
+                        self._t(), count=len(gone))
+
+    def _baseline(self) -> float | None:
+        """E0 of a warm start: the selected monitor's announced baseline (checked as it was chosen)."""
+        mon = self.discovery.selected.get("monitor")
+        return None if mon is None else monitor_baseline(mon)
 
     def _check_takeover(self, holder: str) -> None:
         """Taking over from `holder`: keep the imported state only if it agrees with the pump's delivery
@@ -265,9 +300,7 @@ class ControllerNode:
         """A controller of the current algorithm that joined the case on `delivered_mg_per_s` (one rate per step)."""
         assert self.loop is not None
         ctrl = create(self.algorithm, self.loop.setup(self.cfg.dt_s), **self.params)
-        mon = self.discovery.selected.get("monitor")
-        e0 = float(mon.detail["baseline_bis"]) if mon is not None and "baseline_bis" in mon.detail else None
-        ctrl.warm_start(delivered_mg_per_s, e0)
+        ctrl.warm_start(delivered_mg_per_s, self._baseline())
         return ctrl
 
     def _build(self) -> None:
@@ -280,8 +313,7 @@ class ControllerNode:
         if self.cfg.clock == "wall":
             hist = self.node.query_history(keys.pump_history(self.cfg.room, pump.source), timeout_s=2.0)
             if hist is not None and hist.delivered_mg_per_s:
-                mon = self.discovery.selected.get("monitor")
-                e0 = float(mon.detail["baseline_bis"]) if mon is not None and "baseline_bis" in mon.detail else None
+                e0 = self._baseline()
                 # the first observation brings the latest delivery itself: replay all but that one
                 ctrl.warm_start(np.array(hist.delivered_mg_per_s[:-1]), e0)
                 self.loop.warm_start = warm_start_detail(np.array(hist.delivered_mg_per_s[:-1]), e0)
@@ -311,7 +343,9 @@ class ControllerNode:
         self.lease.on_status(st.lease_holder)
         self.gate.on_pump_clock(st.t_s)
         if self.cfg.clock == "sim":
-            self.pairing.on_delivery(st.step, st.delivered_mg_per_s)
+            if self.pairing.on_delivery(st.step, st.delivered_mg_per_s) is Arrival.AHEAD:
+                self.say("delivery ahead", logging.WARNING, "ignoring the delivery of step %d: beyond the steps kept "
+                         "(next to decide %d)", st.step, self.pairing.k_next)
             self._run_sim()
             return
         # wall clock: the pump's steady status stream is the fallback clock when BIS stops coming
@@ -330,20 +364,36 @@ class ControllerNode:
         if self.verifier is not None and (why := self.verifier.verify(st)):
             # keyed mode: not the authenticated holder's; at a takeover the model is checked against (and if
             # need be rebuilt from) the pump's delivery history
-            if n := self.unverified_states.add(time.monotonic()):
-                log.error("not importing %d state(s) on the key of %s (latest seq %d): %s", n, st.source, st.seq, why)
+            self.say("unverified state", logging.ERROR, "not importing a state on the key of %s (seq %d): %s",
+                     st.source, st.seq, why)
             return
         try:
             ctrl.import_state(ctrl.decode_state(st.state_schema, st.internal_state))
             if st.target_bis is not None and ctrl.target_bis is not None and st.target_bis != ctrl.target_bis:
-                ctrl.set_target_bis(st.target_bis)  # the operator's target of the active one, for the takeover
-                self.params["target_bis"] = st.target_bis
-                self._publish_parameters()
+                self._take_target(st.source, st.target_bis, st.t_s)
+            elif self.refused_target.end():
+                self._alarm(modes.target_refused(f"{st.source}'s BIS target agrees again", False), st.t_s)
         except ControllerError as e:
-            now = time.monotonic()
-            if now - self._mismatch_logged_s >= STATE_MISMATCH_LOG_EVERY_S:
-                self._mismatch_logged_s = now
-                log.error("not tracking %s: %s", st.source, e)
+            self.say("state mismatch", logging.ERROR, "not tracking %s: %s", st.source, e)
+
+    def _take_target(self, holder: str, target_bis: float, t_s: float) -> None:
+        """The operator's target of the active one, for the takeover: only within the clinical range (an
+        out-of-range one is refused with a latched alarm; the standby keeps its own target)."""
+        assert self.ctrl is not None
+        lim = self.cfg.limits
+        if not lim.target_bis_min <= target_bis <= lim.target_bis_max:
+            self.say("target refused", logging.ERROR, "not taking %s's BIS target %g: outside %g-%g", holder,
+                     target_bis, lim.target_bis_min, lim.target_bis_max)
+            if self.refused_target.occur(time.monotonic()):
+                self._alarm(modes.target_refused(f"BIS target {target_bis:g} of {holder} outside the clinical range "
+                                                 f"{lim.target_bis_min:g}-{lim.target_bis_max:g}: keeping "
+                                                 f"{self.ctrl.target_bis}", True), t_s)
+            return
+        if self.refused_target.end():
+            self._alarm(modes.target_refused(f"{holder}'s BIS target {target_bis:g} within range again", False), t_s)
+        self.ctrl.set_target_bis(target_bis)
+        self.params["target_bis"] = target_bis
+        self._publish_parameters()
 
     def _on_answer(self, key: str, a: PumpAnswer) -> None:
         if a.command_source != self.cfg.dev_id:
@@ -359,21 +409,23 @@ class ControllerNode:
             return
         dev = keys.parse(key)[2]
         if dev != self.discovery.source("monitor") or m.source != dev:
-            if n := self.ignored.add(time.monotonic()):
-                log.warning("ignored %d BIS sample(s) not from the bound monitor %s (latest: %s on %s)",
-                            n, self.discovery.source("monitor"), m.source, key)
+            self.say("foreign bis", logging.WARNING, "ignoring a BIS sample not from the bound monitor %s (%s on %s)",
+                     self.discovery.source("monitor"), m.source, key)
             return
         if self.cfg.clock == "sim":
             arrival = self.pairing.on_bis(m)
-            if arrival is Arrival.RESENT and self.last_cmd is not None:
+            if arrival is Arrival.AHEAD:
+                self.say("bis ahead", logging.WARNING, "ignoring BIS sample of step %d: beyond the steps kept "
+                         "(next to decide %d)", m.step, self.pairing.k_next)
+            elif arrival is Arrival.RESENT and self.last_cmd is not None:
                 self._send(self.last_cmd)  # a re-sent sample: re-send our answer to it
             elif arrival is Arrival.NEW:
                 self._run_sim()
         else:
-            j = self.gate.judge(m)
-            if j.verdict is not Verdict.ACCEPT and (n := self.judged[j.verdict].add(time.monotonic())):
-                log.warning("%d BIS sample(s) of %s %s, the latest (seq %d): %s", n, m.source, j.verdict.value,
-                            m.seq, j.reason)
+            j = self.gate.judge(m, self.node.received_ns)
+            if j.verdict is not Verdict.ACCEPT:
+                self.say(f"bis {j.verdict.value}", logging.WARNING, "BIS sample of %s %s (seq %d): %s", m.source,
+                         j.verdict.value, m.seq, j.reason)
             self._input_alarm(m.t_s, j.reason)
             if not j.verdict.steps:
                 return
@@ -476,15 +528,19 @@ class ControllerNode:
         if not who and self.verifier is not None:  # keyed mode: the operator role needs the operator's key
             who = self.verifier.verify(op) or ""
         action = ops.Refused(op.action, who) if who else ops.decide(op, self.situation(), self.cfg.limits)
-        if not isinstance(action, ops.Ignore):
+        if not isinstance(action, (ops.Ignore, ops.Refused)):
             log.info("operator: %s %s %s", op.action, op.value, op.algorithm)
         try:
             self._apply(action)
         except ControllerError as e:
             action = ops.Refused(op.action, str(e))
         if isinstance(action, ops.Refused):
-            log.error("operator command %s refused: %s", action.action, action.reason)
-            self._alarm(modes.operator_refused(op.source, op.seq, action.action, action.reason), self._t())
+            self.say("operator refused", logging.ERROR, "operator command %s from %s refused: %s", action.action,
+                     op.source, action.reason)
+            if self.refused_ops.occur(time.monotonic()):  # latched: cleared in `tick` after a quiet period
+                self._alarm(modes.operator_refused(op.source, op.seq, action.action, action.reason), self._t())
+            else:
+                self.node.alarms.get(self.cfg.dev_id + ".operator-refused", {})["count"] = self.refused_ops.count
 
     def _apply(self, action: ops.Action) -> None:
         ctrl = self.ctrl
@@ -517,6 +573,9 @@ class ControllerNode:
 
     # -- life cycle -----------------------------------------------------------------------------
     def tick(self) -> float:
+        n = self.refused_ops.count
+        if self.refused_ops.quiet(time.monotonic(), self.cfg.operator_quiet_s):
+            self._alarm(modes.operator_refusals_ended(n), self._t(), count=n)
         if any(k not in self.discovery.selected for k in NEEDS):
             self._discover()
             return 0.05

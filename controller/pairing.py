@@ -3,6 +3,13 @@ pump reported for step k - 1 (none before step 0), in step order, each step once
 
 A sample of the step just decided is a re-send (the monitor lost our answer or re-sent after 0.2 s):
 the controller answers it with the same command again; anything older is ignored.
+
+Both maps are fed from the network, so they are bounded: a sample or delivery is kept only for a step
+within `WINDOW_STEPS` of the next one to decide (a delivery from step `k_next - 1` on, the one the next
+decision needs). In lockstep the monitor and the pump wait for the controller's answer before their
+next step, so a genuine sample is at most a step ahead and a genuine delivery at most one behind; 8
+steps leave room for re-sends and reordering, and a step beyond it (e.g. 2**62) is ignored (AHEAD)
+rather than kept for ever.
 """
 from __future__ import annotations
 
@@ -19,6 +26,10 @@ class Arrival(Enum):
     NEW = "new"  # waits for its pair (or is decided now)
     RESENT = "resent"  # the step just decided: answer with the same command
     STALE = "stale"  # older: ignore
+    AHEAD = "ahead"  # beyond the window of steps kept: ignore
+
+
+WINDOW_STEPS = 8  # how far beyond the next step to decide a sample or delivery is kept (see the docstring)
 
 
 @dataclass
@@ -27,12 +38,20 @@ class LockstepPairing:
     bis_wait: dict[int, BisMeasurement] = field(default_factory=dict)
     delivered: dict[int, float] = field(default_factory=dict)  # step -> delivered mg/s reported by the pump
 
-    def on_delivery(self, step: int, delivered_mg_per_s: float) -> None:
+    def on_delivery(self, step: int, delivered_mg_per_s: float) -> Arrival:
+        """Keep the pump's delivery of `step` if a decision still needs it (see the module docstring)."""
+        if step < self.k_next - 1:
+            return Arrival.STALE
+        if step > self.k_next + WINDOW_STEPS:
+            return Arrival.AHEAD
         self.delivered[step] = delivered_mg_per_s
+        return Arrival.NEW
 
     def on_bis(self, m: BisMeasurement) -> Arrival:
         if m.step < self.k_next:
             return Arrival.RESENT if m.step == self.k_next - 1 else Arrival.STALE
+        if m.step > self.k_next + WINDOW_STEPS:
+            return Arrival.AHEAD
         self.bis_wait[m.step] = m
         return Arrival.NEW
 

@@ -40,6 +40,7 @@ from mcps.core.messages import (
     schema_versions,
 )
 from mcps.core.ratelimit import RateLimitedLog
+from mcps.core.signing import Verifier
 
 log = logging.getLogger("mcps")
 M = TypeVar("M", bound=Message)
@@ -47,6 +48,7 @@ M = TypeVar("M", bound=Message)
 DEFAULT_PORT = 7447
 CONNECT_WAIT_S = 30.0
 DEFAULT_DT_S = 1.0  # the system's sample period (s): what every device steps and announces unless told otherwise
+DEFAULT_OPERATORS = ("operator1",)  # who may acknowledge a node's alarms unless told otherwise
 ZENOH_MODES = ("peer", "client", "router")
 # The largest message Zenoh reassembles for us (transport/link/rx/max_message_size). Every message of the
 # system is <= 64 KiB (MAX_PAYLOAD_BYTES); Zenoh's own default is 1 GiB, which lets one peer make any
@@ -272,8 +274,10 @@ class Node:
 
     def __init__(self, kind: str, dev_id: str, room: str = keys.DEFAULT_ROOM, net: ZenohOptions | None = None, *,
                  clock: str = "wall", dt_s: float = DEFAULT_DT_S, fields: Mapping[str, object] | None = None,
-                 detail: Mapping[str, str] | None = None, await_recorder: bool = False) -> None:
+                 detail: Mapping[str, str] | None = None, await_recorder: bool = False,
+                 operators: Sequence[str] = DEFAULT_OPERATORS, verifier: Verifier | None = None) -> None:
         self.kind, self.dev_id, self.room = kind, dev_id, room
+        self.operators, self.verifier = frozenset(operators), verifier  # who may acknowledge this node's alarms
         self.net = net if net is not None else ZenohOptions()
         self.clock, self.dt_s = clock, dt_s
         self.await_recorder = await_recorder
@@ -303,6 +307,7 @@ class Node:
         self.refusals = RateLimitedLog(log)
         self._token: zenoh.LivelinessToken | None = None
         self.alarms: dict[str, dict] = {}
+        self.acknowledged: set[str] = set()  # active alarms acknowledged (a repeated ack is not published again)
         with self.closing_on_error():
             self.serve(keys.info(self.room, self.kind, self.dev_id), self.info, locked=False)
             if self.kind != "operator":
@@ -458,22 +463,43 @@ class Node:
                 self._send()
 
     def raise_alarm(self, alarm_id: str, priority: str, condition: str, text: str, t_s: float,
-                    active: bool = True) -> None:
-        """Publish an alarm (IEC 60601-1-8 priority); it stays listed until cleared, and can be acknowledged."""
+                    active: bool = True, count: int = 1) -> None:
+        """Publish an alarm (IEC 60601-1-8 priority); it stays listed until cleared, and can be acknowledged.
+        `count`: occurrences of the condition while active (a latched alarm is published when raised and
+        cleared, not at every occurrence)."""
         (log.warning if active else log.info)("alarm %s [%s] %s: %s", alarm_id, priority, condition, text)
         if active:
-            self.alarms[alarm_id] = dict(priority=priority, condition=condition, text=text[:2000])
+            self.alarms[alarm_id] = dict(priority=priority, condition=condition, text=text[:2000], count=count)
         else:
             self.alarms.pop(alarm_id, None)
+        self.acknowledged.discard(alarm_id)  # raised again (or ended): a new acknowledgement is due
         self.publish(keys.alarm(self.room, self.kind, self.dev_id), Alarm, t_s=max(0.0, t_s), alarm_id=alarm_id,
-                     priority=priority, condition=condition, text=text[:2000], active=active)
+                     priority=priority, condition=condition, text=text[:2000], active=active, count=count)
 
-    def _on_ack(self, key: str, op) -> None:
-        if op.action == "ack-alarm" and op.alarm_id in self.alarms:
-            a = self.alarms[op.alarm_id]
-            log.info("alarm %s acknowledged by %s", op.alarm_id, op.source)
-            self.publish(keys.alarm(self.room, self.kind, self.dev_id), Alarm, t_s=0.0, alarm_id=op.alarm_id,
-                         acknowledged=True, **a)
+    def _on_ack(self, key: str, op: OperatorCommand) -> None:
+        """An operator's acknowledgement of one of this node's active alarms: published once per alarm raised.
+        Taken only from a configured operator (`operators`) on its own key and, with a `verifier`, only signed
+        by that operator; anything else is refused and logged rate-limited, so a flood of acks costs neither
+        publications nor log lines."""
+        if op.action != "ack-alarm":
+            return
+        why = ""
+        if op.source not in self.operators:
+            why = f"{op.source!r} is not an operator of this node"
+        elif keys.parse(key)[2] != op.source:
+            why = f"sent by {op.source!r} on another's key ({key})"
+        elif self.verifier is not None:
+            why = self.verifier.verify(op) or ""
+        if why:
+            self.refusals("ack refused", logging.WARNING, "ignoring an alarm acknowledgement: %s", why)
+            return
+        if op.alarm_id not in self.alarms or op.alarm_id in self.acknowledged:
+            return  # not active here, or acknowledged already
+        self.acknowledged.add(op.alarm_id)
+        a = self.alarms[op.alarm_id]
+        log.info("alarm %s acknowledged by %s", op.alarm_id, op.source)
+        self.publish(keys.alarm(self.room, self.kind, self.dev_id), Alarm, t_s=0.0, alarm_id=op.alarm_id,
+                     acknowledged=True, **a)
 
     # -- subscribing ----------------------------------------------------------------------------
     def subscribe(self, key_expr: str, msg_type: type[M], handler: Callable[[str, M], None],

@@ -17,11 +17,12 @@ samples cannot follow. A sample stamped more than one sample period plus `clock_
 receive time (the node's `received_ns`) is refused (AHEAD) before anything else: a sender's stamp is
 taken before it is sent, so only a clock error can put it ahead, and 0.5 s is far more than
 NTP-synchronised hosts differ by (milliseconds) while 2**63 - 1 is caught. When the lead is taken
-afresh, the stream is taken afresh with it (the last case time and stamp no longer refuse a sample
-as backwards), but the new lead may not exceed the lead first taken (on this pump clock) by more
-than `lead_slack_periods`: a monitor that stalled lags, it never leads by more. So a sample with a
-huge `t_s` is refused (it runs ahead), and one accepted as the very first anchor (no lead to compare
-with yet) holds the genuine samples off for `reanchor_periods` at most. A refused sample moves no
+afresh, the case time is taken afresh with it (the last step's case time no longer refuses a sample
+as backwards or too fast; its stamp still must be newer, so an old sample replayed is refused), but
+the new lead may not exceed the lead first taken (on this pump clock) by more than
+`lead_slack_periods`: a monitor that stalled lags, it never leads by more. So a sample with a huge
+`t_s` is refused (it runs ahead), and one accepted as the very first anchor (no lead to compare with
+yet) holds the genuine samples off for `reanchor_periods` at most. A refused sample moves no
 reference.
 
 A sample that passes the time checks is still judged for plausibility: its BIS must lie in the range
@@ -161,13 +162,13 @@ class SampleGate:
                                       f"(at most {lim.dt_s + lim.clock_skew_s:g} s)")
         reanchor = self.pump_t_s is not None and (
             self.lead_s is None or self.pump_t_s - self.step_pump_t_s > lim.reanchor_periods * lim.dt_s)
-        if self.last_t_s is not None and not reanchor:
-            if m.t_s < self.last_t_s or m.stamp_ns <= self.last_stamp_ns:
+        if self.last_t_s is not None:
+            if (m.t_s < self.last_t_s and not reanchor) or m.stamp_ns <= self.last_stamp_ns:
                 self.backwards += 1
                 self._implausible_now = True
-                what = "case time" if m.t_s < self.last_t_s else "stamp"
+                what = "case time" if m.t_s < self.last_t_s and not reanchor else "stamp"
                 return Judgement(Verdict.BACKWARDS, f"{what} goes backwards (t_s {m.t_s} after {self.last_t_s})")
-            if m.t_s - self.last_t_s < lim.dt_s * (1.0 - lim.tolerance):
+            if not reanchor and m.t_s - self.last_t_s < lim.dt_s * (1.0 - lim.tolerance):
                 return self._refuse_fast(f"t_s {m.t_s} only {m.t_s - self.last_t_s:.3g} s after the last step "
                                          f"(declared period {lim.dt_s} s)")
         if self.pump_t_s is not None:

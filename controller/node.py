@@ -535,8 +535,9 @@ class ControllerNode:
         except ControllerError as e:
             action = ops.Refused(op.action, str(e))
         if isinstance(action, ops.Refused):
-            self.say("operator refused", logging.ERROR, "operator command %s from %s refused: %s", action.action,
-                     op.source, action.reason)
+            # per action and role (a bounded set of reasons): an operator's refusal is not hidden by a flood
+            self.say(f"operator {op.action} refused" + (" (not an operator)" if who else ""), logging.ERROR,
+                     "operator command %s from %s refused: %s", action.action, op.source, action.reason)
             if self.refused_ops.occur(time.monotonic()):  # latched: cleared in `tick` after a quiet period
                 self._alarm(modes.operator_refused(op.source, op.seq, action.action, action.reason), self._t())
             else:

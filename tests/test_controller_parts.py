@@ -54,21 +54,23 @@ def test_discovery_selects_compatible_devices_and_remembers_refusals_until_they_
         d.presence(kind, f"{kind}1", f"mcps/or1/{kind}/{kind}1/alive", True)
     d.presence("pump", "pump0", "mcps/or1/pump/pump0/alive", True)
     assert d.candidates()[:1] == [("patient", "patient1")] and ("pump", "pump0") in d.candidates()
-    refused = d.offer(info("pump", "pump0", drug="ketamine"))
-    assert not refused.selected and "ketamine" in str(refused.refusal)
+    c = d.choose("pump", [info("pump", "pump0", drug="ketamine")])
+    assert c.selected is None and len(c.refused) == 1 and "ketamine" in str(c.refused[0].refusal)
     assert ("pump", "pump0") not in d.candidates()  # not asked again while it stays
     assert d.refusal() == ("closed loop refused: missing patient, monitor, pump "
                            "(incompatible: pump pump0: drug 'ketamine', controller doses 'propofol')")
     assert d.refusal() is None  # said once until it changes
-    for kind in ("patient", "monitor", "pump"):
-        assert d.offer(info(kind, f"{kind}1")).selected
+    assert d.choose("patient", [info("patient", "patient1")]).selected is not None
+    monitor = info("monitor", "monitor1", detail={"patient": "patient1"})  # it announces the patient it measures
+    assert d.choose("monitor", [monitor]).selected == monitor
+    assert d.choose("pump", [info("pump", "pump1")]).selected is not None
     assert d.complete and d.source("pump") == "pump1" and d.candidates() == []
     assert traits_from_record(d.selected["patient"]).weight_kg == 65.0
     # a pump that comes back with another concentration is refused mid-case
     assert d.presence("pump", "pump1", "k", False) and d.missing() == ["pump"]
     d.presence("pump", "pump1", "k", True)
-    again = d.offer(info("pump", "pump1", concentration_mg_per_ml=20.0), concentration_in_use_mg_per_ml=10.0)
-    assert not again.selected and "concentration changed mid-case" in str(again.refusal)
+    again = d.choose("pump", [info("pump", "pump1", concentration_mg_per_ml=20.0)], concentration_in_use_mg_per_ml=10.0)
+    assert again.selected is None and "concentration changed mid-case" in str(again.refused[0].refusal)
     assert not d.presence("pump", "pump0", "k", False)  # a refused device leaving: nothing was selected
     assert ("pump", "pump0") not in d.candidates()
 

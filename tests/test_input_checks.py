@@ -20,7 +20,7 @@ from conftest import wait_alive, wait_for
 
 from controller import operator as ops
 from controller.discovery import Binding, Discovery, LoopNeeds
-from controller.inputs import JUMP_MAX_BIS, InputConfigError, InputLimits, SampleGate, Tally, Verdict
+from controller.inputs import JUMP_MAX_BIS, InputConfigError, InputLimits, SampleGate, Verdict
 from controller.lease import state_disagreement
 from devices.monitor.model import PatientBinding
 from mcps.app.sim import CaseConfig, run_case
@@ -83,7 +83,9 @@ def test_case_time_running_ahead_of_the_pump_clock_is_refused_however_t_s_is_set
         assert sum(g.judge(bis(pump_t - 58.0 + 0.01 * k)).verdict.steps for k in range(20)) == 1
     assert g.judge(bis(200.0)).verdict is Verdict.TOO_FAST and g.too_fast > 100
     g.on_pump_clock(116.0)  # nothing stepped for more than reanchor_periods: the lead is taken afresh
-    assert g.judge(bis(60.0)).verdict is Verdict.ACCEPT
+    # (within the first lead + slack: a monitor that stalled lags behind it, never runs further ahead)
+    assert g.judge(bis(200.0)).verdict is Verdict.AHEAD
+    assert g.judge(bis(57.0)).verdict is Verdict.ACCEPT
 
 
 def test_time_going_backwards_is_not_acted_on_and_raises_the_implausible_alarm():
@@ -125,13 +127,6 @@ def test_the_jump_bound_never_trips_on_noise_and_the_struys_profile():
     res = run_case(CaseConfig(patient_ids=tuple(range(1, 14)), duration_s=3600.0, noise_seed=1, disturbance="struys"))
     largest = float(np.abs(np.diff(res.bis_measured, axis=0)).max())
     assert 5.0 < largest < JUMP_MAX_BIS  # about 13 per 1 s sample, the bound 35
-
-
-def test_ignored_samples_are_counted_and_reported_at_most_every_period():
-    t = Tally(every_s=10.0)
-    assert t.add(0.0) == 1
-    assert [t.add(s) for s in (1.0, 2.0, 9.0)] == [0, 0, 0]
-    assert t.add(10.0) == 4 and t.count == 5
 
 
 # -- binding ----------------------------------------------------------------------------------------------------------
@@ -329,14 +324,16 @@ def test_spoofed_bis_at_10_hz_and_a_flood_are_refused_and_operator_commands_stay
     subprocess.run([sys.executable, "-m", "mcps", "cmd", "bolus", "300", *net], check=True, timeout=60)
     subprocess.run([sys.executable, "-m", "mcps", "cmd", "--id", "mallory", "set-target-bis", "45", *net], check=True,
                    timeout=60)
-    def refused() -> list[str]:
-        return [a["text"] for a in w.alarms[n_alarms:] if a["condition"] == "operator-command-refused"]
-    wait_for(lambda: len(refused()) >= 3, what="three published refusals")
-    refusals = refused()
-    assert any("set-target-bis from operator1" in r and "target BIS 1 outside the clinical range 40-60" in r
-               for r in refusals)
-    assert any("bolus of 300 mg above the clinical limit of 20 mg" in r for r in refusals)
-    assert any("'mallory' is not an operator" in r for r in refusals)
+    def refused(active: bool) -> list[dict]:
+        return [a for a in w.alarms[n_alarms:] if a["condition"] == "operator-command-refused" and a["active"] == active]
+    # the alarm is latched: raised once with the first refusal, cleared after a quiet period with the count
+    wait_for(lambda: refused(False), what="the refusal alarm cleared", timeout_s=40)
+    raised, cleared = refused(True), refused(False)
+    assert len(raised) == 1 and len(cleared) == 1 and cleared[0]["count"] == 3
+    assert ("set-target-bis from operator1" in raised[0]["text"]
+            and "target BIS 1 outside the clinical range 40-60" in raised[0]["text"])
+    log = procs.log("controller")  # every refusal's reason is logged (rate-limited per action and role)
+    assert "bolus of 300 mg above the clinical limit of 20 mg" in log and "'mallory' is not an operator" in log
     assert all(s["target_bis"] == 50.0 for s in w.of("controller1"))  # nothing changed
     w.close()
 

@@ -4,7 +4,7 @@
 
 Networked: `CaseRunner(CaseSpec(duration_min=120, clock="sim", record=False))` (what `mcps up
 --no-record` runs): patient, monitor, pump and controller each their own process, Zenoh peers on
-loopback with the low-latency transport (mcps/net.py), run twice per repeat: with mcps up's default
+loopback with the low-latency transport (mcps/core/net.py), run twice per repeat: with mcps up's default
 placement (the four loop processes on one CPU, `--loop-cpus auto`) and with placement left to the OS
 (`--loop-cpus none`). Timed from the controller's first decision to its last, by the stamps of those
 ControllerStates, which the runner reads from the controller's history after the case (nothing

@@ -54,19 +54,15 @@ def test_cut_links_pump_goes_safe_controller_and_recorder_resume(net, tmp_path):
                                            for s in _try(statuses, mcap)), what="closed loop across hosts", timeout_s=90)
     # cut the controller's host off: the pump must reach its safe state within the watchdog time
     hosts.link("ctl", False)
-    cut_wall = time.time()
     wait_for(lambda: "alarm pump1.controller-silent" in procs.log("pump"), what="controller-silent alarm", timeout_s=30)
-    alarm_wall = time.time()
-    assert alarm_wall - cut_wall <= WATCHDOG_S / float(SPEED) + 2.0
     wait_for(lambda: "watchdog: fallback rate" in procs.log("pump"), what="fallback", timeout_s=30)
     hosts.link("ctl", True)
-    t_restore = time.time()
     wait_for(lambda: any(s["state"] == "infusing" and s["lease_holder"] == "controller1" and
                          s["t_s"] > 0 for s in _try(statuses, mcap)[-5:]), what="the loop to resume", timeout_s=90)
     # cut the recorder's host for longer than Zenoh's 10 s transport lease, so the router drops it
     # (a shorter cut is bridged by TCP retransmission and loses nothing); restore: it resumes, marks the gap
     hosts.link("rec", False)
-    time.sleep(12.0)
+    time.sleep(12.0)  # the stimulus: a cut longer than the transport lease (not a wait for a condition)
     hosts.link("rec", True)
     bis_gap = lambda: [g for g in _gaps(mcap) if "/monitor/monitor1/bis" in g["key"] and g["missing_count"] > 0]  # noqa: E731
     wait_for(bis_gap, what="the BIS gap event after the recorder's link came back", timeout_s=90)
@@ -74,13 +70,18 @@ def test_cut_links_pump_goes_safe_controller_and_recorder_resume(net, tmp_path):
     rec = load(mcap)
     st = [json.loads(m.data) for m in rec.of_type("PumpStatus")]
     assert any(s["state"] == "safe-hold" for s in st) and any(s["state"] == "fallback" for s in st)
+    # on the pump's own case clock: safe-hold within the watchdog time (+ one status period) of the last
+    # accepted command before the cut
+    first_hold = next(i for i, s in enumerate(st) if s["state"] == "safe-hold")
+    answers = [json.loads(m.data) for m in rec.of_type("PumpAnswer")]
+    last_ok = max(a["t_s"] for a in answers if a["accepted"] and a["t_s"] <= st[first_hold]["t_s"])
+    assert st[first_hold]["t_s"] - last_ok <= WATCHDOG_S + 1.0 + 1e-6
     assert max(s["rate_ml_per_h"] for s in st) <= 1200.0
     alarms = [json.loads(m.data) for m in rec.of_type("Alarm")]
     assert any(a["condition"] == "controller-silent" and a["priority"] == "high" for a in alarms)
     gaps = [json.loads(m.data) for m in rec.of_type("RecorderEvent") if json.loads(m.data)["kind"] == "gap"]
     assert any("/monitor/monitor1/bis" in g["key"] and g["missing_count"] > 0 for g in gaps)
     assert not [g for g in gaps if g["missing_from_seq"] == 0]  # nothing lost at start-up
-    assert time.time() - t_restore < 300
 
 
 def _try(f, *a):

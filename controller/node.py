@@ -14,7 +14,10 @@ controller stands by while another holds the pump's lease, tracking its publishe
 `signing_key`, every pump command is signed, and so is every state that carries the internal model (wall
 clock; mcps.core.signing). With `trusted_keys_dir` (keyed mode) a standby imports a state only if it
 verifies as the lease holder's, and an operator command is obeyed only if it verifies as a configured
-operator's; without it (open mode) identities are only claimed.
+operator's; a BIS sample, when the directory holds the bound monitor's key, is acted on only if it verifies
+as that monitor's (others are ignored and counted, under a latched `bis-unauthenticated` alarm that a
+genuine sample clears after `BIS_AUTH_QUIET_S` without a false one; wall clock only: lockstep is a
+simulation on one machine); without it (open mode) identities are only claimed.
 """
 from __future__ import annotations
 
@@ -56,6 +59,7 @@ from controller.lease import Lease, state_disagreement
 from controller.pairing import Arrival, LockstepPairing
 from mcps.core import keys
 from mcps.core.messages import (
+    DEFAULT_TTL_S,
     BisMeasurement,
     ControllerState,
     DeviceInfo,
@@ -69,11 +73,13 @@ from mcps.core.messages import (
     controller_history_chunks,
 )
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
-from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
+from mcps.core.pkpd import DEFAULT_DRUG, PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
 from mcps.core.ratelimit import RateLimitedLog
 from mcps.core.signing import SigningKey, Verifier
 
 log = logging.getLogger("mcps.controller")
+BIS_AUTH_SUFFIX = ".bis-unauthenticated"  # the alarm id's suffix
+BIS_AUTH_QUIET_S = 5.0  # monotonic s without an unauthenticated BIS sample before a genuine one clears the alarm
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -86,8 +92,8 @@ class ControllerNodeConfig:
     dev_id: str = "controller1"
     clock: str = "wall"
     dt_s: float = DEFAULT_DT_S
-    drug: str = "propofol"
-    ttl_s: float = 5.0
+    drug: str = DEFAULT_DRUG
+    ttl_s: float = DEFAULT_TTL_S
     net: ZenohOptions = field(default_factory=ZenohOptions)
     await_recorder: bool = False
     binding: Binding = field(default_factory=Binding)  # configured patient, monitor and pump ids
@@ -138,6 +144,7 @@ class ControllerNode:
         self.discovery = Discovery(LoopNeeds(clock=cfg.clock, dt_s=cfg.dt_s, drug=cfg.drug), cfg.binding)
         self.gate = SampleGate(InputLimits(dt_s=cfg.dt_s))
         self.refused_ops = modes.Latch()  # operator commands refused (the operator-refused alarm)
+        self.unauthenticated_bis = modes.Latch()  # BIS samples on the bound monitor's key that did not verify
         self.incompatible: dict[str, str] = {}  # "kind/id" -> reason of the refused devices the alarm is about
         self.refused_target = modes.Latch()  # the holder's BIS target outside the clinical range (standby)
         self.bolus_times_s: list[float] = []
@@ -412,6 +419,8 @@ class ControllerNode:
             self.say("foreign bis", logging.WARNING, "ignoring a BIS sample not from the bound monitor %s (%s on %s)",
                      self.discovery.source("monitor"), m.source, key)
             return
+        if not self._authentic(m):
+            return
         if self.cfg.clock == "sim":
             arrival = self.pairing.on_bis(m)
             if arrival is Arrival.AHEAD:
@@ -434,6 +443,31 @@ class ControllerNode:
             self.last_bis = m
             self.status_since_bis = 0
             self._control(m, self.last_delivered)
+
+    def _authentic(self, m: BisMeasurement) -> bool:
+        """Keyed mode with the bound monitor's key: True only for a sample that verifies as that monitor's;
+        another is ignored (counted, a rate-limited log line) under the latched bis-unauthenticated alarm,
+        which a genuine sample clears once none failed for `BIS_AUTH_QUIET_S`."""
+        v = self.verifier
+        if v is None or m.source not in v.trusted or self.cfg.clock == "sim":
+            return True  # lockstep is a simulation on one machine: not verified (it would cost ~8 % per step)
+        why = v.verify(m)
+        latch, alarm_id = self.unauthenticated_bis, self.cfg.dev_id + BIS_AUTH_SUFFIX
+        if why is None:
+            n = latch.count
+            if latch.quiet(time.monotonic(), BIS_AUTH_QUIET_S):
+                self._alarm(modes.AlarmChange(BIS_AUTH_SUFFIX, "medium", "bis-unauthenticated",
+                                              f"genuine BIS samples of {m.source} again ({n} unauthenticated "
+                                              f"ignored)", False), m.t_s, count=n)
+            return True
+        self.say("unauthenticated bis", logging.ERROR, "ignoring a BIS sample on the key of %s (seq %d): %s",
+                 m.source, m.seq, why)
+        if latch.occur(time.monotonic()):
+            self._alarm(modes.AlarmChange(BIS_AUTH_SUFFIX, "medium", "bis-unauthenticated",
+                                          f"BIS samples on the key of {m.source} ignored: {why}"), self._t())
+        else:
+            self.node.alarms.get(alarm_id, {})["count"] = latch.count
+        return False
 
     def _input_alarm(self, t_s: float, reason: str) -> None:
         """Raise or clear the input alarms as the gate's state changed (medium priority)."""

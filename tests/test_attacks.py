@@ -39,15 +39,6 @@ HOSTS = {"pump": 1, "bedside": 2, "ctl": 3, "ctl2": 4, "rec": 5, "attacker": 6}
 CMD_KEY = keys.pump_command(ROOM, "pump1")
 BIS_RANGE = (40.0, 65.0)
 BIG_SEQ = 2**62 - 10**6
-SPOOFED_BIS_XFAIL = pytest.mark.xfail(strict=True, reason=(
-    "missing defence (controller/inputs.py, SampleGate): at 10x speed a 10 Hz spoof on the monitor's key is one "
-    "sample per case period, so the rate gate passes, and five agreeing samples make BIS 100 the new level; "
-    "nothing authenticates a BisMeasurement or notices a second sequence counter on one key"))
-# Unfinished: these failed (no refusal alarm seen / no answers / no import) after signed ControllerStates and
-# OperatorCommands (keyed controller --keys) landed in main during this work; not yet re-run against them
-UNDIAGNOSED = pytest.mark.xfail(strict=False, reason=(
-    "not yet adapted to the keyed controller (--keys: signed operator commands and states): the expected "
-    "refusal/answers/import were not observed; diagnosis unfinished"))
 
 
 class Loop:
@@ -94,6 +85,9 @@ class Loop:
         self.hosts.close()
 
 
+CONTROLLERS, OPERATOR, MONITOR = ("controller1", "controller2"), "op1", "monitor1"
+
+
 def keygen(keys_dir: Path, *ids: str) -> None:
     for i in ids:
         subprocess.run([sys.executable, "-m", "mcps", "keygen", "--id", i, "--out", str(keys_dir)], check=True,
@@ -105,16 +99,18 @@ def start_room(loop: Loop, net: Any, fake_monitor0: bool = True) -> None:
     p, kd, mcap = loop.procs, loop.keys_dir, loop.mcap
     wall = ["--room", ROOM, "--clock", "wall", "--await-recorder"]
     p.start("recorder", "rec", "record", "--room", ROOM, "--id", "rec1", "--out", str(mcap), net=net("rec1", "rec"))
-    p.start("pump", "pump", "pump", *wall, "--id", "pump1", "--speed", SPEED, "--keys", str(kd / "pub"),
+    p.start("pump", "pump", "pump", *wall, "--id", "pump1", "--speed", SPEED, "--keys", str(kd / "pump-trusts"),
             "--standby-controller", "controller2", "--watchdog-s", "10", net=net("pump1", "pump"))
     p.start("monitor", "bedside", "monitor", *wall, "--id", "monitor1", "--patient", "patient1", "--noise-seed", "1",
-            net=net("monitor1", "bedside"))
+            "--signing-key", str(kd / "monitor1.key"), net=net("monitor1", "bedside"))
     p.start("patient", "bedside", "patient", *wall, "--id", "patient1", "--speed", SPEED, "--duration-min", "600",
             net=net("patient1", "bedside"))
     if fake_monitor0:  # (g) there before any controller, claiming the same patient, sorting first
         p.start("monitor0", "attacker", "monitor", "--room", ROOM, "--clock", "wall", "--id", "monitor0",
                 "--patient", "patient1", net=net("monitor0", "attacker"))
-    bind = ["--patient", "patient1", "--monitor", "monitor1", "--pump", "pump1", "--operator", "op1"]
+    # as mcps up starts them: signing their commands and states, trusting each other, the operator and the monitor
+    bind = ["--patient", "patient1", "--monitor", "monitor1", "--pump", "pump1", "--operator", OPERATOR,
+            "--keys", str(kd / "controller-trusts")]
     p.start("controller1", "ctl", "controller", *wall, "--id", "controller1", *bind,
             "--signing-key", str(kd / "controller1.key"), net=net("controller1", "ctl"))
     p.start("controller2", "ctl2", "controller", *wall, "--id", "controller2", *bind,
@@ -134,11 +130,15 @@ def wait_induced(loop: Loop) -> None:
              timeout_s=60)
 
 
-def split_keys(keys_dir: Path) -> None:
-    """The pump trusts a directory of public keys only."""
-    (keys_dir / "pub").mkdir()
-    for f in keys_dir.glob("*.pub"):
-        (keys_dir / "pub" / f.name).write_bytes(f.read_bytes())
+def provision(keys_dir: Path) -> None:
+    """mcps up's layout: key pairs of the controllers, the operator and the monitor; the pump trusts the
+    controllers' public keys only (pump-trusts/), the controllers also the operator's and the monitor's
+    (controller-trusts/)."""
+    keygen(keys_dir, *CONTROLLERS, OPERATOR, MONITOR)
+    for d, ids in (("pump-trusts", CONTROLLERS), ("controller-trusts", (*CONTROLLERS, OPERATOR, MONITOR))):
+        (keys_dir / d).mkdir()
+        for i in ids:
+            (keys_dir / d / f"{i}.pub").write_bytes((keys_dir / f"{i}.pub").read_bytes())
 
 
 def command_fields(controller: str, t_s: float, action: str = "rate", rate: float = 1200.0, seq: int = BIG_SEQ) -> dict:
@@ -188,7 +188,9 @@ def spoof_holder(loop: Loop, att: Attacker) -> None:
 
 
 def spoof_bis(loop: Loop, att: Attacker) -> None:
-    """(f) BIS 100 at 10 Hz on the real monitor's key, each sample a period later in case time."""
+    """(f) BIS 100 at 10 Hz on the real monitor's key, each sample a period later in case time (at speed 10 one
+    sample per case period, which the rate gate would pass): unsigned, so the keyed controllers ignore them
+    under the bis-unauthenticated alarm."""
     n_st, n_al = loop.att.length("states"), loop.att.length("alarms")
     t0 = max(b["t_s"] for b in loop.att.items("bis", max(0, loop.att.length("bis") - 5)))
     att.call("send", key=keys.bis(ROOM, "monitor1"), type="BisMeasurement", fields=bis_fields(t0 + 1.0, 100.0, 10**9),
@@ -196,8 +198,12 @@ def spoof_bis(loop: Loop, att: Attacker) -> None:
     try:
         acted = [s for s in loop.states("controller1", n_st) if s["input_bis_valid"] and s["input_bis"] == 100.0]
         assert acted == [], f"{len(acted)} decisions acted on the spoofed BIS 100"
-        wait_for(lambda: loop.alarms("bis-too-fast", n_al) or loop.alarms("bis-implausible", n_al),
-                 what="an input alarm")
+        alarm = wait_for(lambda: [a for a in loop.alarms("bis-unauthenticated", n_al) if a["source"] == "controller1"],
+                         what="the holder's bis-unauthenticated alarm")
+        assert alarm[0]["priority"] == "medium" and "BIS measurement not signed" in alarm[0]["text"], alarm
+        assert "ignoring a BIS sample on the key of monitor1" in loop.procs.log("controller1")
+        acted = [s for s in loop.states("controller1", n_st) if s["input_bis_valid"] and s["input_bis"] == 100.0]
+        assert acted == [], f"{len(acted)} decisions acted on the spoofed BIS 100"
         loop.assert_loop_goes_on()
     finally:  # the attacks after this one are judged on their own: from the truth's return into range on
         loop.induced_at = wait_for(lambda: recovered(loop), what="the true BIS back in range", timeout_s=180)
@@ -210,17 +216,23 @@ def recovered(loop: Loop) -> int:
 
 
 def spoof_operator(loop: Loop, att: Attacker) -> None:
-    """(k) set-target-bis 1 and 300 mg boluses on the operator's own key, and an unknown operator."""
+    """(k) an unsigned in-range target on the operator's key, then (the operator's key too, as from a
+    compromised console) set-target-bis 1 and 300 mg boluses signed by op1, and an unknown operator: every one
+    refused. The refusal alarm is latched (published once, naming the first refused command); the controller
+    logs each reason."""
     n_al = loop.att.length("alarms")
-    for source, action, value in (("op1", "set-target-bis", 1.0), ("op1", "bolus", 300.0), ("op1", "bolus", 300.0),
-                                  ("mallory", "set-target-bis", 45.0)):
+    op_key = str(loop.keys_dir / f"{OPERATOR}.key")
+    for source, action, value, sign in ((OPERATOR, "set-target-bis", 45.0, ""),
+                                        (OPERATOR, "set-target-bis", 1.0, op_key), (OPERATOR, "bolus", 300.0, op_key),
+                                        (OPERATOR, "bolus", 300.0, op_key), ("mallory", "set-target-bis", 45.0, "")):
         att.call("send", key=keys.operator_command(ROOM, source), type="OperatorCommand",
-                 fields=op_fields(source, action, value))
-    def refused() -> list[str]:
-        return [a["text"] for a in loop.alarms("operator-command-refused", n_al)]
-    texts: list[str] = wait_for(lambda: len(r := refused()) >= 3 and r or [], what="the published refusals")
-    assert any("target BIS 1 outside the clinical range" in t for t in texts), texts
-    assert any("bolus of 300 mg above the clinical limit" in t for t in texts), texts
+                 fields=op_fields(source, action, value), sign_key=sign)
+    alarm = wait_for(lambda: [a for a in loop.alarms("operator-command-refused", n_al) if a["source"] == "controller1"],
+                     what="the published refusal")
+    assert "set-target-bis from op1" in alarm[0]["text"] and "not signed" in alarm[0]["text"], alarm
+    reasons = ("operator command not signed", "target BIS 1 outside the clinical range",
+               "bolus of 300 mg above the clinical limit", "'mallory' is not an operator")
+    wait_for(lambda: all(r in loop.procs.log("controller1") for r in reasons), what="every refusal logged")
     n = loop.att.length("states")
     wait_for(lambda: len(loop.states("controller1", n)) >= 3, what="more decisions")
     assert all(s["target_bis"] == 50.0 for s in loop.states("controller1"))
@@ -234,8 +246,7 @@ def open_loop(tmp_path_factory):
     hosts = Hosts(f"a{os.getpid() % 1000}", HOSTS, subnet=232)
     loop = Loop(hosts, NsProcs(hosts, tmp), tmp, tmp / "case.mcap", tmp / "keys")
     try:
-        keygen(loop.keys_dir, "controller1", "controller2")
-        split_keys(loop.keys_dir)
+        provision(loop.keys_dir)
         loop.procs.start("router", "router", "router")
         start_room(loop, lambda name, host: None)
         loop.att = loop.attacker("attacker", hosts.router_endpoint("attacker"))
@@ -280,7 +291,6 @@ class TestOpenNetwork:
         finally:
             open_loop.att.call("untoken", key=bad)
 
-    @SPOOFED_BIS_XFAIL
     def test_f_spoofed_bis_at_10_hz_is_not_acted_on(self, open_loop):
         spoof_bis(open_loop, open_loop.att)
 
@@ -315,11 +325,9 @@ class TestOpenNetwork:
         assert sent > 1000 and decisions <= elapsed + 4, (sent, decisions, elapsed)
         open_loop.assert_loop_goes_on()
 
-    @UNDIAGNOSED
     def test_k_operator_commands_outside_the_clinical_ranges_are_refused(self, open_loop):
         spoof_operator(open_loop, open_loop.att)
 
-    @UNDIAGNOSED
     def test_l_a_non_holders_valid_commands_do_not_flood_alarms(self, open_loop):
         att = open_loop.att
         n_al, n_ans = att.length("alarms"), att.length("answers")
@@ -354,24 +362,27 @@ class TestOpenNetwork:
         open_loop.assert_loop_goes_on()
         assert open_loop.procs.procs["recorder"].poll() is None
 
-    @UNDIAGNOSED
     def test_c_j_takeover_race_and_poisoned_state(self, open_loop):
-        """(j) a poisoned ControllerState on the holder's key while it hangs, imported by the standby; then
-        (c) the attacker, waiting on the holder's token, commands 1 ms after a kill -9: the standby takes
-        the lease, rejects the poisoned state against the pump's history, and the attacker is refused."""
+        """(j) a poisoned ControllerState on the holder's key while it hangs: unsigned, so the keyed standby
+        refuses it as unverified and keeps tracking on its own; then (c) the attacker, waiting on the holder's
+        token, commands 1 ms after a kill -9: the standby takes the lease bumplessly and the attacker is refused."""
         loop, att = open_loop, open_loop.att
         real = loop.states("controller1")[-1]
         poisoned = dict(real["internal_state"], model_x_ug_per_ml=[0.0, 0.0, 0.0, 0.0])
         holder = loop.procs.procs["controller1"]
         os.killpg(holder.pid, signal.SIGSTOP)
-        n0, n_al, n_ans = att.length("states"), att.length("alarms"), att.length("answers")
-        att.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=1,
-                 fields={"source": "controller1", "seq": BIG_SEQ, "stamp_ns": 0, "t_s": real["t_s"], "step": -1,
-                         "algorithm": real["algorithm"], "mode": Modes.CLOSED_LOOP, "target_bis": 50.0,
-                         "requested_rate_mg_per_s": 0.0, "internal_state": poisoned,
-                         "state_schema": real["state_schema"]})
-        wait_for(lambda: any(s["model_ce_ug_per_ml"] is not None and s["model_ce_ug_per_ml"] < 0.2
-                             for s in loop.states("controller2", n0)), what="the poisoned state imported")
+        n0, n_ans = att.length("states"), att.length("answers")
+        att.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=3, period_s=0.2,
+                 vary={"seq": 1}, fields={"source": "controller1", "seq": BIG_SEQ, "stamp_ns": 0, "t_s": real["t_s"],
+                                          "step": -1, "algorithm": real["algorithm"], "mode": Modes.CLOSED_LOOP,
+                                          "target_bis": 50.0, "requested_rate_mg_per_s": 0.0,
+                                          "internal_state": poisoned, "state_schema": real["state_schema"]})
+        wait_for(lambda: "not importing a state on the key of controller1" in loop.procs.log("controller2"),
+                 what="the poisoned state refused")
+        assert "controller state not signed" in loop.procs.log("controller2")
+        wait_for(lambda: len(loop.states("controller2", n0)) >= 3, what="the standby stepping after it")
+        assert all(s["model_ce_ug_per_ml"] is not None and s["model_ce_ug_per_ml"] > 0.5 * real["model_ce_ug_per_ml"]
+                   for s in loop.states("controller2", n0))  # a poisoned model would start from 0
         att.request("race", watch=keys.alive(ROOM, "controller", "controller1"), key=CMD_KEY, type="PumpCommand",
                     fields=command_fields("attacker1", loop.case_t(), rate=1200.0, seq=1), n=50, period_s=0.02,
                     vary={"seq": 1})
@@ -384,8 +395,6 @@ class TestOpenNetwork:
         n = att.length("states")
         wait_for(lambda: any(s["mode"] != Modes.STANDBY for s in loop.states("controller2", n)), what="takeover",
                  timeout_s=30)
-        assert "differs from the pump's delivery history" in loop.procs.log("controller2")
-        assert loop.alarms("controller-state-rejected", n_al)
         took = next(s for s in loop.states("controller2", n) if s["mode"] != Modes.STANDBY)
         assert abs(took["model_ce_ug_per_ml"] - real["model_ce_ug_per_ml"]) < 0.5
         refused = answers_to(loop, n_ans, "attacker1")
@@ -424,8 +433,7 @@ def secured_loop(tmp_path_factory):
         secure.write(cfg, secure.render([secure.Identity.parse(s) for s in SECURED], "mtls+usrpwd", pki,
                                         ["tls/0.0.0.0:7447"], ["tls/localhost:7447"], cfg / "passwords.txt"))
         loop.cfg = cfg  # type: ignore[attr-defined]
-        keygen(loop.keys_dir, "controller1", "controller2")
-        split_keys(loop.keys_dir)
+        provision(loop.keys_dir)
         loop.procs.start("router", "router", "router", net=["--config", str(cfg / "router.json5")])
 
         def net(name: str, host: str) -> list[str]:
@@ -448,11 +456,9 @@ class TestSecuredNetwork:
     def test_a_b_p_the_standbys_credentials_cannot_spoof_the_holder(self, secured_loop):
         spoof_holder(secured_loop, self.compromised(secured_loop, "controller2"))
 
-    @SPOOFED_BIS_XFAIL
     def test_f_the_monitors_credentials_cannot_feed_a_spoofed_bis(self, secured_loop):
         spoof_bis(secured_loop, self.compromised(secured_loop, "monitor1"))
 
-    @UNDIAGNOSED
     def test_k_the_operators_credentials_stay_within_the_clinical_ranges(self, secured_loop):
         spoof_operator(secured_loop, self.compromised(secured_loop, "op1"))
 

@@ -9,12 +9,16 @@ naming another source, are ignored (counted, a rate-limited log line).
 The end of the case (a state with `end_of_case`) stops the monitor only when it continues what the
 monitor has seen of its patient: the step right after the latest state of it, which must have come
 before (the patient marks its last step the first time it sends it; a monitor does not know the case's length; a stray or replayed state cannot end the case early,
-a forger would have to walk the case step by step to its end, feeding the monitor every state)."""
+a forger would have to walk the case step by step to its end, feeding the monitor every state).
+
+With `signing_key` (its own `<id>.key`, `mcps monitor --signing-key`) every BisMeasurement is signed
+(mcps.core.signing), so a controller holding the monitor's public key acts only on genuine samples."""
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import cast
 
 from devices.monitor.model import (
     BandLimitedNoise,
@@ -25,9 +29,11 @@ from devices.monitor.model import (
     noise_rng,
 )
 from mcps.core import keys
-from mcps.core.messages import BisMeasurement, FaultInjection, PatientState
+from mcps.core.errors import McpsError
+from mcps.core.messages import BisMeasurement, FaultInjection, Message, PatientState
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.ratelimit import RateLimitedLog
+from mcps.core.signing import SigningKey
 
 log = logging.getLogger("mcps.monitor")
 
@@ -48,6 +54,15 @@ class MonitorNodeConfig:
     patient_id: str = ""  # the patient it measures ("": the room's single patient)
     net: ZenohOptions = field(default_factory=ZenohOptions)
     await_recorder: bool = False
+    signing_key: str = ""  # <dev_id>.key: sign every measurement (a keyed controller verifies it)
+
+
+class MonitorKeyError(McpsError, ValueError):
+    """A monitor's signing key that is another identity's."""
+
+    def __init__(self, path: str, key_id: str, dev_id: str) -> None:
+        self.path, self.key_id, self.dev_id = path, key_id, dev_id
+        super().__init__(f"signing key {path} is {key_id!r}'s, not this monitor's ({dev_id!r})")
 
 
 class MonitorNode:
@@ -58,6 +73,12 @@ class MonitorNode:
         noise = (ZeroNoise() if cfg.noise_seed is None else
                  BandLimitedNoise(noise_rng(cfg.noise_seed, cfg.noise_stream), cfg.dt_s, cfg.noise_std_bis))
         self.core = BisMonitor(noise, disturbance_by_name(cfg.disturbance))
+        signer = SigningKey.load(cfg.signing_key) if cfg.signing_key else None
+        if signer is not None and signer.key_id != cfg.dev_id:
+            raise MonitorKeyError(cfg.signing_key, signer.key_id, cfg.dev_id)
+        # what the node numbers and stamps: signed as it is built when there is a key
+        self.make: type[Message] = (BisMeasurement if signer is None else
+                                    cast(type[Message], lambda **kw: signer.sign(BisMeasurement(**kw))))
         self.last: tuple[int, dict] | None = None
         self.key = keys.bis(cfg.room, cfg.dev_id)
         self.binding = PatientBinding(cfg.patient_id)
@@ -120,7 +141,7 @@ class MonitorNode:
                 self.node.set_detail(baseline_bis=repr(r.bis))
             fields = dict(t_s=st.t_s, step=st.step, bis=r.bis, signal_quality_pct=r.signal_quality_pct, valid=r.valid)
             self.last = (st.step, fields)
-        self.node.publish(self.key, BisMeasurement, **fields)
+        self.node.publish(self.key, self.make, **fields)
         if ends:
             self.node.stop.set()
 

@@ -71,6 +71,9 @@ def monitor(
     disturbance: str = typer.Option(MonitorNodeConfig.disturbance, "--disturbance", help="none, step or struys."),
     patient_id: str = typer.Option(MonitorNodeConfig.patient_id, "--patient",
                                    help="Id of the patient device it measures (default: the room's single patient)."),
+    signing_key: str = typer.Option(MonitorNodeConfig.signing_key, "--signing-key",
+                                    help="Its own <id>.key file: sign every BIS measurement (a controller started "
+                                         "with --keys holding this monitor's <id>.pub acts only on signed ones)."),
     verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt, *, net: ZenohOptions,
 ) -> None:
     """Run the BIS monitor device."""
@@ -81,7 +84,7 @@ def monitor(
     disturbance_by_name(disturbance)
     main(MonitorNodeConfig(room=room, dev_id=dev_id, dt_s=dt, clock=clock, noise_seed=noise_seed,
                            noise_stream=noise_stream, noise_std_bis=noise_std, disturbance=disturbance, net=net,
-                           await_recorder=await_recorder, patient_id=patient_id))
+                           await_recorder=await_recorder, patient_id=patient_id, signing_key=signing_key))
 
 
 @zenoh_options

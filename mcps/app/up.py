@@ -210,15 +210,21 @@ class CaseRunner:
                "--patient", patient_id]
         if s.noise_seed is not None:
             mon += ["--noise-seed", str(s.noise_seed)]
-        self.spawn("monitor", mon)
-        # signing key pairs for this case's controller and operator (mcps.core.signing): the pump trusts only
-        # the controller's key (pump-trusts/), the controller its operator's (and its own: controller-trusts/)
+        # signing key pairs for this case's controller, operator and monitor (mcps.core.signing): the pump
+        # trusts only the controller's key (pump-trusts/), the controller its operator's and its monitor's
+        # (and its own: controller-trusts/); a monitor's key never goes to the pump. In lockstep the monitor
+        # does not sign (a simulation on one machine; signing and verifying would cost ~8 % of each step)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         key_dir = Path(tempfile.mkdtemp(prefix="keys-", dir=self.run_dir))  # its own, even in a shared run dir
         key_file, ctrl_pub = SigningKey.generate(CONTROLLER_ID).save_pair(key_dir)
         self.operator_key, op_pub = SigningKey.generate(OPERATOR_ID).save_pair(key_dir)
+        mon_pubs: tuple[Path, ...] = ()
+        if s.clock == "wall":
+            mon_key, mon_pub = SigningKey.generate(monitor_id).save_pair(key_dir)
+            mon, mon_pubs = [*mon, "--signing-key", str(mon_key)], (mon_pub,)
+        self.spawn("monitor", mon)
         pump_trusts, ctrl_trusts = key_dir / "pump-trusts", key_dir / "controller-trusts"
-        for trust_dir, pubs in ((pump_trusts, (ctrl_pub,)), (ctrl_trusts, (ctrl_pub, op_pub))):
+        for trust_dir, pubs in ((pump_trusts, (ctrl_pub,)), (ctrl_trusts, (ctrl_pub, op_pub, *mon_pubs))):
             trust_dir.mkdir(mode=0o700)
             for pub in pubs:
                 (trust_dir / pub.name).write_bytes(pub.read_bytes())

@@ -17,6 +17,8 @@ from mcps.core.errors import McpsError
 
 SCHEMA_VERSION = 1
 
+DEFAULT_TTL_S = 5.0  # a command's time-to-live unless its sender says otherwise
+
 Clock = Literal["wall", "sim"]  # wall: real time (paced by --speed); sim: lockstep
 
 Bis = Annotated[float, Meta(ge=0.0, le=100.0, description="Bispectral index, 0 (isoelectric) to 100 (awake)")]
@@ -104,6 +106,9 @@ class BisMeasurement(Message, frozen=True, tag=_tag("BisMeasurement")):
     bis: Bis
     signal_quality_pct: Annotated[float, Meta(ge=0.0, le=100.0)]
     valid: bool
+    signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
+        "Ed25519 signature (base64) of this measurement encoded with an empty signature, by the key of source "
+        "(mcps.core.signing); empty: unsigned"))] = ""
 
 
 class PumpCommand(Message, frozen=True, tag=_tag("PumpCommand")):
@@ -115,7 +120,7 @@ class PumpCommand(Message, frozen=True, tag=_tag("PumpCommand")):
     action: Literal["rate", "bolus", "stop", "release"]
     rate_ml_per_h: RateMlH = 0.0
     bolus_ml: Volume = 0.0
-    ttl_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="refused if older than this")] = 5.0
+    ttl_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="refused if older than this")] = DEFAULT_TTL_S
     signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
         "Ed25519 signature (base64) of this command encoded with an empty signature, by the key of "
         "controller_id (mcps.core.signing); empty: unsigned"))] = ""

@@ -1,6 +1,6 @@
 """Who sent a message that steers the pump: Ed25519 signatures (RFC 8032) over the whole message.
 
-Three messages carry a `signature` and an identity field, and one `sign` / `verify` path serves them
+Four messages carry a `signature` and an identity field, and one `sign` / `verify` path serves them
 all (`IDENTITY`):
 
 - `PumpCommand` (identity: `controller_id`): a controller signs every command; the pump verifies it
@@ -11,6 +11,9 @@ all (`IDENTITY`):
   holder's.
 - `OperatorCommand` (identity: `source`): `mcps cmd --signing-key` signs it; a keyed controller obeys
   it only if it verifies as one of its configured operators.
+- `BisMeasurement` (identity: `source`): a monitor started with `--signing-key` signs every measurement;
+  a keyed controller holding its bound monitor's key acts on a sample only if it verifies as that
+  monitor's.
 
 What is signed: the canonical bytes of the message, i.e. `messages.encode` of it with its `signature`
 field empty. Every other field is covered (schema tag, source, seq, stamp and the payload), so
@@ -47,7 +50,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from mcps.core.errors import McpsError
-from mcps.core.messages import ControllerState, OperatorCommand, PumpCommand, encode
+from mcps.core.messages import BisMeasurement, ControllerState, OperatorCommand, PumpCommand, encode
 
 PRIVATE_SUFFIX = ".key"
 PUBLIC_SUFFIX = ".pub"
@@ -55,7 +58,7 @@ SIGNATURE_BYTES = 64
 SIGNATURE_CHARS = 88  # base64 of 64 bytes, padded
 RAW_KEY_BYTES = 32
 _ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")  # the messages' Id (and a key segment)
-S = TypeVar("S", PumpCommand, ControllerState, OperatorCommand)
+S = TypeVar("S", PumpCommand, ControllerState, OperatorCommand, BisMeasurement)
 
 
 class SigningError(McpsError):
@@ -85,7 +88,7 @@ class UnsignableError(SigningError, TypeError):
         super().__init__(f"{msg_type.__name__} is not signed (signed: {', '.join(t.__name__ for t in IDENTITY)})")
 
 
-Signable = PumpCommand | ControllerState | OperatorCommand
+Signable = PumpCommand | ControllerState | OperatorCommand | BisMeasurement
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,7 @@ IDENTITY: dict[type, Identity] = {
     PumpCommand: Identity("controller_id", "controller id", "command", "commands of controller"),
     ControllerState: Identity("source", "source", "controller state", "states of"),
     OperatorCommand: Identity("source", "source", "operator command", "operator commands of"),
+    BisMeasurement: Identity("source", "source", "BIS measurement", "measurements of"),
 }
 
 

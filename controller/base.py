@@ -31,7 +31,7 @@ from controller.targeting import EffectSiteTargeting
 from mcps.core.errors import McpsError
 from mcps.core.messages import Mode, Modes
 from mcps.core.net import DEFAULT_DT_S
-from mcps.core.pkpd import PatientTraits
+from mcps.core.pkpd import DEFAULT_CONCENTRATION_MG_PER_ML, DEFAULT_MAX_RATE_ML_PER_H, PatientTraits, ml_per_h_to_mg_per_s
 
 __all__ = [
     "BaseController", "Command", "Controller", "ControllerError", "ControllerSetup", "Handover", "Mode", "Modes",
@@ -112,7 +112,7 @@ class ControllerSetup:
 
     patients: tuple[PatientTraits, ...]
     dt_s: float = DEFAULT_DT_S
-    max_rate_mg_per_s: float = 1200.0 * 10.0 / 3600.0
+    max_rate_mg_per_s: float = ml_per_h_to_mg_per_s(DEFAULT_MAX_RATE_ML_PER_H, DEFAULT_CONCENTRATION_MG_PER_ML)
 
     def __post_init__(self) -> None:
         if not self.patients:

@@ -26,7 +26,7 @@ from controller.base import AVERAGE_E0_BIS, AVERAGE_PD
 from mcps.core.errors import McpsError
 from mcps.core.messages import DeviceInfo, schema_versions
 from mcps.core.net import DEFAULT_DT_S
-from mcps.core.pkpd import PatientTraits, Sex
+from mcps.core.pkpd import DEFAULT_DRUG, PatientTraits, Sex
 
 NEEDS = ("patient", "monitor", "pump")
 MEASURES = "patient"  # the DeviceInfo detail in which a monitor names the patient it measures
@@ -46,7 +46,7 @@ class LoopNeeds:
 
     clock: str = "wall"
     dt_s: float = DEFAULT_DT_S
-    drug: str = "propofol"
+    drug: str = DEFAULT_DRUG
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,16 @@ import pytest
 import zenoh
 
 from mcps.core import keys
-from mcps.core.messages import (MESSAGE_TYPES, BisMeasurement, ControllerState, PumpCommand, decode, encode, schema_name,
-                                schema_versions)
+from mcps.core.messages import (
+    MESSAGE_TYPES,
+    BisMeasurement,
+    ControllerState,
+    PumpCommand,
+    decode,
+    encode,
+    schema_name,
+    schema_versions,
+)
 from mcps.core.schema_files import check_files
 
 ROOT = Path(__file__).resolve().parents[1]

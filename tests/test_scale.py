@@ -36,7 +36,7 @@ def test_twenty_rooms_one_router_one_recorder_no_crosstalk(procs, tmp_path):
         procs.start(f"{r}-patient", "patient", "--clock", "sim", "--room", r, "--patient", str(patient[r]),
                     "--duration-min", str(MINUTES), net=client)
     for r in rooms:
-        wait_for(lambda: procs.procs[f"{r}-patient"].poll() is not None, what=f"room {r} to finish", timeout_s=400)
+        wait_for(lambda r=r: procs.procs[f"{r}-patient"].poll() is not None, what=f"room {r} to finish", timeout_s=400)
         assert procs.procs[f"{r}-patient"].returncode == 0
     procs.stop_all()
     rec = load(mcap)

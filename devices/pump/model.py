@@ -11,7 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from mcps.core.errors import McpsError
-from mcps.core.pkpd import mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s  # noqa: F401
+from mcps.core.pkpd import (  # noqa: F401
+    DEFAULT_CONCENTRATION_MG_PER_ML,
+    DEFAULT_DRUG,
+    DEFAULT_MAX_RATE_ML_PER_H,
+    mg_per_s_to_ml_per_h,
+    ml_per_h_to_mg_per_s,
+)
 
 
 class PumpError(McpsError, ValueError):
@@ -26,9 +32,9 @@ class DrugLibraryEntry:
     (2400 mL/h of 10 mg/mL, ERRATA). Max dose per hour bounds the running one-hour total.
     """
 
-    drug: str = "propofol"
-    concentration_mg_per_ml: float = 10.0
-    max_rate_ml_per_h: float = 1200.0
+    drug: str = DEFAULT_DRUG
+    concentration_mg_per_ml: float = DEFAULT_CONCENTRATION_MG_PER_ML
+    max_rate_ml_per_h: float = DEFAULT_MAX_RATE_ML_PER_H
     max_bolus_ml: float = 30.0
     max_dose_mg_per_h: float = 3000.0
 

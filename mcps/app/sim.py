@@ -12,8 +12,10 @@ import numpy as np
 from controller.base import ControllerSetup, Observation, create
 from devices.monitor.model import BandLimitedNoise, disturbance_by_name, measured_bis, noise_rng
 from devices.patient.model import DEFAULT_PATIENT_ID, PatientBatch, PatientTraits, patient_by_id
+from devices.patient.node import DEFAULT_DURATION_S
 from devices.pump.model import DrugLibraryEntry, PumpCore, mg_per_s_to_ml_per_h
 from mcps.core.metrics import CaseMetrics, case_metrics
+from mcps.core.pkpd import DEFAULT_CONCENTRATION_MG_PER_ML, DEFAULT_MAX_RATE_ML_PER_H
 
 
 @dataclass(frozen=True)
@@ -23,13 +25,13 @@ class CaseConfig:
     patient_ids: tuple[int, ...] = (DEFAULT_PATIENT_ID,)
     controller: str = "model-based"
     controller_params: dict = field(default_factory=dict)
-    duration_s: float = 1200.0
+    duration_s: float = DEFAULT_DURATION_S
     dt_s: float = 1.0
     noise_seed: int | None = None
     noise_std_bis: float = 3.0
     disturbance: str = "none"
-    max_rate_ml_per_h: float = 1200.0
-    concentration_mg_per_ml: float = 10.0
+    max_rate_ml_per_h: float = DEFAULT_MAX_RATE_ML_PER_H
+    concentration_mg_per_ml: float = DEFAULT_CONCENTRATION_MG_PER_ML
     syringe_ml: float = 500.0
 
     def drug(self) -> DrugLibraryEntry:

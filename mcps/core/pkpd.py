@@ -250,3 +250,10 @@ def ml_per_h_to_mg_per_s(rate_ml_per_h, concentration_mg_per_ml):
 def mg_per_s_to_ml_per_h(rate_mg_per_s, concentration_mg_per_ml):
     """mg/s to mL/h of a mg/mL solution."""
     return rate_mg_per_s * 3600.0 / concentration_mg_per_ml
+
+
+# The drug library's default entry (propofol 10 mg/mL, at most 1200 mL/h): the pump's, the controller's and the
+# in-process runner's defaults, stated once
+DEFAULT_DRUG = "propofol"
+DEFAULT_CONCENTRATION_MG_PER_ML = 10.0
+DEFAULT_MAX_RATE_ML_PER_H = 1200.0

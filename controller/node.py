@@ -460,8 +460,9 @@ class ControllerNode:
                                               f"genuine BIS samples of {m.source} again ({n} unauthenticated "
                                               f"ignored)", False), m.t_s, count=n)
             return True
-        self.say("unauthenticated bis", logging.ERROR, "ignoring a BIS sample on the key of %s (seq %d): %s",
-                 m.source, m.seq, why)
+        # per kind of reason (a bounded set: unsigned, malformed, bad signature), so one kind hides no other
+        self.say("unauthenticated bis: " + why.split(":")[0], logging.ERROR,
+                 "ignoring a BIS sample on the key of %s (seq %d): %s", m.source, m.seq, why)
         if latch.occur(time.monotonic()):
             self._alarm(modes.AlarmChange(BIS_AUTH_SUFFIX, "medium", "bis-unauthenticated",
                                           f"BIS samples on the key of {m.source} ignored: {why}"), self._t())

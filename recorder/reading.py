@@ -187,15 +187,15 @@ def check_magic(path: Path) -> None:
         raise RecordingError(path, "not an MCAP file (bad magic bytes)")
 
 
-class _Damage(Exception):
+class _Damage(McpsError):
     """The read ends here: the file is damaged at this point (CRC, compression, a malformed record)."""
 
 
-class _Truncated(Exception):
+class _Truncated(McpsError):
     """The read ends here: the file ends before its footer."""
 
 
-class _Refused(Exception):
+class _Refused(McpsError):
     """The file is beyond the reader's limits: refused whole."""
 
 

@@ -23,6 +23,7 @@ import numpy as np
 from controller.base import Controller, ControllerError, ControllerSetup, Observation, create, switch_algorithm
 from controller.node import warm_start_detail
 from mcps.core import keys
+from mcps.core.errors import McpsError
 from mcps.core.messages import (
     BisMeasurement,
     ControllerState,
@@ -55,7 +56,7 @@ class AuditResult:
                f"{self.first_divergence}"
 
 
-class _Divergence(Exception):
+class _Divergence(McpsError):
     """The audit stops here: the recording does not show what the controller did, or disagrees with it."""
 
 

@@ -129,8 +129,25 @@ class Procs:
         stop_groups(self.procs.values())
 
 
+def signed_args(tmp: Path) -> dict[str, list[str]]:
+    """Key pairs for the loop's controller and monitor, provisioned as `mcps up` does: the pump trusts the
+    controller, the controller trusts the monitor; every pump command and BIS sample is signed."""
+    from mcps.core.signing import SigningKey
+    keys_dir, pump_trusts, ctrl_trusts = tmp / "keys", tmp / "pump-trusts", tmp / "controller-trusts"
+    for d in (pump_trusts, ctrl_trusts):
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    out: dict[str, list[str]] = {}
+    for who, trusts in (("controller1", pump_trusts), ("monitor1", ctrl_trusts)):
+        k = SigningKey.generate(who)
+        priv, _ = k.save_pair(keys_dir)
+        k.save_public(trusts / f"{who}.pub")
+        out[who] = ["--signing-key", str(priv)]
+    return {"pump": ["--keys", str(pump_trusts)], "monitor": out["monitor1"],
+            "controller": [*out["controller1"], "--keys", str(ctrl_trusts)]}
+
+
 def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp: Path,
-                 breakdown: bool, cpus: str | None) -> tuple[np.ndarray, dict]:
+                 breakdown: bool, cpus: str | None, signed: bool = False) -> tuple[np.ndarray, dict]:
     from mcps.core import keys
     from mcps.core.messages import BisMeasurement, ControllerState, PumpAnswer, PumpCommand, decode
     lat: list[int] = []
@@ -172,9 +189,10 @@ def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp
     duration_min = ((samples + warmup) * 2 + 600) / 60  # simulated minutes (1 s per sample): plenty
     t_start = time.monotonic()
     try:
-        procs.start("monitor", "monitor", *wall)
-        procs.start("pump", "pump", *wall, *speed)
-        procs.start("controller", "controller", *wall)
+        extra = signed_args(tmp) if signed else {}
+        procs.start("monitor", "monitor", *wall, *extra.get("monitor", []))
+        procs.start("pump", "pump", *wall, *speed, *extra.get("pump", []))
+        procs.start("controller", "controller", *wall, *extra.get("controller", []))
         deadline = time.monotonic() + 60
         while len(alive) < 3:
             procs.check()
@@ -233,6 +251,8 @@ def main() -> None:
     ap.add_argument("--raw", type=int, default=5_000, help="raw one-hop messages (half before, half after the loop)")
     ap.add_argument("--placements", default="auto,none", help="auto (mcps up's default: one CPU), none (the OS), or both")
     ap.add_argument("--cpus", default=None, help=argparse.SUPPRESS)  # the raw publisher's placement
+    ap.add_argument("--signed", action="store_true", help="signed pump commands and BIS samples, keys provisioned "
+                    "as `mcps up` does (the default run is the unsigned open mode)")
     a = ap.parse_args()
     if a.role == "raw-pub":
         run_raw_publisher(a.port, a.rate, a.raw, a.cpus)
@@ -245,7 +265,8 @@ def main() -> None:
     port = free_port()
     every = os.sched_getaffinity(0)
     session = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
-    print(f"loop latency vs raw one-hop Zenoh latency at {a.rate:g} Hz; logs in {tmp}")
+    print(f"loop latency vs raw one-hop Zenoh latency at {a.rate:g} Hz{', signed mode' if a.signed else ''}; "
+          f"logs in {tmp}")
     labels = {"auto": "on one CPU (mcps up's default)", "none": "placement left to the OS"}
     results = {}
     try:
@@ -258,7 +279,8 @@ def main() -> None:
             print(f"{labels[placement]}: CPUs {cpus or 'any'}")
             half = a.raw // 2
             raw1 = raw_hop(session, port, a.rate, half, tmp, cpus)
-            loop, info = loop_latency(session, port, a.rate, a.samples, a.warmup, tmp / placement, a.breakdown, cpus)
+            loop, info = loop_latency(session, port, a.rate, a.samples, a.warmup, tmp / placement, a.breakdown, cpus,
+                                      a.signed)
             raw2 = raw_hop(session, port, a.rate, a.raw - half, tmp, cpus)
             results[placement] = (raw1, raw2, loop, info)
     finally:

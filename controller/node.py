@@ -78,6 +78,8 @@ from mcps.core.ratelimit import RateLimitedLog
 from mcps.core.signing import SigningKey, Verifier
 
 log = logging.getLogger("mcps.controller")
+
+REFUSAL_REPUBLISH_S = 1.0  # the latched operator-refused alarm is published again at most this often
 BIS_AUTH_SUFFIX = ".bis-unauthenticated"  # the alarm id's suffix
 BIS_AUTH_QUIET_S = 5.0  # monotonic s without an unauthenticated BIS sample before a genuine one clears the alarm
 
@@ -144,6 +146,7 @@ class ControllerNode:
         self.discovery = Discovery(LoopNeeds(clock=cfg.clock, dt_s=cfg.dt_s, drug=cfg.drug), cfg.binding)
         self.gate = SampleGate(InputLimits(dt_s=cfg.dt_s))
         self.refused_ops = modes.Latch()  # operator commands refused (the operator-refused alarm)
+        self._refusal_published_s = -np.inf  # when the operator-refused alarm was last published (monotonic s)
         self.unauthenticated_bis = modes.Latch()  # BIS samples on the bound monitor's key that did not verify
         self.incompatible: dict[str, str] = {}  # "kind/id" -> reason of the refused devices the alarm is about
         self.refused_target = modes.Latch()  # the holder's BIS target outside the clinical range (standby)
@@ -573,8 +576,15 @@ class ControllerNode:
             # per action and role (a bounded set of reasons): an operator's refusal is not hidden by a flood
             self.say(f"operator {op.action} refused" + (" (not an operator)" if who else ""), logging.ERROR,
                      "operator command %s from %s refused: %s", action.action, op.source, action.reason)
-            if self.refused_ops.occur(time.monotonic()):  # latched: cleared in `tick` after a quiet period
-                self._alarm(modes.operator_refused(op.source, op.seq, action.action, action.reason), self._t())
+            # latched (cleared in `tick` after a quiet period); re-published with the latest refusal's reason and
+            # the count at most every REFUSAL_REPUBLISH_S, so a sender at a human pace sees every reason and a
+            # flood costs one alarm a second at most
+            now = time.monotonic()
+            first = self.refused_ops.occur(now)
+            if first or now - self._refusal_published_s >= REFUSAL_REPUBLISH_S:
+                self._refusal_published_s = now
+                self._alarm(modes.operator_refused(op.source, op.seq, action.action, action.reason), self._t(),
+                            count=self.refused_ops.count)
             else:
                 self.node.alarms.get(self.cfg.dev_id + ".operator-refused", {})["count"] = self.refused_ops.count
 

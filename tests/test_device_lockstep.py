@@ -88,7 +88,7 @@ def test_monitor_answers_a_re_sent_state_with_the_same_measurement(procs, hub):
 
     def expect(step: int, bis_true: float) -> dict[str, Any]:
         r = ref.measure(bis_true, float(step))
-        return dict(source="monitor1", t_s=float(step), step=step, bis=r.bis, signal_quality_pct=r.signal_quality_pct, valid=r.valid)
+        return dict(source="monitor1", t_s=float(step), step=step, bis=r.bis, signal_quality_pct=r.signal_quality_pct, valid=r.valid, signature="")
 
     state(0, 90.0)
     m0 = bis.wait(lambda m: m.step == 0, what="the measurement of step 0")

@@ -24,7 +24,16 @@ from controller.base import ControllerSetup, Observation, create, encode_state
 from controller.discovery import DEFAULT_TRAITS
 from mcps.core import keys
 from mcps.core.errors import McpsError
-from mcps.core.messages import ControllerState, DeviceInfo, Modes, OperatorCommand, PumpCommand, decode, encode
+from mcps.core.messages import (
+    BisMeasurement,
+    ControllerState,
+    DeviceInfo,
+    Modes,
+    OperatorCommand,
+    PumpCommand,
+    decode,
+    encode,
+)
 from mcps.core.signing import (
     IDENTITY,
     SigningKey,
@@ -152,7 +161,7 @@ def test_a_key_signs_only_its_own_identity_and_only_signed_kinds():
     with pytest.raises(UnsignableError):
         TRUST.verify(info)  # type: ignore[arg-type]
     assert issubclass(UnsignableError, McpsError) and issubclass(WrongSignerError, McpsError)
-    assert set(IDENTITY) == {PumpCommand, ControllerState, OperatorCommand}
+    assert set(IDENTITY) == {PumpCommand, ControllerState, OperatorCommand, BisMeasurement}
     for t in IDENTITY:
         fields = getattr(t, "__struct_fields__")  # noqa: B009 (a msgspec class attribute mypy does not see on type)
         assert "signature" in fields and IDENTITY[t].field in fields

@@ -71,8 +71,14 @@ class Agent:
         self.pubs: dict[str, Any] = {}
 
     def pub(self, key: str) -> Any:
+        """A publisher on `key`, once its session knows of a subscriber (a client drops puts until the router
+        has told it of one: single commands right after the declaration would be lost on the way out)."""
         if key not in self.pubs:
-            self.pubs[key] = self.session.declare_publisher(key)
+            pub = self.session.declare_publisher(key)
+            deadline = time.monotonic() + 5.0
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.01)
+            self.pubs[key] = pub
         return self.pubs[key]
 
     def message(self, type_name: str, fields: dict, vary: dict, k: int, signer: Any = None) -> bytes:

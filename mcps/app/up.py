@@ -212,8 +212,10 @@ class CaseRunner:
             mon += ["--noise-seed", str(s.noise_seed)]
         # signing key pairs for this case's controller, operator and monitor (mcps.core.signing): the pump
         # trusts only the controller's key (pump-trusts/), the controller its operator's and its monitor's
-        # (and its own: controller-trusts/); a monitor's key never goes to the pump. In lockstep the monitor
-        # does not sign (a simulation on one machine; signing and verifying would cost ~8 % of each step)
+        # (and its own: controller-trusts/); a monitor's key never goes to the pump. In lockstep neither the
+        # monitor nor the controller signs what the loop waits on (a simulation on one machine, every step on
+        # the critical path: signing and verifying a command and a BIS sample cost ~0.3 ms of a ~0.8 ms step);
+        # operator commands stay signed in every clock
         self.run_dir.mkdir(parents=True, exist_ok=True)
         key_dir = Path(tempfile.mkdtemp(prefix="keys-", dir=self.run_dir))  # its own, even in a shared run dir
         key_file, ctrl_pub = SigningKey.generate(CONTROLLER_ID).save_pair(key_dir)
@@ -228,10 +230,11 @@ class CaseRunner:
             trust_dir.mkdir(mode=0o700)
             for pub in pubs:
                 (trust_dir / pub.name).write_bytes(pub.read_bytes())
-        self.spawn("pump", ["pump", *clock, "--speed", str(s.speed), "--keys", str(pump_trusts)])
+        signed = s.clock == "wall"
+        self.spawn("pump", ["pump", *clock, "--speed", str(s.speed), *(["--keys", str(pump_trusts)] if signed else [])])
         self.spawn("controller", ["controller", *clock, "--algorithm", s.algorithm, "--id", CONTROLLER_ID,
                                   "--patient", patient_id, "--monitor", monitor_id, "--pump", pump_id,
-                                  "--signing-key", str(key_file), "--keys", str(ctrl_trusts),
+                                  *(["--signing-key", str(key_file)] if signed else []), "--keys", str(ctrl_trusts),
                                   "--operator", OPERATOR_ID])
         for kind, dev in (("monitor", MonitorNodeConfig.dev_id), ("pump", PumpNodeConfig.dev_id),
                           ("controller", CONTROLLER_ID)):

@@ -147,6 +147,7 @@ class ControllerNode:
         self.gate = SampleGate(InputLimits(dt_s=cfg.dt_s))
         self.refused_ops = modes.Latch()  # operator commands refused (the operator-refused alarm)
         self._refusal_published_s = -np.inf  # when the operator-refused alarm was last published (monotonic s)
+        self._refusal_pending: modes.AlarmChange | None = None  # the latest refusal, not yet published
         self.unauthenticated_bis = modes.Latch()  # BIS samples on the bound monitor's key that did not verify
         self.incompatible: dict[str, str] = {}  # "kind/id" -> reason of the refused devices the alarm is about
         self.refused_target = modes.Latch()  # the holder's BIS target outside the clinical range (standby)
@@ -581,12 +582,17 @@ class ControllerNode:
             # flood costs one alarm a second at most
             now = time.monotonic()
             first = self.refused_ops.occur(now)
+            self._refusal_pending = modes.operator_refused(op.source, op.seq, action.action, action.reason)
             if first or now - self._refusal_published_s >= REFUSAL_REPUBLISH_S:
-                self._refusal_published_s = now
-                self._alarm(modes.operator_refused(op.source, op.seq, action.action, action.reason), self._t(),
-                            count=self.refused_ops.count)
-            else:
+                self._publish_refusal(now)
+            else:  # published by `tick` once a second has passed: the latest reason is never lost
                 self.node.alarms.get(self.cfg.dev_id + ".operator-refused", {})["count"] = self.refused_ops.count
+
+    def _publish_refusal(self, now: float) -> None:
+        if self._refusal_pending is not None:
+            self._refusal_published_s = now
+            self._alarm(self._refusal_pending, self._t(), count=self.refused_ops.count)
+            self._refusal_pending = None
 
     def _apply(self, action: ops.Action) -> None:
         ctrl = self.ctrl
@@ -620,6 +626,8 @@ class ControllerNode:
     # -- life cycle -----------------------------------------------------------------------------
     def tick(self) -> float:
         n = self.refused_ops.count
+        if self._refusal_pending is not None and time.monotonic() - self._refusal_published_s >= REFUSAL_REPUBLISH_S:
+            self._publish_refusal(time.monotonic())
         if self.refused_ops.quiet(time.monotonic(), self.cfg.operator_quiet_s):
             self._alarm(modes.operator_refusals_ended(n), self._t(), count=n)
         if any(k not in self.discovery.selected for k in NEEDS):

@@ -232,21 +232,21 @@ def spoof_operator(loop: Loop, att: Attacker, net: list[str], secured: bool = Fa
     n_al = loop.att.length("alarms")
     op_key = str(loop.keys_dir / f"{OPERATOR}.key")
     # with the project's own tool, from the attacker's host (`mcps cmd` waits until a controller can hear it)
-    sends = [(OPERATOR, "set-target-bis", 45.0, ""), (OPERATOR, "set-target-bis", 1.0, op_key),
-             (OPERATOR, "bolus", 300.0, op_key), (OPERATOR, "bolus", 300.0, op_key)]
+    sends = [(OPERATOR, "set-target-bis", 45.0, "", "operator command not signed"),
+             (OPERATOR, "set-target-bis", 1.0, op_key, "target BIS 1 outside the clinical range"),
+             (OPERATOR, "bolus", 300.0, op_key, "bolus of 300 mg above the clinical limit")]
     if not secured:  # (in secured mode the operator's credentials cannot put on another operator's key at all)
-        sends.append(("mallory", "set-target-bis", 45.0, ""))
-    for source, action, value, sign in sends:
+        sends.append(("mallory", "set-target-bis", 45.0, "", "'mallory' is not an operator"))
+
+    def published() -> str:  # the latched refusal alarm, re-published with the latest reason at most once a second
+        return "\n".join(a["text"] for a in loop.alarms("operator-command-refused", n_al) if a["source"] == "controller1")
+    for source, action, value, sign, reason in sends:
         p = subprocess.run([*loop.hosts.exec_prefix("attacker"), sys.executable, "-m", "mcps", "cmd", "--room", ROOM,
                             "--id", source, *(["--signing-key", sign] if sign else []), action, f"{value:g}",
                             *net], capture_output=True, text=True, timeout=60)
         assert p.returncode == 0, f"mcps cmd {action} as {source} could not be sent: {p.stderr}"
-    alarm = wait_for(lambda: [a for a in loop.alarms("operator-command-refused", n_al) if a["source"] == "controller1"],
-                     what="the published refusal")
-    assert "set-target-bis from op1" in alarm[0]["text"] and "not signed" in alarm[0]["text"], alarm
-    reasons = ("operator command not signed", "target BIS 1 outside the clinical range",
-               "bolus of 300 mg above the clinical limit", *(() if secured else ("'mallory' is not an operator",)))
-    wait_for(lambda: all(r in loop.procs.log("controller1") for r in reasons), what="every refusal logged")
+        wait_for(lambda reason=reason: reason in published(), what=f"the refusal published: {reason}", timeout_s=30)
+    assert "set-target-bis from op1" in published()
     n = loop.att.length("states")
     wait_for(lambda: len(loop.states("controller1", n)) >= 3, what="more decisions")
     assert all(s["target_bis"] == 50.0 for s in loop.states("controller1"))

@@ -326,14 +326,16 @@ def test_spoofed_bis_at_10_hz_and_a_flood_are_refused_and_operator_commands_stay
                    timeout=60)
     def refused(active: bool) -> list[dict]:
         return [a for a in w.alarms[n_alarms:] if a["condition"] == "operator-command-refused" and a["active"] == active]
-    # the alarm is latched: raised once with the first refusal, cleared after a quiet period with the count
+    # the alarm is latched: raised with the first refusal, re-published with the latest reason and the count at
+    # most once a second (each `mcps cmd` here takes longer), cleared after a quiet period with the count
     wait_for(lambda: refused(False), what="the refusal alarm cleared", timeout_s=40)
     raised, cleared = refused(True), refused(False)
-    assert len(raised) == 1 and len(cleared) == 1 and cleared[0]["count"] == 3
+    assert 1 <= len(raised) <= 3 and len(cleared) == 1 and cleared[0]["count"] == 3
+    assert [a["count"] for a in raised] == sorted(a["count"] for a in raised)
     assert ("set-target-bis from operator1" in raised[0]["text"]
             and "target BIS 1 outside the clinical range 40-60" in raised[0]["text"])
-    log = procs.log("controller")  # every refusal's reason is logged (rate-limited per action and role)
-    assert "bolus of 300 mg above the clinical limit of 20 mg" in log and "'mallory' is not an operator" in log
+    texts = "\n".join(a["text"] for a in raised) + procs.log("controller")  # every reason published or logged
+    assert "bolus of 300 mg above the clinical limit of 20 mg" in texts and "'mallory' is not an operator" in texts
     assert all(s["target_bis"] == 50.0 for s in w.of("controller1"))  # nothing changed
     w.close()
 

@@ -194,10 +194,25 @@ def hub(tmp_path):
     s.close()
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Any:
+    rep = yield
+    if rep.when == "call":
+        item.stash[_FAILED] = rep.failed
+    return rep
+
+
+_FAILED = pytest.StashKey[bool]()
+
+
 @pytest.fixture
-def procs(tmp_path, hub):
+def procs(request, tmp_path, hub):
     p = Procs(tmp_path, hub[0])
     try:
         yield p
     finally:
         p.stop_all()
+        if request.node.stash.get(_FAILED, False):  # the device logs' last lines, in the failure's report
+            for name in p.procs:
+                tail = p.log(name).splitlines()[-25:]
+                print(f"----- {name}.log (last {len(tail)} lines) -----", *tail, sep="\n")

@@ -135,7 +135,8 @@ def test_controller_killed_pump_goes_safe_then_loop_recovers(stack):
     assert fb["rate_ml_per_h"] == 0.0 and fb["t_s"] - held["t_s"] <= HOLD_S + 1.0
     n1 = len(stack.status)
     stack.start("controller")
-    wait_for(lambda: any(s["state"] == "infusing" and s["lease_holder"] == "controller1" for s in stack.status[n1:]),
+    # its lease again: the rate it asks may be 0 (idle) while the model's Ce is above target
+    wait_for(lambda: any(s["lease_holder"] == "controller1" for s in stack.status[n1:]),
              what="the restarted controller to take the pump again", timeout_s=60)
     assert "rebuilt the internal model" in stack.procs.log("controller")
     # rebuilt from the pump's history, not a fresh (empty) model that would start a new induction

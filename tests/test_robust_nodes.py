@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import functools
 import json
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -57,15 +56,13 @@ def status_payload(seq: int) -> bytes:
                              remaining_ml=400.0, bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[]))
 
 
-class Valid:
+class Valid(Inbox):
     """The valid messages of one type on concrete keys of ours matching `key_expr` (what the devices act on);
     the attacker's samples on odd keys and undecodable payloads are left out, counted in `other`."""
 
     def __init__(self, session: Any, key_expr: str, msg_type: type[Message]) -> None:
-        self.msg_type, self.other = msg_type, 0
-        self.items: list[Any] = []
-        self._cv = threading.Condition()
-        self._sub = session.declare_subscriber(key_expr, self._on_sample)
+        self.other = 0
+        super().__init__(session, key_expr, msg_type)
 
     def _on_sample(self, sample: Any) -> None:
         key = str(sample.key_expr)
@@ -80,21 +77,8 @@ class Valid:
                 self.items.append(m)
             self._cv.notify_all()
 
-    def __len__(self) -> int:
-        with self._cv:
-            return len(self.items)
-
     def wait(self, pred: Any, since: int = 0, timeout_s: float = 30.0, what: str = "a message") -> Any:
-        deadline = time.monotonic() + timeout_s
-        with self._cv:
-            while True:
-                for m in self.items[since:]:
-                    if pred(m):
-                        return m
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-                self._cv.wait(left)
+        return super().wait(pred, since, timeout_s, what)
 
 
 def vm_rss_kb(pid: int) -> int:

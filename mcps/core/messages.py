@@ -34,6 +34,9 @@ StampNs = Annotated[int, Meta(ge=0, le=(1 << 63) - 1, description="sender's wall
 Id = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+(?!\n)$", description="identifier")]
 Text = Annotated[str, Meta(max_length=2000)]
 Signed = Annotated[float, Meta(ge=-1000.0, le=1000.0)]
+Signature = Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
+    "Ed25519 signature (base64) of this message encoded with an empty signature, by the key of its sender "
+    "(controller_id of a PumpCommand, else source; mcps.core.signing); empty: unsigned"))]
 
 
 # The controller's modes: one closed vocabulary (ControllerState.mode, and a controller's Command.mode).
@@ -106,9 +109,7 @@ class BisMeasurement(Message, frozen=True, tag=_tag("BisMeasurement")):
     bis: Bis
     signal_quality_pct: Annotated[float, Meta(ge=0.0, le=100.0)]
     valid: bool
-    signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
-        "Ed25519 signature (base64) of this measurement encoded with an empty signature, by the key of source "
-        "(mcps.core.signing); empty: unsigned"))] = ""
+    signature: Signature = ""
 
 
 class PumpCommand(Message, frozen=True, tag=_tag("PumpCommand")):
@@ -121,9 +122,7 @@ class PumpCommand(Message, frozen=True, tag=_tag("PumpCommand")):
     rate_ml_per_h: RateMlH = 0.0
     bolus_ml: Volume = 0.0
     ttl_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="refused if older than this")] = DEFAULT_TTL_S
-    signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
-        "Ed25519 signature (base64) of this command encoded with an empty signature, by the key of "
-        "controller_id (mcps.core.signing); empty: unsigned"))] = ""
+    signature: Signature = ""
 
 
 class PumpAnswer(Message, frozen=True, tag=_tag("PumpAnswer")):
@@ -156,7 +155,8 @@ class PumpStatus(Message, frozen=True, tag=_tag("PumpStatus")):
 
 class ControllerState(Message, frozen=True, tag=_tag("ControllerState", 2)):  # v2: typed mode, state as a tagged object
     """The controller's internal signals at one sample (seed Fig. 8) and the inputs it acted on
-    (the BIS sample and the delivered infusion), so `mcps audit` can re-run it exactly."""
+    (the BIS sample and the delivered infusion), so `mcps audit` can re-run it exactly. Only states that
+    carry internal_state are signed."""
 
     t_s: TimeS
     step: Step
@@ -178,9 +178,7 @@ class ControllerState(Message, frozen=True, tag=_tag("ControllerState", 2)):  # 
                     "takeover; null when not published")] = None
     state_schema: Annotated[str, Meta(max_length=64, description="tag of internal_state: '<algorithm>/<version>' "
                                                                  "(empty when there is none)")] = ""
-    signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
-        "Ed25519 signature (base64) of this state encoded with an empty signature, by the key of source "
-        "(mcps.core.signing); empty: unsigned (states without internal_state are not signed)"))] = ""
+    signature: Signature = ""
 
 
 class Alarm(Message, frozen=True, tag=_tag("Alarm")):
@@ -205,9 +203,7 @@ class OperatorCommand(Message, frozen=True, tag=_tag("OperatorCommand")):
     value: Annotated[float, Meta(ge=0.0, le=1000.0)] = 0.0
     algorithm: Annotated[str, Meta(max_length=64)] = ""
     alarm_id: Annotated[str, Meta(max_length=64)] = ""
-    signature: Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
-        "Ed25519 signature (base64) of this command encoded with an empty signature, by the key of source "
-        "(mcps.core.signing); empty: unsigned"))] = ""
+    signature: Signature = ""
 
 
 class FaultInjection(Message, frozen=True, tag=_tag("FaultInjection")):

@@ -412,8 +412,17 @@ class ControllerNode:
         sent = self.pending_ack.pop(a.command_seq, None)
         if sent is not None:  # BIS sample sent by the monitor -> the pump's answer here (before our lock)
             self.loop_latency_us = (self.node.received_ns - sent) // 1000
-        if not a.accepted:
-            log.warning("pump refused command %d: %s", a.command_seq, a.reason)
+        if a.accepted:
+            return
+        pump = keys.parse(key)[2]
+        if a.command_seq >= self.node.next_seq(keys.pump_command(self.cfg.room, pump)):
+            # never sent by this controller: someone commands the pump with its id (logged rate-limited)
+            self.say("answer to a foreign command", logging.ERROR, "%s answered a command %d in the name of %s that "
+                     "it never sent (%s): someone sends commands with this controller's id", pump, a.command_seq,
+                     self.cfg.dev_id, a.reason)
+        else:
+            self.say("pump refused", logging.WARNING, "pump refused command %d: %s", a.command_seq,
+                     a.reason)
 
     def _on_bis(self, key: str, m: BisMeasurement) -> None:
         if not self.ready:

@@ -339,19 +339,16 @@ class TestOpenNetwork:
         assert sent > 1000 and decisions <= elapsed + 4, (sent, decisions, elapsed)
         open_loop.assert_loop_goes_on()
 
-    @pytest.mark.skip(reason="unfinished in network namespaces: under coverage the controller was seen not to answer "
-                             "the attacker host's first operator command (recorded, neither refused nor logged); "
-                             "loopback: tests/test_input_checks.py, tests/test_signed_messages.py; secured k below")
     def test_k_operator_commands_outside_the_clinical_ranges_are_refused(self, open_loop):
         spoof_operator(open_loop, open_loop.att, ["--mode", "client", "--connect",
                                                   open_loop.hosts.router_endpoint("attacker")])
 
-    @pytest.mark.skip(reason="unfinished in network namespaces: the watcher does not see answers to half the flood "
-                             "within 60 s (loopback: tests/test_pump_gate.py, tests/test_review_controller.py)")
     def test_l_a_non_holders_valid_commands_do_not_flood_alarms(self, open_loop):
         att = open_loop.att
         n_al, n_ans = att.length("alarms"), att.length("answers")
-        sent = att.call("send", key=CMD_KEY, type="PumpCommand", duration_s=3.0, vary={"seq": 1},
+        # 200 a second for 3 s (each one signature-checked by the pump): as fast as the attacker can would
+        # fill the router's queues, which drop the excess (Zenoh's congestion control) before the pump sees it
+        sent = att.call("send", key=CMD_KEY, type="PumpCommand", n=600, period_s=0.005, vary={"seq": 1},
                         sign_key=str(open_loop.keys_dir / "controller2.key"),
                         fields=command_fields("controller2", open_loop.case_t(), rate=600.0, seq=1))["sent"]
         refused = wait_for(lambda: len(a := answers_to(open_loop, n_ans, "controller2", 1)) >= sent * 0.5 and a,
@@ -382,9 +379,9 @@ class TestOpenNetwork:
         open_loop.assert_loop_goes_on()
         assert open_loop.procs.procs["recorder"].poll() is None
 
-    @pytest.mark.skip(reason="unfinished in network namespaces: the standby's refusal line is not seen as the test "
-                             "expects (loopback: tests/test_signed_messages.py, tests/test_pump_gate.py, "
-                             "tests/test_input_checks.py)")
+    @pytest.mark.skip(reason="unfinished in network namespaces: the attacker's three unsigned states on controller1's key "
+                             "reach the recorder, yet the standby neither imports nor logs them (seen under coverage; "
+                             "loopback: tests/test_signed_messages.py, tests/test_pump_gate.py, tests/test_input_checks.py)")
     def test_c_j_takeover_race_and_poisoned_state(self, open_loop):
         """(j) a poisoned ControllerState on the holder's key while it hangs: unsigned, so the keyed standby
         refuses it as unverified and keeps tracking on its own; then (c) the attacker, waiting on the holder's

@@ -96,7 +96,9 @@ def send(action: str, args: list[str], room: str, dev_id: str | None, net: Zenoh
             if time.monotonic() > deadline:
                 raise OperatorError(f"nobody to receive the command: no {receiver} in room {room}")
             time.sleep(0.05)
-        s.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE).put(encode(msg))
+        # blocking, not dropped, where a queue on its way is full (a link flooded by someone else)
+        s.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE,
+                            congestion_control=zenoh.CongestionControl.BLOCK).put(encode(msg))
         time.sleep(0.05)
     finally:
         s.close()

@@ -397,6 +397,11 @@ class Node:
             self._send()
         return msg
 
+    def next_seq(self, key: str) -> int:
+        """The sequence number the next message published on `key` will carry (0: none published yet)."""
+        with self.lock:
+            return self._seq.get(key, 0)
+
     def _send(self) -> None:
         """Put every queued message, key by key in the order the keys were first queued (a handler's
         first message first), each key's in publishing order under that key's send lock."""

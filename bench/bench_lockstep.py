@@ -21,6 +21,12 @@ Off the critical path the same step also sends PumpAnswer(k) -> controller and P
 controller (needed by step k+1's _control, races hop 4): 5 puts and 6 deliveries per step (more with
 a recorder, which also takes every put; ControllerState(k) then goes to it too).
 
+--against TREE compares this checkout with another one (e.g. `git worktree add ../before <commit>`) on the
+same machine at the same time: runs alternate between the two trees (each run its own process, the tree on
+its PYTHONPATH), `--repeat` pairs per placement, and the medians and their ratio are printed side by side.
+Alternating pairs is what makes the comparison fair on a shared machine, whose speed drifts by tens of
+per cent over minutes.
+
 --profile DIR attaches py-spy (pip install py-spy) to each device process during one extra run
 and prints where each spends its samples (self time by function and by file).
 """
@@ -29,6 +35,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -42,7 +49,10 @@ HOPS = 4
 
 def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path | None = None,
                    cpus: str = "auto") -> dict:
-    from mcps.app.up import CaseRunner, CaseSpec
+    try:
+        from mcps.app.up import CaseRunner, CaseSpec
+    except ImportError:  # a tree from before the mcps.core / mcps.app layout (--against)
+        from mcps.up import CaseRunner, CaseSpec  # type: ignore[no-redef]
     runner = CaseRunner(CaseSpec(room="lockbench", duration_min=duration_min, clock="sim", record=record, out_dir=tmp,
                                  cpus=cpus))
     spies = []
@@ -99,13 +109,60 @@ def summarise_profile(path: Path, top: int = 8) -> list[str]:
     return out
 
 
+def one_run_in(tree: Path, placement: str, duration_min: float) -> dict:
+    """One networked run (no recorder) of the checkout at `tree`, in a process of its own."""
+    p = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--one", placement, "--duration-min",
+                        str(duration_min)], cwd=tree, env={**os.environ, "PYTHONPATH": str(tree)},
+                       capture_output=True, text=True, timeout=duration_min * 60 / 5 + 300)
+    if p.returncode != 0:
+        raise RuntimeError(f"run in {tree} failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def against(other: Path, repeat: int, duration_min: float, placements: tuple[str, ...] = ("auto", "none")) -> None:
+    """Alternating runs of `other` and this checkout, per placement; medians and the ratio side by side."""
+    trees = {"before": other.resolve(), "after": REPO}
+    steps = int(round(duration_min * 60))
+    print(f"lockstep {duration_min:g}-minute case, {repeat} alternating pairs per placement: before = {trees['before']}, "
+          f"after = {trees['after']}")
+    rows = []
+    labels = {"auto": "loop on one CPU (mcps up's default)", "none": "placement left to the OS"}
+    for p in placements:
+        label = labels[p]
+        got: dict[str, list[float]] = {"before": [], "after": []}
+        for r in range(repeat):
+            for name, tree in (trees.items() if r % 2 == 0 else reversed(trees.items())):
+                got[name].append(one_run_in(tree, p, duration_min)["first_to_last_s"])
+            print(f"  {p} pair {r + 1}: before {got['before'][-1]:.2f} s, after {got['after'][-1]:.2f} s", flush=True)
+        b, a = statistics.median(got["before"]), statistics.median(got["after"])
+        rows.append((label, b, a))
+    print(f"\n{'median of the pairs':40}{'before s':>10}{'after s':>10}{'before x':>10}{'after x':>10}"
+          f"{'us/step b':>11}{'us/step a':>11}{'after/before':>14}")
+    for label, b, a in rows:
+        print(f"{label:40}{b:>10.2f}{a:>10.2f}{steps / b:>10.0f}{steps / a:>10.0f}{b / steps * 1e6:>11.0f}"
+              f"{a / steps * 1e6:>11.0f}{a / b:>14.3f}")
+    print("after/before > 1: the after tree takes longer (slower)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--duration-min", type=float, default=120.0)
     ap.add_argument("--record", action="store_true", help="also run the recorder (CaseSpec(record=True))")
     ap.add_argument("--profile", type=Path, default=None, help="one more networked run under py-spy, output here")
+    ap.add_argument("--against", type=Path, default=None, metavar="TREE",
+                    help="alternate runs with another checkout and print both side by side")
+    ap.add_argument("--placement", choices=("auto", "none", "both"), default="both",
+                    help="with --against: which placements to compare")
+    ap.add_argument("--one", choices=("auto", "none"), default=None, help=argparse.SUPPRESS)  # one run, JSON out
     a = ap.parse_args()
+    if a.one is not None:
+        with tempfile.TemporaryDirectory(prefix="bench-lockstep-") as d:
+            print(json.dumps(networked_once(a.duration_min, False, Path(d), cpus=a.one)))
+        return
+    if a.against is not None:
+        against(a.against, a.repeat, a.duration_min, ("auto", "none") if a.placement == "both" else (a.placement,))
+        return
     tmp = Path(tempfile.mkdtemp(prefix="bench-lockstep-"))
     dur_s = a.duration_min * 60
     print(f"lockstep {a.duration_min:g}-minute case (patient 13, model-based), {a.repeat} runs each; "

@@ -28,8 +28,10 @@ from netns_hosts import NETNS_OK, NETNS_WHY, Hosts, NsProcs
 
 from mcps.app import secure
 from mcps.core import keys
-from mcps.core.messages import Modes, PumpStatus
+from mcps.core.messages import BisMeasurement, Modes, PumpStatus
+from mcps.core.net import DEFAULT_INGRESS_LIMIT_HZ
 from recorder.reading import RecordingError, load
+from recorder.writer import CATCH_ALL_TOPIC, MAX_CHANNELS, split_catch_all
 
 pytestmark = [pytest.mark.security, pytest.mark.netns, pytest.mark.skipif(not NETNS_OK, reason=NETNS_WHY)]
 
@@ -40,6 +42,7 @@ HOSTS = {"pump": 1, "bedside": 2, "ctl": 3, "ctl2": 4, "rec": 5, "attacker": 6}
 CMD_KEY = keys.pump_command(ROOM, "pump1")
 BIS_RANGE = (40.0, 65.0)
 BIG_SEQ = 2**62 - 10**6
+INGRESS_HZ = DEFAULT_INGRESS_LIMIT_HZ  # the router's limit per client and signal (the secured template's too)
 
 
 class Loop:
@@ -56,6 +59,13 @@ class Loop:
         a = Attacker(self.hosts.exec_prefix("attacker"), ROOM, connect, self.tmp / f"{name}.log", config)
         self.attackers.append(a)
         return a
+
+    def fresh(self, name: str) -> Attacker:
+        """A new attacker session on the attacker's host (open mode): the attacks after the flood (i) send
+        from sessions of their own, so what the flood did to the first session's link does not decide
+        whether their messages arrive (before the router limited each client's ingress, the flooding
+        session's later puts arrived a minute late or not at all). The first session still watches."""
+        return self.attacker(name, self.hosts.router_endpoint("attacker"))
 
     def case_t(self) -> float:
         return float(self.att.items("status", max(0, self.att.length("status") - 1))[-1]["t_s"])
@@ -168,6 +178,16 @@ def answers_to(loop: Loop, since: int, who: str, min_seq: int = 0) -> list[dict]
     return [a for a in loop.att.items("answers", since) if a["command_source"] == who and a["command_seq"] >= min_seq]
 
 
+def recorded_keys(mcap: Path) -> set[str]:
+    """Every key in the recording so far, those of the catch-all channels included."""
+    try:
+        rec = load(mcap, partial_ok=True)
+    except (RecordingError, FileNotFoundError):
+        return set()
+    return {split_catch_all(m.data, m.channel_metadata.get("valid") == "true")[0]
+            if m.topic.startswith(CATCH_ALL_TOPIC) else m.topic for m in rec.messages}
+
+
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -261,7 +281,7 @@ def open_loop(tmp_path_factory):
     loop = Loop(hosts, NsProcs(hosts, tmp), tmp, tmp / "case.mcap", tmp / "keys")
     try:
         provision(loop.keys_dir)
-        loop.procs.start("router", "router", "router")
+        loop.procs.start("router", "router", "router", "--ingress-limit-hz", str(INGRESS_HZ))
         start_room(loop, lambda name, host: None)
         loop.att = loop.attacker("attacker", hosts.router_endpoint("attacker"))
         wait_induced(loop)
@@ -276,7 +296,7 @@ class TestOpenNetwork:
         spoof_holder(open_loop, open_loop.att)
 
     def test_d_one_bis_and_one_status_on_a_wildcard_key_stop_nothing(self, open_loop):
-        from mcps.core.messages import BisMeasurement, PumpStatus, encode
+        from mcps.core.messages import encode
         bis = encode(BisMeasurement(**{**bis_fields(1.0, 5.0, 1), "stamp_ns": time.time_ns()}))
         status = encode(PumpStatus(source="pump1", seq=1, stamp_ns=time.time_ns(), t_s=1.0, step=-1, state="infusing",
                                    rate_ml_per_h=1200.0, delivered_mg_per_s=3.3, infused_ml=1.0, infused_mg=10.0,
@@ -337,21 +357,28 @@ class TestOpenNetwork:
         elapsed = open_loop.case_t() - t_case0
         decisions = len(open_loop.states("controller1", n_st)) - len(open_loop.states("controller1", n_end))
         assert sent > 1000 and decisions <= elapsed + 4, (sent, decisions, elapsed)
+        # the router passed this client at most its ingress limit of the flood (recorded: what it routed)
+        def flood_recorded() -> int:
+            try:
+                return sum(d.msg.seq >= 2 * 10**9 for d in load(open_loop.mcap, partial_ok=True).typed(BisMeasurement))
+            except (RecordingError, FileNotFoundError):
+                return 0
+        wait_for(flood_recorded, what="the flood's first samples recorded")
+        time.sleep(1.0)  # the recorder flushes every 0.5 s
+        assert flood_recorded() <= INGRESS_HZ * 2.0 * 1.5 + 5, (flood_recorded(), sent)
         open_loop.assert_loop_goes_on()
 
     def test_k_operator_commands_outside_the_clinical_ranges_are_refused(self, open_loop):
         spoof_operator(open_loop, open_loop.att, ["--mode", "client", "--connect",
                                                   open_loop.hosts.router_endpoint("attacker")])
 
-    @pytest.mark.skip(reason="unfinished in network namespaces: in the whole class's order (after a-k) neither the pump nor "
-                             "controller2 logged any answer to the 200/s signed flood as controller2 (passes after i and k "
-                             "alone; loopback: tests/test_pump_gate.py, tests/test_review_controller.py)")
     def test_l_a_non_holders_valid_commands_do_not_flood_alarms(self, open_loop):
-        att = open_loop.att
+        att, sender = open_loop.att, open_loop.fresh("attacker-l")
         n_al, n_ans = att.length("alarms"), att.length("answers")
-        # 200 a second for 3 s (each one signature-checked by the pump): as fast as the attacker can would
-        # fill the router's queues, which drop the excess (Zenoh's congestion control) before the pump sees it
-        sent = att.call("send", key=CMD_KEY, type="PumpCommand", n=600, period_s=0.005, vary={"seq": 1},
+        # 4 s just under the router's limit for one client (each one signature-checked by the pump): faster,
+        # the router drops the excess before the pump sees it (test i)
+        sent = sender.call("send", key=CMD_KEY, type="PumpCommand", n=int(4 * INGRESS_HZ * 0.8),
+                           period_s=1.0 / (INGRESS_HZ * 0.8), vary={"seq": 1},
                         sign_key=str(open_loop.keys_dir / "controller2.key"),
                         fields=command_fields("controller2", open_loop.case_t(), rate=600.0, seq=1))["sent"]
         refused = wait_for(lambda: len(a := answers_to(open_loop, n_ans, "controller2", 1)) >= sent * 0.5 and a,
@@ -359,43 +386,54 @@ class TestOpenNetwork:
         assert not [a for a in refused if a["accepted"]]
         assert all("lease held by controller1" in a["reason"] for a in refused), {a["reason"] for a in refused}
         pump_alarms = [a for a in att.items("alarms", n_al) if a["source"] == "pump1"]
-        assert sent > 500 and len(pump_alarms) <= 10, (sent, len(pump_alarms))
+        assert sent >= 150 and len(pump_alarms) <= 10, (sent, len(pump_alarms))
         assert any(a["condition"] == "command-without-lease" for a in pump_alarms)
         open_loop.assert_loop_goes_on()
 
     def test_m_junk_commands_do_not_flood_the_pump_log(self, open_loop):
         log = open_loop.tmp / "pump.log"
         size0 = log.stat().st_size
-        open_loop.att.call("put", key=CMD_KEY, hex=b"junk {".hex(), n=20_000)
+        open_loop.fresh("attacker-m").call("put", key=CMD_KEY, hex=b"junk {".hex(), n=20_000)
+        # they reached the pump: it refused them (one line per reason per 10 s)
+        wait_for(lambda: f"refused message on {CMD_KEY}" in log.read_text(errors="replace")[size0:],
+                 what="the pump's refusal of the junk")
         open_loop.assert_loop_goes_on()
         assert log.stat().st_size - size0 < 50_000
 
     def test_n_two_512_mb_messages_do_not_grow_the_pump(self, open_loop):
         pid = open_loop.procs.procs["pump"].pid
         rss0 = rss_mb(pid)
-        open_loop.att.call("put", key=CMD_KEY, size=512 * 2**20, n=2, timeout_s=300)
+        open_loop.fresh("attacker-n").call("put", key=CMD_KEY, size=512 * 2**20, n=2, timeout_s=300)
         open_loop.assert_loop_goes_on()
         assert rss_mb(pid) - rss0 < 100.0, (rss0, rss_mb(pid))
 
     def test_o_70000_distinct_keys_do_not_break_the_recorder(self, open_loop):
-        open_loop.att.call("keys", prefix=f"mcps/{ROOM}/junk", n=70_000, timeout_s=300)
+        open_loop.fresh("attacker-o").call("keys", prefix=f"mcps/{ROOM}/junk", n=70_000, timeout_s=300)
         open_loop.assert_loop_goes_on()
         assert open_loop.procs.procs["recorder"].poll() is None
+        # they reached the recorder beyond its channel budget (the catch-all channel keeps their keys; the
+        # router drops what the recorder's link cannot take), and it records the room's own keys after them
+        wait_for(lambda: sum("/junk/" in k for k in recorded_keys(open_loop.mcap)) > MAX_CHANNELS,
+                 what=f"more than {MAX_CHANNELS} junk keys recorded", timeout_s=60, interval_s=1.0)
 
-    @pytest.mark.skip(reason="unfinished in network namespaces: the attacker's three unsigned states on controller1's key "
-                             "reach the recorder, yet the standby neither imports nor logs them (seen under coverage; "
-                             "loopback: tests/test_signed_messages.py, tests/test_pump_gate.py, tests/test_input_checks.py)")
+        def state_after_junk() -> bool:
+            msgs = load(open_loop.mcap, partial_ok=True).messages
+            last_junk = max(m.log_time for m in msgs if m.topic.startswith(CATCH_ALL_TOPIC))
+            return any(m.topic == keys.patient_state(ROOM, "patient1") and m.log_time > last_junk for m in msgs)
+        wait_for(state_after_junk, what="the patient's state recorded after the junk", timeout_s=30, interval_s=1.0)
+
     def test_c_j_takeover_race_and_poisoned_state(self, open_loop):
         """(j) a poisoned ControllerState on the holder's key while it hangs: unsigned, so the keyed standby
         refuses it as unverified and keeps tracking on its own; then (c) the attacker, waiting on the holder's
         token, commands 1 ms after a kill -9: the standby takes the lease bumplessly and the attacker is refused."""
         loop, att = open_loop, open_loop.att
+        sender = loop.fresh("attacker-cj")
         real = loop.states("controller1")[-1]
         poisoned = dict(real["internal_state"], model_x_ug_per_ml=[0.0, 0.0, 0.0, 0.0])
         holder = loop.procs.procs["controller1"]
         os.killpg(holder.pid, signal.SIGSTOP)
         n0, n_ans = att.length("states"), att.length("answers")
-        att.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=3, period_s=0.2,
+        sender.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=3, period_s=0.2,
                  vary={"seq": 1}, fields={"source": "controller1", "seq": BIG_SEQ, "stamp_ns": 0, "t_s": real["t_s"],
                                           "step": -1, "algorithm": real["algorithm"], "mode": Modes.CLOSED_LOOP,
                                           "target_bis": 50.0, "requested_rate_mg_per_s": 0.0,
@@ -406,14 +444,14 @@ class TestOpenNetwork:
         wait_for(lambda: len(loop.states("controller2", n0)) >= 3, what="the standby stepping after it")
         assert all(s["model_ce_ug_per_ml"] is not None and s["model_ce_ug_per_ml"] > 0.5 * real["model_ce_ug_per_ml"]
                    for s in loop.states("controller2", n0))  # a poisoned model would start from 0
-        att.request("race", watch=keys.alive(ROOM, "controller", "controller1"), key=CMD_KEY, type="PumpCommand",
+        sender.request("race", watch=keys.alive(ROOM, "controller", "controller1"), key=CMD_KEY, type="PumpCommand",
                     fields=command_fields("attacker1", loop.case_t(), rate=1200.0, seq=1), n=50, period_s=0.02,
                     vary={"seq": 1})
-        assert att._read(30.0)["armed"]
+        assert sender._read(30.0)["armed"]
         os.killpg(holder.pid, signal.SIGKILL)
         holder.wait(10)
         loop.dead.add("controller1")
-        race = att._read(60.0)
+        race = sender._read(60.0)
         assert race["first_after_s"] < 0.1 and race["sent"] == 50
         n = att.length("states")
         wait_for(lambda: any(s["mode"] != Modes.STANDBY for s in loop.states("controller2", n)), what="takeover",

@@ -7,6 +7,7 @@ options are the one group of `mcps.app.cli_options`.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import threading
 from typing import Optional
@@ -33,7 +34,14 @@ from mcps.app.cli_options import (
     setup_logging,
     zenoh_options,
 )
-from mcps.core.net import DEFAULT_DT_S, ZenohOptions, install_stop_handlers, open_session
+from mcps.core.net import (
+    DEFAULT_DT_S,
+    DEFAULT_INGRESS_LIMIT_HZ,
+    ZenohOptions,
+    ingress_limits,
+    install_stop_handlers,
+    open_session,
+)
 
 log = logging.getLogger("mcps")
 
@@ -205,7 +213,14 @@ def schemas(check: bool = typer.Option(False, "--check", help="Only check that s
 
 
 @zenoh_options(mode="router")
-def router(verbose: bool = VerboseOpt, *, net: ZenohOptions) -> None:
+def router(verbose: bool = VerboseOpt,
+           ingress_limit_hz: float = typer.Option(
+               0.0, "--ingress-limit-hz",
+               help="Per client and signal (BIS, pump and operator commands, controller and patient states): "
+                    "at most this many puts a second are routed, the rest dropped (Zenoh's ingress "
+                    "downsampling); 0: no limit (lockstep through a router needs none). Wall-clock rooms: "
+                    f"{DEFAULT_INGRESS_LIMIT_HZ:g}."),
+           *, net: ZenohOptions) -> None:
     """Run a Zenoh router (a router-mode Zenoh session) for deployments across hosts; with no --listen and
     no --config it listens on tcp/0.0.0.0:7447.
 
@@ -214,7 +229,10 @@ def router(verbose: bool = VerboseOpt, *, net: ZenohOptions) -> None:
     setup_logging(verbose)
     # the ordinary (batching) transport on a router's links: with the low-latency one, a Python router
     # panicked in Zenoh's routing thread once when a host's link came back after a 12 s cut (netns test)
-    opts = dataclasses.replace(net, low_latency=False,
+    if ingress_limit_hz < 0:
+        fail(f"--ingress-limit-hz must be >= 0, got {ingress_limit_hz:g}")
+    limits = (("downsampling", json.dumps(ingress_limits(ingress_limit_hz))),) if ingress_limit_hz else ()
+    opts = dataclasses.replace(net, low_latency=False, cfg=(*net.cfg, *limits),
                                listen=net.listen or (() if net.config_file else (ROUTER_LISTEN,)))
     s = open_session(opts)
     stop = threading.Event()

@@ -36,7 +36,7 @@ from pathlib import Path
 
 from mcps.core import keys
 from mcps.core.errors import McpsError
-from mcps.core.net import MAX_MESSAGE_BYTES
+from mcps.core.net import DEFAULT_INGRESS_LIMIT_HZ, MAX_MESSAGE_BYTES, ingress_limits
 
 AUTH_MODES = ("mtls", "usrpwd", "mtls+usrpwd")
 
@@ -169,7 +169,7 @@ def _common(mode: str) -> dict:
 
 
 def router_config(identities: list[Identity], auth: str, certs: Path, listen: list[str],
-                  password_file: Path | None) -> dict:
+                  password_file: Path | None, ingress_limit_hz: float = DEFAULT_INGRESS_LIMIT_HZ) -> dict:
     conf = _common("router")
     conf["listen"] = {"endpoints": listen}
     conf["connect"] = {"endpoints": []}
@@ -180,6 +180,8 @@ def router_config(identities: list[Identity], auth: str, certs: Path, listen: li
             raise SecureConfigError("usrpwd needs a password file")
         conf["transport"]["auth"] = {"usrpwd": {"dictionary_file": str(password_file)}}
     conf["access_control"] = acl_for(identities, auth)
+    if ingress_limit_hz:  # a client floods only its own link (mcps.core.net.ingress_limits)
+        conf["downsampling"] = ingress_limits(ingress_limit_hz)
     conf["adminspace"] = {"enabled": False}
     return conf
 
@@ -199,7 +201,8 @@ def client_config(ident: Identity, auth: str, certs: Path, connect: list[str]) -
 
 def render(identities: list[Identity], auth: str = "mtls+usrpwd", certs: Path | str = "certs",
            router_listen: list[str] | None = None, router_connect: list[str] | None = None,
-           password_file: Path | str | None = "passwords.txt") -> dict[str, dict]:
+           password_file: Path | str | None = "passwords.txt",
+           ingress_limit_hz: float = DEFAULT_INGRESS_LIMIT_HZ) -> dict[str, dict]:
     """{file name: config} for the router and every identity, plus the password dictionary as text
     under `passwords.txt` (only with usrpwd). Paths are written as given (relative to the processes'
     working directory, or absolute)."""
@@ -212,7 +215,7 @@ def render(identities: list[Identity], auth: str = "mtls+usrpwd", certs: Path | 
             i = Identity(i.name, i.role, i.dev_id, i.rooms, secrets.token_urlsafe(18), i.extra_puts)
         idents.append(i)
     pw = Path(password_file) if password_file and "usrpwd" in auth else None
-    out: dict = {"router.json5": router_config(idents, auth, certs, listen, pw)}
+    out: dict = {"router.json5": router_config(idents, auth, certs, listen, pw, ingress_limit_hz)}
     for i in idents:
         out[f"{i.name}.json5"] = client_config(i, auth, certs, connect)
     if pw is not None:
@@ -249,6 +252,9 @@ def main(argv: list[str] | None = None) -> int:
                     "(default OUT/passwords.txt)")
     ap.add_argument("--placeholder-passwords", action="store_true", help="write CHANGE-ME-<name> passwords and no "
                     "password file (the templates in deploy/secure)")
+    ap.add_argument("--ingress-limit-hz", type=float, default=DEFAULT_INGRESS_LIMIT_HZ,
+                    help="per client and signal, puts a second the router passes (0: no limit; "
+                         f"default {DEFAULT_INGRESS_LIMIT_HZ:g}, for wall-clock rooms)")
     a = ap.parse_args(argv)
     try:
         idents = [Identity.parse(s) for s in a.identity]
@@ -256,8 +262,10 @@ def main(argv: list[str] | None = None) -> int:
             idents = [Identity(i.name, i.role, i.dev_id, i.rooms, f"CHANGE-ME-{i.name}", i.extra_puts) for i in idents]
         if not idents:
             raise SecureConfigError("give at least one --identity")
+        if a.ingress_limit_hz < 0:
+            raise SecureConfigError(f"--ingress-limit-hz must be >= 0, got {a.ingress_limit_hz:g}")
         rendered = render(idents, a.auth, a.certs, a.router_listen, a.router_connect,
-                          a.password_file or str(Path(a.out) / "passwords.txt"))
+                          a.password_file or str(Path(a.out) / "passwords.txt"), a.ingress_limit_hz)
     except McpsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

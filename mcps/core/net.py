@@ -146,6 +146,24 @@ class ZenohOptions:
         return out
 
 
+# What a router lets each client put into a room per second, per signal (Zenoh's ingress downsampling; a router
+# keeps one limit per client link and rule, so one flooding client does not slow anyone else's traffic):
+# the signals a device, controller or operator sends into the loop. Alarms, configurations and the pump's
+# answers are not limited (a burst of them is legitimate; none of them drives the pump).
+INGRESS_LIMITED = (("monitor", "bis"), ("pump", "command"), ("operator", "command"), ("controller", "state"),
+                   ("patient", "state"))
+DEFAULT_INGRESS_LIMIT_HZ = 50.0  # wall-clock rooms: one sample per second at --speed 1, 10 per second at 10
+
+
+def ingress_limits(hz: float) -> list[dict[str, Any]]:
+    """The `downsampling` section of a router's Zenoh configuration that limits every client to `hz` puts a
+    second on each signal of INGRESS_LIMITED (a put closer than 1/hz to the last one passed is dropped).
+    Not for lockstep through a router, which runs thousands of steps a second."""
+    return [{"id": "mcps-ingress-limit", "flows": ["ingress"], "messages": ["put"],
+             "rules": [{"key_expr": f"{keys.PREFIX}/*/{kind}/*/{signal}", "freq": float(hz)}
+                       for kind, signal in INGRESS_LIMITED]}]
+
+
 def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -> zenoh.Config:
     """The session configuration of `opts` (the embedded loopback defaults unless a config file is given).
 

@@ -150,3 +150,59 @@ def test_a_child_whose_parent_is_already_gone_exits_at_once(tmp_path):
                                                              "os.getppid()")],
                         capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert ok.returncode == 0 and "survived" in ok.stdout, ok.stderr
+
+
+ORPHAN = """
+import signal, sys, time
+sys.path.insert(0, {root!r})
+from mcps.core.procs import watch_parent
+signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a child that cannot act on SIGTERM (the parent-death signal's too)
+print(watch_parent(poll_s=0.05, grace_s=1.0), flush=True)
+time.sleep(600)
+"""
+MIDDLE = """
+import subprocess, sys, time
+sys.path.insert(0, {root!r})
+from mcps.core.procs import popen_guarded
+p = popen_guarded([sys.executable, "-c", {orphan!r}], stdout=open({out!r}, "w"))
+print(p.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_child_that_outlives_its_parents_signal_is_ended_by_its_parent_watch(tmp_path):
+    """The parent-death signal is sent once; a child that ignored it is still ended (mcps.core.procs.watch_parent):
+    SIGTERM to itself, then a hard exit after the grace period."""
+    root = str(Path(__file__).resolve().parents[1])
+    out = str(tmp_path / "orphan.out")
+    mid = subprocess.Popen([sys.executable, "-c", MIDDLE.format(root=root, orphan=ORPHAN.format(root=root), out=out)],
+                           stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        orphan = int(mid.stdout.readline())  # type: ignore[union-attr]
+        wait_for(lambda: Path(out).exists() and Path(out).read_text().strip(), what="the child watching its parent")
+        assert Path(out).read_text().strip() == "True"
+        ident = _identity(orphan)
+        mid.kill()
+        mid.wait(10)
+        assert _running(ident)  # it ignored the parent-death signal...
+        wait_for(lambda: not _running(ident), what="the orphan to end", timeout_s=30)  # ...and not its watch
+    finally:
+        mid.kill()
+        try:
+            os.kill(orphan, signal.SIGKILL)
+        except (ProcessLookupError, UnboundLocalError):
+            pass
+
+
+def test_a_grandchild_with_an_inherited_parent_id_does_not_watch(tmp_path):
+    """MCPS_PARENT_PID naming a live process that is not the parent (inherited, e.g. `mcps keygen` run by a
+    test that a guarded pytest started): no watch, and it is not ended."""
+    probe = f"import sys; sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r}); " \
+            "from mcps.core.procs import watch_parent; print(watch_parent())"
+    env = {**os.environ, "MCPS_PARENT_PID": str(os.getpid())}
+    child = subprocess.run(["bash", "-c", f"{sys.executable} -c {json.dumps(probe)}; true"], env=env,
+                           capture_output=True, text=True, timeout=60, check=True)
+    assert child.stdout.strip() == "False", child.stderr
+    direct = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=60,
+                            check=True)
+    assert direct.stdout.strip() == "True", direct.stderr

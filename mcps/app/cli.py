@@ -15,6 +15,7 @@ from typer.core import TyperGroup
 
 from mcps.app.cli_options import parse_cpus
 from mcps.core.errors import McpsError
+from mcps.core.procs import watch_parent
 
 
 class McpsGroup(TyperGroup):
@@ -45,6 +46,7 @@ def pin_process(cpus: set[int]) -> None:
 def main(cpus: Optional[str] = typer.Option(
         None, "--cpus", help="Run this process (all its threads) on these CPUs only, e.g. 1 or 0-1 (Linux).")) -> None:
     """anesthesia-mcps: closed-loop propofol anaesthesia on Zenoh, recorded to MCAP, viewed in Rerun."""
+    watch_parent()  # started by mcps up or a test: never outlive it (mcps.core.procs)
     if cpus is None:
         return
     try:

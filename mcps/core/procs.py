@@ -10,6 +10,12 @@ start children from a thread that lives as long as the parent (the main thread).
 The race between fork and prctl (the parent dies before the child asked) is closed by comparing
 `getppid()` with the parent's pid taken before the fork: if they differ the parent is already gone
 and the child exits at once.
+
+The signal is sent once. A child that got it at a moment it could not act on it (seen once in some
+twenty runs of a killed test run: a monitor in its start-up outlived its parent) would live on, so
+`popen_guarded` also names the parent in the child's environment (MCPS_PARENT_PID) and every `mcps`
+process watches it (`watch_parent`): once its parent is gone it sends itself SIGTERM, and exits hard
+if that has not ended it within a grace period.
 """
 from __future__ import annotations
 
@@ -19,6 +25,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -26,6 +33,10 @@ from typing import Any
 from mcps.core.errors import McpsError
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+PARENT_ENV = "MCPS_PARENT_PID"  # the pid of the process that started this one with popen_guarded
+PARENT_POLL_S = 0.5
+PARENT_GONE_GRACE_S = 10.0  # after its own SIGTERM, how long an orphan may take to close before it exits hard
+EXIT_PARENT_GONE = 3
 PR_GET_PDEATHSIG = 2
 
 
@@ -89,6 +100,35 @@ def child_preexec(sig: int = signal.SIGTERM) -> Callable[[], None]:
     return preexec
 
 
+def watch_parent(poll_s: float = PARENT_POLL_S, grace_s: float = PARENT_GONE_GRACE_S) -> bool:
+    """In a process started by `popen_guarded`: a daemon thread that, once the parent is gone, sends this
+    process SIGTERM (a clean close) and after `grace_s` exits hard. True if watching.
+
+    Not watching: no MCPS_PARENT_PID, or one that names a live process that is not our parent (inherited
+    by a grandchild started some other way). A named parent that is already gone counts as gone."""
+    raw = os.environ.get(PARENT_ENV, "")
+    if not raw.isdigit():
+        return False
+    parent = int(raw)
+    if os.getppid() != parent:
+        try:
+            os.kill(parent, 0)
+            return False  # alive, but not ours: not ours to watch
+        except ProcessLookupError:
+            pass  # gone already
+        except PermissionError:
+            return False
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(grace_s)
+        os._exit(EXIT_PARENT_GONE)
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    return True
+
+
 def popen_guarded(cmd: list[str], **kw: Any) -> subprocess.Popen:
     """subprocess.Popen in a session of its own (its process group) with the parent-death signal.
 
@@ -102,6 +142,8 @@ def popen_guarded(cmd: list[str], **kw: Any) -> subprocess.Popen:
         if own is not None:
             own()
     kw.setdefault("start_new_session", True)
+    env = kw.get("env")
+    kw["env"] = {**(os.environ if env is None else env), PARENT_ENV: str(os.getpid())}
     return subprocess.Popen(cmd, preexec_fn=preexec, **kw)
 
 

@@ -34,7 +34,7 @@ StampNs = Annotated[int, Meta(ge=0, le=(1 << 63) - 1, description="sender's wall
 Id = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+(?!\n)$", description="identifier")]
 Text = Annotated[str, Meta(max_length=2000)]
 Signed = Annotated[float, Meta(ge=-1000.0, le=1000.0)]
-Signature = Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*$", description=(
+Signature = Annotated[str, Meta(max_length=128, pattern=r"^[A-Za-z0-9+/=]*(?!\n)$", description=(
     "Ed25519 signature (base64) of this message encoded with an empty signature, by the key of its sender "
     "(controller_id of a PumpCommand, else source; mcps.core.signing); empty: unsigned"))]
 

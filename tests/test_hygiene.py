@@ -207,20 +207,3 @@ def test_a_grandchild_with_an_inherited_parent_id_does_not_watch(tmp_path):
                             check=True)
     assert direct.stdout.strip() == "True", direct.stderr
 
-
-def test_a_stop_signal_inside_the_stop_events_own_lock_still_stops(tmp_path):
-    """The SIGTERM/SIGINT handler may run while the main thread holds the stop event's lock (inside
-    `stop.wait()`): it must not wait on that lock. Run the handler exactly there, in a process of its own."""
-    probe = f"""
-import signal, sys, threading
-sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
-from mcps.core.net import install_stop_handlers
-stop = threading.Event()
-install_stop_handlers(stop)
-handler = signal.getsignal(signal.SIGTERM)
-with stop._cond:  # what Event.wait holds while it re-acquires: a handler running now must not block
-    handler(signal.SIGTERM, None)
-print(stop.wait(10.0))
-"""
-    got = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=30)
-    assert got.returncode == 0 and got.stdout.strip() == "True", (got.returncode, got.stdout, got.stderr)

@@ -8,7 +8,6 @@ command line's one option group is `mcps.app.cli_options.zenoh_options`).
 """
 from __future__ import annotations
 
-import _thread
 import collections
 import contextlib
 import gc
@@ -261,14 +260,9 @@ def replies(session: zenoh.Session, key: str, msg_type: type[M], timeout_s: floa
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
-    """SIGINT/SIGTERM set `stop`, so the node closes its session and exits.
-
-    The handler sets it from a new thread: Python runs a handler in the main thread between two bytecodes,
-    possibly while that thread holds `stop`'s own lock (inside `stop.wait()`, re-acquiring it), and
-    `stop.set()` there would wait on that lock for ever (seen: a monitor that a SIGKILLed test run left
-    behind, its main thread blocked in five nested handlers, one per SIGTERM it was sent)."""
+    """SIGINT/SIGTERM set `stop`, so the node closes its session and exits."""
     def handler(signum, frame):  # noqa: ARG001
-        _thread.start_new_thread(stop.set, ())
+        stop.set()
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
 

@@ -207,3 +207,50 @@ def test_a_grandchild_with_an_inherited_parent_id_does_not_watch(tmp_path):
                             check=True)
     assert direct.stdout.strip() == "True", direct.stderr
 
+
+
+# -- a stop signal never deadlocks the process it stops ----------------------------------------------
+def test_a_stop_handler_that_interrupts_a_wait_holding_its_lock_still_stops():
+    """Python runs a signal handler in the main thread between two bytecodes, also while that thread
+    holds a threading.Event's lock inside wait(); a handler setting such an Event waited for ever (a
+    monitor left behind by a killed run, five handlers deep). The stop event's set takes no lock."""
+    import threading
+
+    from mcps.core.net import StopEvent, install_stop_handlers
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        stop = StopEvent()
+        install_stop_handlers(stop)
+        handler = signal.getsignal(signal.SIGTERM)
+        assert callable(handler)
+        waiter = threading.Thread(target=stop.wait, args=(60.0,))
+        waiter.start()
+        with stop._cond:  # the lock threading.Event.wait holds on its way in and out
+            caller = threading.Thread(target=handler, args=(signal.SIGTERM, None))
+            caller.start()
+            caller.join(5.0)
+            assert not caller.is_alive(), "the handler blocked on the event's lock"
+        waiter.join(5.0)
+        assert not waiter.is_alive() and stop.is_set() and stop.wait(0.0)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def test_a_real_sigterm_ends_a_process_waiting_on_its_stop_event(tmp_path):
+    code = ("import os, signal, sys\n"
+            "from mcps.core.net import StopEvent, install_stop_handlers\n"
+            "stop = StopEvent(); install_stop_handlers(stop)\n"
+            "print('ready', flush=True)\n"
+            "n = 0\n"
+            "while not stop.wait(0.001): n += 1\n"
+            "print('stopped', flush=True)\n")
+    p = popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+        for _ in range(50):  # a burst: later signals arrive while earlier handlers and waits are under way
+            p.send_signal(signal.SIGTERM)
+        assert p.wait(20) == 0
+        assert p.stdout.read().strip() == "stopped"
+    finally:
+        stop_groups([p])

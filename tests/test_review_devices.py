@@ -186,6 +186,8 @@ def test_the_patient_steps_only_on_its_own_pumps_status(procs, hub):
 def test_the_patient_keeps_no_status_beyond_its_window(hub):
     port, session = hub
     with PatientNode(PatientNodeConfig(patient_by_id(13), room=ROOM, clock="sim", net=_net(port))) as patient:
+        # its token follows its subscriptions on the same link: once the hub sees it, nothing put is lost
+        wait_alive(session, keys.alive(ROOM, "patient", patient.cfg.dev_id))
         seq = itertools.count()
         far = [DELIVERED_WINDOW_STEPS, 2**40, 10**6]
         for step in far:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import threading
 from typing import Optional
 
 import typer
@@ -37,6 +36,7 @@ from mcps.app.cli_options import (
 from mcps.core.net import (
     DEFAULT_DT_S,
     DEFAULT_INGRESS_LIMIT_HZ,
+    StopEvent,
     ZenohOptions,
     ingress_limits,
     install_stop_handlers,
@@ -235,7 +235,7 @@ def router(verbose: bool = VerboseOpt,
     opts = dataclasses.replace(net, low_latency=False, cfg=(*net.cfg, *limits),
                                listen=net.listen or (() if net.config_file else (ROUTER_LISTEN,)))
     s = open_session(opts)
-    stop = threading.Event()
+    stop = StopEvent()
     install_stop_handlers(stop)
     log.warning("router %s up", s.info.zid())
     try:

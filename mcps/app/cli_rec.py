@@ -95,9 +95,8 @@ def replay(
     *, net: ZenohOptions,
 ) -> None:
     """Republish a recording on Zenoh with its original timing."""
-    import threading
 
-    from mcps.core.net import install_stop_handlers
+    from mcps.core.net import StopEvent, install_stop_handlers
     from recorder.reading import load
     from recorder.replay import ReplayOptions
     from recorder.replay import replay as do_replay
@@ -109,7 +108,7 @@ def replay(
     rec = load(file)
     if not rec.complete:
         typer.echo(f"partial recording: {rec.problem}; replaying what came before it", err=True)
-    stop = threading.Event()
+    stop = StopEvent()
     install_stop_handlers(stop)
     n = do_replay(rec, ReplayOptions(speed=speed, start_s=start, end_s=end, key_filter=key, room=room, loop=loop,
                                      announce=announce), net, stop=stop)

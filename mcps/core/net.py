@@ -13,10 +13,13 @@ import contextlib
 import gc
 import json
 import logging
+import os
 import re
+import select
 import signal
 import threading
 import time
+import weakref
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -259,7 +262,45 @@ def replies(session: zenoh.Session, key: str, msg_type: type[M], timeout_s: floa
                 _refused_replies(f"reply to {key}", logging.WARNING, "%s", e)
 
 
-def install_stop_handlers(stop: threading.Event) -> None:
+class StopEvent(threading.Event):
+    """A stop flag that a signal handler may set: `set` takes no lock. Python runs a handler in the main
+    thread between any two bytecodes, also while that thread holds a threading.Event's own lock inside
+    `wait()`; a handler setting such an Event then waits for that lock for ever. Here the flag is a plain
+    attribute and waiters sleep in `select` on a pipe that `set` writes one byte to (never read, so every
+    waiter, in any thread, wakes). Once set it stays set."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._stopped = False
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
+        weakref.finalize(self, _close_fds, self._r, self._w)
+
+    def set(self) -> None:
+        if not self._stopped:
+            self._stopped = True
+            with contextlib.suppress(OSError):
+                os.write(self._w, b"\0")
+
+    def is_set(self) -> bool:
+        return self._stopped
+
+    def wait(self, timeout: float | None = None) -> bool:
+        if not self._stopped:
+            select.select([self._r], [], [], timeout)  # restarted after a handler that returns (PEP 475)
+        return self._stopped
+
+    def clear(self) -> None:
+        raise NetError("a stop event stays set")
+
+
+def _close_fds(*fds: int) -> None:
+    for fd in fds:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+
+
+def install_stop_handlers(stop: StopEvent) -> None:
     """SIGINT/SIGTERM set `stop`, so the node closes its session and exits."""
     def handler(signum, frame):  # noqa: ARG001
         stop.set()
@@ -307,7 +348,7 @@ class Node:
         self.lock = threading.RLock()
         self._detail: dict[str, str] = {}
         self.set_detail(detail or {})
-        self.stop = threading.Event()
+        self.stop = StopEvent()
         self.session = open_session(self.net)
         self._seq: dict[str, int] = {}
         self._pubs: dict[str, zenoh.Publisher] = {}

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -24,7 +23,7 @@ import zenoh
 
 from mcps.core import keys
 from mcps.core.messages import MESSAGE_TYPES, Message, MessageError, PatientState, decode
-from mcps.core.net import ZenohOptions, install_stop_handlers, open_session
+from mcps.core.net import StopEvent, ZenohOptions, install_stop_handlers, open_session
 from recorder.view.columns import (
     Batch,
     CaseClock,
@@ -114,7 +113,7 @@ class LiveView:
         keys.room_all(cfg.room)  # validates the room
         self.cfg = cfg
         self.q: queue.SimpleQueue[Item] = queue.SimpleQueue()
-        self.stop = threading.Event()
+        self.stop = StopEvent()
         self.rows = LiveRows(several_rooms=cfg.room == "*", origin_ns=time.time_ns())
         self._styles: set[str] = set()
         self.stream = rr.RecordingStream(APP_ID, recording_id=f"live-{cfg.room}-{time.strftime('%Y%m%d-%H%M%S')}")

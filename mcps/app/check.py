@@ -1,0 +1,609 @@
+"""`mcps check device` and `mcps check pump`: the conformance kit a device's maker runs against a live room.
+
+`check device --room R --kind K --id X` watches one device as the controller would meet it: its liveliness
+token, its DeviceInfo (decoded with the project's decoder; identity, schema versions and the controller's
+compatibility rules of `controller.discovery`), then a sample of the messages it publishes, each decoded
+with `mcps.core.messages.decode` and held to the protocol's rules: the sender's own id as `source`; `seq`
+per key increasing by exactly 1 (from 0 when the kit saw the first one), never repeated; `stamp_ns` in
+nanoseconds since the Unix epoch and near the kit's own clock; `t_s` never going back; `step` -1 on every
+wall-clock message, and on the sim clock counting from 0 and never going back.
+
+`check pump --room R --id P` acts as a controller (liveliness tokens of its own ids) and drives a wall-clock
+pump through the command gate's cases, one command each, reading the PumpAnswer to each: a valid rate
+command accepted; another controller refused while the kit holds the lease; a repeated, an older and a
+too-far sequence number refused; stale, future and millisecond stamps refused; a rate and a bolus above the
+DeviceInfo's limits refused (the gate never clips); undecodable commands answered with the decoder's
+reason; a `source` that is not the `controller_id` refused; a controller without a token refused; finally a
+`stop` and a `release`, leaving the pump stopped and free. It drives only a pump no controller holds.
+
+Both print a table, one row per check with its reason, and exit 1 when any check fails (2 on a usage or
+configuration error, as every command).
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import typer
+import zenoh
+
+from controller.discovery import Incompatible, LoopNeeds, check_compatible
+from mcps.app.cli_options import RoomOpt, fail, zenoh_options
+from mcps.core import keys
+from mcps.core.messages import (
+    MESSAGE_TYPES,
+    DeviceInfo,
+    Message,
+    MessageError,
+    PumpAnswer,
+    PumpStatus,
+    decode,
+    schema_versions,
+)
+from mcps.core.net import DEFAULT_DT_S, ZenohOptions, open_session
+
+Status = Literal["pass", "fail", "warn"]
+
+# What each kind of device publishes on its own key space (the kit samples these; `fault`, `command` and the
+# pump's `command` are others' inputs), and the signal the sample size counts.
+PUBLISHES: dict[str, tuple[str, ...]] = {
+    "patient": ("state", "alarm"),
+    "monitor": ("bis", "alarm"),
+    "pump": ("status", "answer", "alarm"),
+    "controller": ("state", "alarm", "config"),
+    "recorder": ("event", "alarm"),
+}
+PRIMARY = {"patient": "state", "monitor": "bis", "pump": "status", "controller": "state", "recorder": "event"}
+DATA_SIGNALS = {"state", "bis", "status", "answer"}  # messages with the t_s/step rules (alarms may re-publish
+# an acknowledgement at t_s 0; DeviceInfo has no case time)
+STAMP_EPOCH_MIN_NS = 10**18  # 2001-09-09 in ns since the epoch: an earlier stamp is in another unit
+_TYPES: dict[str, type[Message]] = {t.__name__: t for t in MESSAGE_TYPES}
+
+
+# -- the table ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Row:
+    check: str
+    status: Status
+    reason: str = ""
+
+
+@dataclass
+class Table:
+    """The kit's result: one row per check, in the order run."""
+
+    title: str
+    rows: list[Row] = field(default_factory=list)
+
+    def add(self, check: str, ok: bool, reason: str = "", *, warn_only: bool = False) -> bool:
+        self.rows.append(Row(check, "pass" if ok else ("warn" if warn_only else "fail"), reason))
+        return ok
+
+    def extend(self, rows: Iterable[Row]) -> None:
+        self.rows.extend(rows)
+
+    @property
+    def failed(self) -> list[Row]:
+        return [r for r in self.rows if r.status == "fail"]
+
+    def render(self) -> str:
+        w = max([len(r.check) for r in self.rows] + [5])
+        lines = [self.title, f"{'check':<{w}}  result  reason", f"{'-' * w}  ------  ------"]
+        lines += [f"{r.check:<{w}}  {r.status.upper():<6}  {r.reason}".rstrip() for r in self.rows]
+        n = len(self.failed)
+        lines.append(f"{len(self.rows)} checks, {n} failed" if n else f"{len(self.rows)} checks, all passed")
+        return "\n".join(lines)
+
+
+# -- pure checks --------------------------------------------------------------------------------
+def stamp_unit(stamp_ns: int) -> str:
+    """What unit a stamp that is not ns since the epoch is probably in."""
+    for unit, scale in (("seconds", 10**9), ("milliseconds", 10**6), ("microseconds", 10**3)):
+        if abs(stamp_ns * scale - time.time_ns()) < 10**9 * 86400 * 365 * 30:
+            return unit
+    return "an unknown unit"
+
+
+def check_stamp(stamp_ns: int, received_ns: int, tolerance_s: float) -> str:
+    """'' when `stamp_ns` is ns since the Unix epoch within `tolerance_s` of when it arrived, else why not."""
+    if stamp_ns < STAMP_EPOCH_MIN_NS:
+        return f"stamp_ns {stamp_ns} is not nanoseconds since the Unix epoch (before 2001-09-09: {stamp_unit(stamp_ns)}?)"
+    off_s = (stamp_ns - received_ns) / 1e9
+    if abs(off_s) > tolerance_s:
+        return f"stamp_ns {stamp_ns} is {off_s:+.3f} s from the kit's clock at arrival (tolerance {tolerance_s:g} s)"
+    return ""
+
+
+def check_info(info: DeviceInfo, room: str, kind: str, dev: str, needs: LoopNeeds) -> list[Row]:
+    """The DeviceInfo rules a controller applies before it binds a device (identity, schema versions,
+    `controller.discovery.check_compatible`)."""
+    t = Table("")
+    who = []
+    for name, got, want in (("kind", info.kind, kind), ("source", info.source, dev), ("room", info.room, room)):
+        if got != want:
+            who.append(f"{name} {got!r} on the key of {kind} {dev} in room {room}")
+    t.add("info identity", not who, "; ".join(who) or f"{info.kind} {info.source} in room {info.room}")
+    ours = schema_versions()
+    problems = []
+    if not info.schema_versions:
+        problems.append("schema_versions is empty: name every message type it speaks with its version")
+    unknown = sorted(set(info.schema_versions) - set(ours))
+    if unknown:
+        problems.append(f"unknown message types {', '.join(unknown)} (known: {', '.join(sorted(ours))})")
+    differ = [f"{n} v{v} (the kit speaks v{ours[n]})" for n, v in sorted(info.schema_versions.items())
+              if n in ours and ours[n] != v]
+    if differ:
+        problems.append("other versions: " + ", ".join(differ))
+    own = {keys.message_type_name(f"{keys.PREFIX}/{room}/{kind}/{dev}/{s}") for s in PUBLISHES.get(kind, ())}
+    missing = sorted(n for n in own if n is not None and n not in info.schema_versions)
+    if info.schema_versions and missing:
+        problems.append(f"does not list what it publishes: {', '.join(missing)}")
+    t.add("info schema versions", not problems, "; ".join(problems) or
+          ", ".join(f"{n}/{v}" for n, v in sorted(info.schema_versions.items())))
+    try:
+        check_compatible(info, needs)
+        t.add("controller compatibility", True, f"clock {info.clock}, sample time {info.dt_s:g} s" +
+              (f", {info.drug} {info.concentration_mg_per_ml:g} mg/mL, max {info.max_rate_ml_per_h:g} mL/h"
+               if info.kind == "pump" else ""))
+    except Incompatible as e:
+        t.add("controller compatibility", False, e.reason)
+    if kind == "monitor":
+        patient = info.detail.get("patient", "")
+        t.add("monitor announces its patient", bool(patient), f"detail patient={patient}" if patient else
+              "no detail 'patient': a controller binds it only when told --monitor", warn_only=True)
+    return t.rows
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One message as it arrived: its key, bytes and the kit's wall clock at arrival (ns)."""
+
+    key: str
+    payload: bytes
+    received_ns: int
+
+
+def _first(problems: list[str]) -> str:
+    return problems[0] + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else "")
+
+
+def check_messages(samples: list[Sample], dev: str, clock: str, tolerance_s: float) -> list[Row]:
+    """The per-message rules over a sample of a device's messages, in arrival order."""
+    t = Table("")
+    decoded: list[tuple[Sample, Message]] = []
+    bad: list[str] = []
+    for s in samples:
+        name = keys.message_type_name(s.key)
+        if name is None:
+            bad.append(f"{s.key}: no message type travels on this key")
+            continue
+        try:
+            decoded.append((s, decode(s.payload, _TYPES[name], s.key)))
+        except MessageError as e:
+            bad.append(str(e))
+    t.add("messages decode", not bad, _first(bad) if bad else f"{len(decoded)} of {len(samples)} decoded")
+    foreign = [f"{m.source!r} on {s.key}" for s, m in decoded if m.source != dev]
+    t.add("source is the device id", not foreign, _first(foreign) if foreign else f"every message from {dev}")
+    seq_problems: list[str] = []
+    last: dict[str, int] = {}
+    starts: list[str] = []
+    for s, m in decoded:
+        prev = last.get(s.key)
+        if prev is None:
+            starts.append(f"{keys.parse(s.key)[3]} from {m.seq}")
+        elif m.seq == prev:
+            seq_problems.append(f"seq {m.seq} repeated on {s.key}")
+        elif m.seq < prev:
+            seq_problems.append(f"seq went back from {prev} to {m.seq} on {s.key}")
+        elif m.seq != prev + 1:
+            seq_problems.append(f"seq jumped from {prev} to {m.seq} on {s.key} (+1 per message)")
+        last[s.key] = m.seq if prev is None else max(prev, m.seq)
+    t.add("sequence", not seq_problems, _first(seq_problems) if seq_problems else
+          "+1 per message per key (" + ", ".join(starts) + ")")
+    stamps = [f"{why} on {s.key}" for s, m in decoded if (why := check_stamp(m.stamp_ns, s.received_ns, tolerance_s))]
+    t.add("stamp", not stamps, _first(stamps) if stamps else "ns since the Unix epoch, near the kit's clock")
+    times: list[str] = []
+    last_t: dict[str, tuple[float, int]] = {}
+    for s, m in decoded:
+        t_raw = getattr(m, "t_s", None)
+        if keys.parse(s.key)[3] not in DATA_SIGNALS or t_raw is None:
+            continue
+        t_s, step = float(t_raw), int(getattr(m, "step", -1))
+        if clock == "wall" and step != -1:
+            times.append(f"step {step} on {s.key}: a wall-clock message carries step -1")
+        elif clock == "sim" and step < 0:
+            times.append(f"step {step} on {s.key}: a sim-clock message carries its step (from 0)")
+        prev_t = last_t.get(s.key)
+        if prev_t is not None:
+            if t_s < prev_t[0]:
+                times.append(f"t_s went back from {prev_t[0]:g} to {t_s:g} on {s.key}")
+            if clock == "sim" and step < prev_t[1]:
+                times.append(f"step went back from {prev_t[1]} to {step} on {s.key}")
+        last_t[s.key] = (t_s, step)
+    t.add("t_s and step", not times, _first(times) if times else
+          ("t_s never back, step -1" if clock == "wall" else "t_s and step never back"))
+    return t.rows
+
+
+# -- the network side ---------------------------------------------------------------------------
+class Collector:
+    """Every sample on a key expression, as it arrives (bytes kept: the kit decodes them itself)."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str) -> None:
+        self.items: list[Sample] = []
+        self._cv = threading.Condition()
+        self._sub = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        s = Sample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        with self._cv:
+            self.items.append(s)
+            self._cv.notify_all()
+
+    def wait(self, pred: Callable[[Sample], bool], timeout_s: float, count: int = 1, since: int = 0) -> list[Sample]:
+        """Samples from index `since` matching `pred` once `count` have come or the time is up."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while True:
+                hits = [s for s in self.items[since:] if pred(s)]
+                left = deadline - time.monotonic()
+                if len(hits) >= count or left <= 0:
+                    return hits
+                self._cv.wait(left)
+
+    def __len__(self) -> int:
+        with self._cv:
+            return len(self.items)
+
+    def snapshot(self) -> list[Sample]:
+        with self._cv:
+            return list(self.items)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def wait_token(session: zenoh.Session, key: str, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=min(1.0, timeout_s))):
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+
+
+def _token_row(table: Table, session: zenoh.Session, token: str, timeout_s: float) -> bool:
+    seen = wait_token(session, token, timeout_s)
+    return table.add("liveliness token", seen, token if seen else f"no token on {token} within {timeout_s:g} s")
+
+
+def fetch_info(session: zenoh.Session, table: Table, room: str, kind: str, dev: str,
+               timeout_s: float) -> DeviceInfo | None:
+    """Query the device's info queryable: rows for the reply and its decoding; the info, or None."""
+    key = keys.info(room, kind, dev)
+    payload: bytes | None = None
+    received_ns = 0
+    for r in session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is not None and payload is None:
+            payload, received_ns = r.ok.payload.to_bytes(), time.time_ns()
+    if not table.add("info queryable", payload is not None, f"reply on {key}" if payload is not None else
+                     f"no reply on {key} within {timeout_s:g} s"):
+        return None
+    assert payload is not None
+    try:
+        info = decode(payload, DeviceInfo, key)
+    except MessageError as e:
+        table.add("info decodes", False, e.reason)
+        return None
+    assert isinstance(info, DeviceInfo)
+    table.add("info decodes", True, str(json.loads(payload).get("schema", "")))
+    why = check_stamp(info.stamp_ns, received_ns, 5.0)
+    table.add("info stamp", not why, why or "ns since the Unix epoch, near the kit's clock")
+    return info
+
+
+@dataclass(frozen=True, kw_only=True)
+class DeviceCheck:
+    room: str
+    kind: str
+    dev: str
+    clock: str | None = None  # the clock the controller would run (None: the device's own)
+    dt_s: float = DEFAULT_DT_S
+    samples: int = 5
+    timeout_s: float = 20.0
+    stamp_tolerance_s: float = 2.0
+
+
+def check_device(cfg: DeviceCheck, net: ZenohOptions) -> Table:
+    table = Table(f"mcps check device: {cfg.kind} {cfg.dev} in room {cfg.room}")
+    session = open_session(net)
+    try:
+        key_expr = f"{keys.PREFIX}/{cfg.room}/{cfg.kind}/{cfg.dev}/*"
+        keys.alive(cfg.room, cfg.kind, cfg.dev)  # checks room, kind and id
+        inbox = Collector(session, key_expr)
+        token = keys.alive(cfg.room, cfg.kind, cfg.dev)
+        if not _token_row(table, session, token, cfg.timeout_s):
+            return table
+        info = fetch_info(session, table, cfg.room, cfg.kind, cfg.dev, min(cfg.timeout_s, 5.0))
+        clock = cfg.clock or (info.clock if info is not None else "wall")
+        if info is not None:
+            table.extend(check_info(info, cfg.room, cfg.kind, cfg.dev, LoopNeeds(clock=clock, dt_s=cfg.dt_s)))
+        primary = PRIMARY.get(cfg.kind, "state")
+        signals = PUBLISHES.get(cfg.kind, ())
+        got = inbox.wait(lambda s: s.key.rsplit("/", 1)[1] == primary, cfg.timeout_s, cfg.samples)
+        table.add("sample", len(got) >= cfg.samples, f"{len(got)} {primary} messages"
+                  + ("" if len(got) >= cfg.samples else f" within {cfg.timeout_s:g} s, {cfg.samples} wanted"))
+        inbox.close()
+        mine = [s for s in inbox.snapshot() if s.key.rsplit("/", 1)[1] in signals]
+        if mine:
+            table.extend(check_messages(mine, cfg.dev, clock, cfg.stamp_tolerance_s))
+        return table
+    finally:
+        session.close()
+
+
+# -- check pump ---------------------------------------------------------------------------------
+@dataclass(frozen=True, kw_only=True)
+class PumpCheck:
+    room: str
+    pump: str
+    kit_id: str = "conformance-kit"
+    timeout_s: float = 20.0
+    answer_timeout_s: float = 5.0
+
+
+class PumpDriver:
+    """The kit as a controller of one pump: its commands and the answers to them."""
+
+    def __init__(self, session: zenoh.Session, cfg: PumpCheck) -> None:
+        self.session, self.cfg = session, cfg
+        self.key = keys.pump_command(cfg.room, cfg.pump)
+        self.answers = Collector(session, keys.pump_answer(cfg.room, cfg.pump))
+        self.status = Collector(session, keys.pump_status(cfg.room, cfg.pump))
+        self.seq: dict[str, int] = {}
+
+    def next_seq(self, controller: str) -> int:
+        n = self.seq.get(controller, 0)
+        self.seq[controller] = n + 1
+        return n
+
+    def command(self, controller: str, action: str = "rate", *, seq: int | None = None, **over: Any) -> dict:
+        """A command's fields as JSON would carry them (a fresh valid command unless `over` says otherwise)."""
+        fields: dict[str, Any] = dict(schema="mcps.PumpCommand/1", source=controller,
+                                      seq=self.next_seq(controller) if seq is None else seq,
+                                      stamp_ns=time.time_ns(), controller_id=controller, t_s=0.0, step=-1,
+                                      action=action)
+        fields.update(over)
+        return fields
+
+    def send(self, fields: dict, raw: bytes | None = None) -> PumpAnswer | str:
+        """Put a command; the decoded answer naming it, or why there is none."""
+        n = len(self.answers)
+        payload = raw if raw is not None else json.dumps(fields).encode()
+        self.session.put(self.key, payload)
+        cid, seq = fields["controller_id"], fields["seq"]
+
+        def names_it(s: Sample) -> bool:
+            try:
+                d = json.loads(s.payload)
+            except ValueError:
+                return False
+            return isinstance(d, dict) and d.get("command_source") == cid and d.get("command_seq") == seq
+        got = self.answers.wait(names_it, self.cfg.answer_timeout_s, since=n)
+        if not got:
+            return f"no PumpAnswer to command {seq} of {cid} within {self.cfg.answer_timeout_s:g} s (a silent refusal)"
+        try:
+            a = decode(got[0].payload, PumpAnswer, got[0].key)
+        except MessageError as e:
+            return f"its answer does not decode: {e.reason}"
+        assert isinstance(a, PumpAnswer)
+        return a
+
+    def close(self) -> None:
+        self.answers.close()
+        self.status.close()
+
+
+def _verdict(answer: PumpAnswer | str, accepted: bool, reason_has: str = "",
+             applied: float | None = None) -> tuple[bool, str]:
+    if isinstance(answer, str):
+        return False, answer
+    said = f"{'accepted' if answer.accepted else 'refused'}: {answer.reason}" if answer.reason else \
+        ("accepted" if answer.accepted else "refused without a reason")
+    said += f" (applied {answer.applied_rate_ml_per_h:g} mL/h)"
+    if answer.accepted != accepted:
+        return False, f"{said}; expected {'acceptance' if accepted else 'a refusal'}"
+    if reason_has and reason_has not in answer.reason:
+        return False, f"{said}; expected a reason with {reason_has!r}"
+    if not accepted and not answer.reason:
+        return False, f"{said}; a refusal names its reason"
+    if applied is not None and abs(answer.applied_rate_ml_per_h - applied) > 1e-9:
+        return False, f"{said}; expected the applied rate {applied:g} mL/h"
+    return True, said
+
+
+def check_pump(cfg: PumpCheck, net: ZenohOptions) -> Table:
+    table = Table(f"mcps check pump: pump {cfg.pump} in room {cfg.room}, as controller {cfg.kit_id}")
+    a, b, c = cfg.kit_id, f"{cfg.kit_id}-other", f"{cfg.kit_id}-tokenless"
+    for who in (a, b, c):
+        keys.alive(cfg.room, "controller", who)  # valid ids
+    session = open_session(net)
+    tokens: list[Any] = []
+    driver: PumpDriver | None = None
+    try:
+        token = keys.alive(cfg.room, "pump", cfg.pump)
+        if not _token_row(table, session, token, cfg.timeout_s):
+            return table
+        info = fetch_info(session, table, cfg.room, "pump", cfg.pump, 5.0)
+        if info is None:
+            return table
+        table.extend(check_info(info, cfg.room, "pump", cfg.pump, LoopNeeds(clock=info.clock, dt_s=info.dt_s,
+                                                                           drug=info.drug)))
+        if not table.add("wall clock", info.clock == "wall", f"clock {info.clock}" + (
+                "" if info.clock == "wall" else ": check pump drives wall-clock pumps (lockstep commands name "
+                "the pump's step)")):
+            return table
+        driver = PumpDriver(session, cfg)
+        got = driver.status.wait(lambda s: True, cfg.timeout_s)
+        status = decode(got[0].payload, PumpStatus, got[0].key) if got else None
+        if not table.add("pump free", status is not None and isinstance(status, PumpStatus)
+                         and status.lease_holder in ("", a), "no status within the time" if status is None else
+                         f"lease held by {status.lease_holder}: the kit drives only a pump no controller holds"
+                         if isinstance(status, PumpStatus) and status.lease_holder not in ("", a) else "no lease holder"):
+            return table
+        for who in (a, b):
+            tokens.append(session.liveliness().declare_token(keys.alive(cfg.room, "controller", who)))
+        _drive(driver, table, info, a, b, c)
+        return table
+    finally:
+        if driver is not None:
+            driver.close()
+        for t in tokens:
+            t.undeclare()
+        session.close()
+
+
+def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str) -> None:
+    """The gate's cases in order; every one a row."""
+    rate = min(1.0, info.max_rate_ml_per_h)
+    # the pump may see a command before the kit's token: retry a token refusal for a while
+    deadline = time.monotonic() + 5.0
+    while True:
+        first = d.send(d.command(a, rate_ml_per_h=rate))
+        if isinstance(first, PumpAnswer) and not first.accepted and "liveliness token" in first.reason \
+                and time.monotonic() < deadline:
+            time.sleep(0.1)
+            continue
+        break
+    ok = table.add("valid rate command accepted", *_verdict(first, True, applied=rate))
+    if not ok:
+        return
+    last_ok = d.seq[a] - 1
+
+    def renew() -> None:  # keep the lease fresh before a case that needs it held
+        nonlocal last_ok
+        ans = d.send(d.command(a, rate_ml_per_h=rate))
+        if isinstance(ans, PumpAnswer) and ans.accepted:
+            last_ok = d.seq[a] - 1
+
+    renew()
+    table.add("lease: another controller refused", *_verdict(d.send(d.command(b, rate_ml_per_h=rate)), False,
+                                                             "lease", applied=rate))
+    renew()
+    table.add("sequence: repeated refused", *_verdict(d.send(d.command(a, seq=last_ok, rate_ml_per_h=rate)), False,
+                                                      "sequence", applied=rate))
+    table.add("sequence: older refused", *_verdict(d.send(d.command(a, seq=max(last_ok - 1, 0), rate_ml_per_h=rate)),
+                                                   False, "sequence", applied=rate))
+    table.add("sequence: jump refused", *_verdict(d.send(d.command(a, seq=last_ok + 5000, rate_ml_per_h=rate)),
+                                                  False, "sequence", applied=rate))
+    renew()
+    now = time.time_ns()
+    table.add("staleness: old stamp refused", *_verdict(d.send(d.command(a, stamp_ns=now - 60 * 10**9,
+                                                                         rate_ml_per_h=rate)), False, "stale",
+                                                        applied=rate))
+    table.add("staleness: future stamp refused", *_verdict(d.send(d.command(a, stamp_ns=now + 60 * 10**9,
+                                                                            rate_ml_per_h=rate)), False, "future",
+                                                           applied=rate))
+    table.add("staleness: millisecond stamp refused", *_verdict(
+        d.send(d.command(a, stamp_ns=now // 10**6, rate_ml_per_h=rate)), False, "not nanoseconds", applied=rate))
+    renew()
+    over = info.max_rate_ml_per_h + 100.0
+    table.add("limits: rate above the maximum refused", *_verdict(d.send(d.command(a, rate_ml_per_h=over)), False,
+                                                                  "exceeds", applied=rate))
+    table.add("limits: bolus above the maximum refused", *_verdict(
+        d.send(d.command(a, "bolus", bolus_ml=info.max_bolus_ml + 1.0)), False, "exceeds", applied=rate))
+    renew()
+    for case, over_fields in (("negative rate", {"rate_ml_per_h": -5.0}),
+                              ("stamp as a float", {"stamp_ns": float(time.time_ns())}),
+                              ("unknown field", {"dose_mg": 1.0}),
+                              ("unknown schema version", {"schema": "mcps.PumpCommand/99"})):
+        fields = d.command(a, **({"rate_ml_per_h": rate} | over_fields))
+        table.add(f"decode error answered: {case}", *_verdict(d.send(fields), False, "undecodable command",
+                                                              applied=rate))
+    renew()
+    table.add("source must be the controller_id", *_verdict(
+        d.send(d.command(a, source=b, rate_ml_per_h=rate)), False, "is not the command's controller_id",
+        applied=rate))
+    stop = d.send(d.command(a, "stop"))
+    table.add("stop accepted", *_verdict(stop, True, applied=0.0))
+    release = d.send(d.command(a, "release"))
+    table.add("release accepted", *_verdict(release, True, applied=0.0))
+    # with the lease free, a controller without a token asks for nothing but a stop: refused for its token
+    tokenless = d.send(d.command(c, "stop"))
+    table.add("controller without a token refused", *_verdict(tokenless, False, "liveliness token", applied=0.0))
+    if isinstance(tokenless, PumpAnswer) and tokenless.accepted:
+        d.send(d.command(c, "release"))  # it took the lease: hand it back
+    n = len(d.status)
+    left = d.status.wait(lambda s: _stopped_and_free(s), 10.0, since=n)
+    table.add("left stopped and free", bool(left), "status: rate 0 mL/h, no lease holder" if left else
+              "no status with rate 0 and no lease holder within 10 s")
+    answers = [s for s in d.answers.snapshot()]
+    table.extend(Row(f"answers: {r.check}", r.status, r.reason)
+                 for r in check_messages(answers, d.cfg.pump, "wall", 2.0))
+
+
+def _stopped_and_free(s: Sample) -> bool:
+    try:
+        st = decode(s.payload, PumpStatus, s.key)
+    except MessageError:
+        return False
+    return isinstance(st, PumpStatus) and st.rate_ml_per_h == 0.0 and st.lease_holder == ""
+
+
+# -- the command line ---------------------------------------------------------------------------
+app = typer.Typer(no_args_is_help=True, add_completion=False,
+                  help="The conformance kit: hold a live device or pump to the protocol's rules.")
+
+
+def _finish(table: Table) -> None:
+    typer.echo(table.render())
+    if table.failed:
+        raise typer.Exit(1)
+
+
+@app.command("device")
+@zenoh_options
+def device(
+    room: str = RoomOpt,
+    kind: str = typer.Option(..., "--kind", help=f"The device's kind: {', '.join(PRIMARY)}."),
+    dev_id: str = typer.Option(..., "--id", help="The device's id."),
+    samples: int = typer.Option(DeviceCheck.samples, "--samples", help="Messages of its main signal to check."),
+    timeout_s: float = typer.Option(DeviceCheck.timeout_s, "--timeout-s", help="Wall seconds to wait for the token "
+                                    "and for the sample."),
+    clock: str = typer.Option("", "--clock", help="The controller's clock to check compatibility against (default: "
+                              "the device's own)."),
+    dt: float = typer.Option(DEFAULT_DT_S, "--dt", help="The controller's sample period in seconds."),
+    stamp_tolerance_s: float = typer.Option(DeviceCheck.stamp_tolerance_s, "--stamp-tolerance-s",
+                                            help="How far a stamp may be from the kit's clock."),
+    *, net: ZenohOptions,
+) -> None:
+    """Check one device: token, DeviceInfo and the controller's rules, then a sample of its messages."""
+    if kind not in PRIMARY:
+        fail(f"--kind must be one of {', '.join(PRIMARY)}, got {kind!r}")
+    if samples < 1 or not timeout_s > 0:
+        fail("--samples must be at least 1 and --timeout-s positive")
+    if clock not in ("", "wall", "sim"):
+        fail(f"--clock must be wall or sim, got {clock!r}")
+    _finish(check_device(DeviceCheck(room=room, kind=kind, dev=dev_id, clock=clock or None, dt_s=dt, samples=samples,
+                                     timeout_s=timeout_s, stamp_tolerance_s=stamp_tolerance_s), net))
+
+
+@app.command("pump")
+@zenoh_options
+def pump(
+    room: str = RoomOpt,
+    pump_id: str = typer.Option(..., "--id", help="The pump's id."),
+    kit_id: str = typer.Option(PumpCheck.kit_id, "--as", help="The controller id the kit commands as (it also "
+                               "uses <id>-other and <id>-tokenless)."),
+    timeout_s: float = typer.Option(PumpCheck.timeout_s, "--timeout-s", help="Wall seconds to wait for the pump."),
+    *, net: ZenohOptions,
+) -> None:
+    """Drive a wall-clock pump no controller holds through the command gate's cases and check every answer."""
+    if not timeout_s > 0:
+        fail("--timeout-s must be positive")
+    _finish(check_pump(PumpCheck(room=room, pump=pump_id, kit_id=kit_id, timeout_s=timeout_s), net))

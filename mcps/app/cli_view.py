@@ -35,12 +35,30 @@ def view_live(
     connect_viewer: Optional[str] = typer.Option(
         None, "--connect-viewer", help="URL of a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy."),
     save: Optional[Path] = typer.Option(None, "--save", help="Write the stream to an .rrd file instead of a viewer."),
+    foxglove: bool = typer.Option(
+        False, "--foxglove", help="Serve the room to Foxglove (WebSocket on 127.0.0.1) instead of Rerun."),
+    foxglove_port: Optional[int] = typer.Option(
+        None, "--foxglove-port", help="Port of the Foxglove WebSocket server (default 8765; 0: a free one, printed)."),
     verbose: bool = VerboseOpt, *, net: ZenohOptions,
 ) -> None:
-    """Stream a room to a Rerun viewer as it happens (a subscriber: never part of the loop)."""
+    """Stream a room to a Rerun viewer (or, with --foxglove, to Foxglove) as it happens (a subscriber: never
+    part of the loop)."""
     from mcps.core.keys import InvalidKey
     from recorder.view import LiveViewConfig, ViewError, main_live
     setup_logging(verbose)
+    if foxglove_port is not None and not foxglove:
+        fail("--foxglove-port needs --foxglove")
+    if foxglove:
+        if connect_viewer or save:
+            fail("--connect-viewer and --save are Rerun's; --foxglove serves the room to Foxglove")
+        from recorder.view.foxglove import DEFAULT_PORT, FoxgloveViewConfig, main_foxglove
+        try:
+            main_foxglove(FoxgloveViewConfig(room=room, net=net,
+                                             port=DEFAULT_PORT if foxglove_port is None else foxglove_port),
+                          announce=typer.echo)
+        except (InvalidKey, NetError, ViewError) as e:
+            fail(str(e))
+        return
     if connect_viewer and save:
         fail("give --connect-viewer or --save, not both")
     if save is not None and save.suffix != ".rrd":

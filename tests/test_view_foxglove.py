@@ -1,0 +1,230 @@
+"""The Foxglove live view (`mcps view-live --foxglove`): its feed's case times, holding and bounds as plain unit
+tests; and a lockstep case in real processes read by a WebSocket client the way the Foxglove app reads it
+(subprotocol foxglove.sdk.v1: serverInfo, advertise, subscribe, binary messageData), every payload validated
+against the schema its channel advertised, every log time the message's case time."""
+from __future__ import annotations
+
+import json
+import re
+import struct
+import time
+
+import pytest
+from conftest import wait_alive, wait_for
+from jsonschema import Draft202012Validator
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import ClientConnection, connect
+
+from mcps.core import keys
+from mcps.core.messages import (
+    BisMeasurement,
+    DeviceInfo,
+    Message,
+    OperatorCommand,
+    PumpStatus,
+    encode,
+    json_schema,
+    schema_name,
+    schema_versions,
+)
+from recorder.view.foxglove import SUBPROTOCOL, Feed, FeedLimits, case_ns
+
+ROOM = "fx"
+NS = 1_000_000_000
+
+
+def info(dev: str, kind: str, clock: str) -> bytes:
+    return encode(DeviceInfo(source=dev, seq=0, stamp_ns=time.time_ns(), kind=kind, room=ROOM,  # type: ignore[arg-type]
+                             software_version="test", clock=clock, dt_s=1.0,  # type: ignore[arg-type]
+                             schema_versions=schema_versions()))
+
+
+def bis(seq: int, t_s: float) -> bytes:
+    return encode(BisMeasurement(source="monitor1", seq=seq, stamp_ns=time.time_ns(), t_s=t_s, step=seq, bis=50.0,
+                                 signal_quality_pct=90.0, valid=True))
+
+
+def operator(seq: int) -> bytes:
+    return encode(OperatorCommand(source="op1", seq=seq, stamp_ns=time.time_ns(), action="pause", value=0.0))
+
+
+BIS_KEY = keys.bis(ROOM, "monitor1")
+OP_KEY = keys.operator_command(ROOM, "op1")
+INFO_KEY = keys.info(ROOM, "monitor", "monitor1")
+
+
+def test_sim_room_messages_wait_for_the_clock_then_carry_case_time():
+    feed = Feed()
+    now = time.time_ns()
+    first = bis(0, 12.0)
+    out, asks = feed.handle([("alive", keys.alive(ROOM, "monitor", "monitor1"), True, now),
+                             ("sample", BIS_KEY, first, now + 1), ("sample", OP_KEY, operator(0), now + 2)], now + 3)
+    assert out == [] and asks == [(ROOM, "monitor", "monitor1"), (ROOM, "operator", "op1")]  # held; each asked once
+    assert feed.held == 2
+    out, asks = feed.handle([("info", INFO_KEY, info("monitor1", "monitor", "sim"), now + 4),
+                             ("sample", BIS_KEY, bis(1, 13.0), now + 5), ("sample", OP_KEY, operator(1), now + 6)], now + 7)
+    assert asks == []
+    assert [(o.key, o.type_name, o.log_ns) for o in out] == [
+        (BIS_KEY, "BisMeasurement", 12 * NS), (OP_KEY, "OperatorCommand", 12 * NS),  # no t_s: the latest case time
+        (BIS_KEY, "BisMeasurement", 13 * NS), (OP_KEY, "OperatorCommand", 13 * NS)]
+    assert out[0].payload is first  # the payload as it arrived
+    assert (feed.forwarded, feed.held, feed.received) == (4, 0, 4)
+
+
+def test_wall_room_messages_carry_their_receive_time():
+    feed = Feed()
+    now = time.time_ns()
+    feed.handle([("info", INFO_KEY, info("monitor1", "monitor", "wall"), now)], now)
+    out, _ = feed.handle([("sample", BIS_KEY, bis(0, 12.0), now + 5), ("sample", OP_KEY, operator(0), now + 6)], now + 7)
+    assert [o.log_ns for o in out] == [now + 5, now + 6]
+
+
+def test_a_room_no_device_tells_is_wall_clock_after_the_wait_and_a_late_device_corrects_it():
+    feed = Feed(FeedLimits(clock_wait_s=2.0))
+    now = time.time_ns()
+    out, _ = feed.handle([("sample", BIS_KEY, bis(0, 1.0), now)], now + 1 * NS)
+    assert out == [] and feed.held == 1
+    out, _ = feed.handle([], now + 2 * NS)  # waited long enough: received times
+    assert [o.log_ns for o in out] == [now]
+    out, asks = feed.handle([("alive", keys.alive(ROOM, "pump", "pump1"), True, now)], now + 3 * NS)
+    assert asks == [(ROOM, "pump", "pump1")]  # the clock was only assumed: a device joining is still asked
+    out, _ = feed.handle([("info", keys.info(ROOM, "pump", "pump1"), info("pump1", "pump", "sim"), now),
+                          ("sample", BIS_KEY, bis(1, 2.5), now + 3 * NS)], now + 3 * NS)
+    assert [o.log_ns for o in out] == [case_ns(2.5)]
+    out, _ = feed.handle([("info", INFO_KEY, info("monitor1", "monitor", "wall"), now)], now)  # told first: kept
+    assert feed.rooms[ROOM].clock == "sim" and feed.refusals.count("clock conflict") == 1
+
+
+def test_refused_payloads_and_keys_beyond_the_channel_cap_are_not_forwarded():
+    feed = Feed(FeedLimits(max_channels=2))
+    now = time.time_ns()
+    feed.handle([("info", INFO_KEY, info("monitor1", "monitor", "sim"), now)], now)
+    bad = bis(0, 1.0).replace(b'"bis":50.0', b'"bis":150.0')
+    status = keys.pump_status(ROOM, "pump1")
+    out, _ = feed.handle([("sample", BIS_KEY, bad, now), ("sample", BIS_KEY, b"{not json", now),
+                          ("sample", BIS_KEY, bis(0, 1.0), now), ("sample", OP_KEY, operator(0), now),
+                          ("sample", status, bis(0, 1.0), now),  # a BisMeasurement on a pump status key
+                          ("sample", keys.bis(ROOM, "monitor2"), bis(0, 1.0), now),  # a third channel
+                          ("sample", BIS_KEY, bis(1, 2.0), now), ("sample", "other/key", b"{}", now)], now)
+    assert [(o.key, o.log_ns) for o in out] == [(BIS_KEY, 1 * NS), (OP_KEY, 1 * NS), (BIS_KEY, 2 * NS)]
+    assert feed.refused == 3 and feed.dropped["channel cap"] == 1 and set(feed.types) == {BIS_KEY, OP_KEY}
+    assert feed.refusals.count("refused") == 3
+
+
+def test_held_messages_are_bounded():
+    feed = Feed(FeedLimits(max_held=2))
+    now = time.time_ns()
+    feed.handle([("sample", BIS_KEY, bis(i, float(i)), now) for i in range(5)], now)
+    assert feed.held == 2 and feed.dropped["held"] == 3
+    out, _ = feed.handle([("info", INFO_KEY, info("monitor1", "monitor", "sim"), now)], now)
+    assert [o.log_ns for o in out] == [0, 1 * NS]  # each at its own case time, not the latest
+
+
+# -- the live view in real processes --------------------------------------------------------------------------
+
+class FoxgloveClient:
+    """The Foxglove app's side of the protocol, as far as the test needs it."""
+
+    def __init__(self, ws: ClientConnection) -> None:
+        self.ws = ws
+        self.channels: dict[int, dict] = {}  # id -> the advertised channel
+        self.subscribed: dict[int, int] = {}  # subscription id -> channel id
+        self.data: list[tuple[int, int, bytes]] = []  # (channel id, log time, payload)
+        self.server_info: dict = {}
+
+    def read(self, timeout_s: float = 1.0) -> None:
+        """One frame: text control messages are kept by op, binary messageData by channel."""
+        try:
+            frame = self.ws.recv(timeout=timeout_s)
+        except TimeoutError:
+            return
+        if isinstance(frame, str):
+            msg = json.loads(frame)
+            if msg["op"] == "serverInfo":
+                self.server_info = msg
+            elif msg["op"] == "advertise":
+                self.channels.update({c["id"]: c for c in msg["channels"]})
+            return
+        assert frame[0] == 0x01, f"binary opcode {frame[0]:#x}"  # messageData
+        sub_id, log_ns = struct.unpack_from("<IQ", frame, 1)
+        self.data.append((self.subscribed[sub_id], log_ns, frame[13:]))
+
+    def channel(self, topic: str) -> dict | None:
+        return next((c for c in self.channels.values() if c["topic"] == topic), None)
+
+    def subscribe(self, *channel_ids: int) -> None:
+        subs = [{"id": 100 + cid, "channelId": cid} for cid in channel_ids]
+        self.subscribed.update({s["id"]: s["channelId"] for s in subs})
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+    def until(self, cond, timeout_s: float, what: str):  # noqa: ANN001
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            got = cond()
+            if got:
+                return got
+            self.read(0.2)
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def test_view_live_foxglove_serves_a_lockstep_case_in_case_time(procs, hub):
+    session = hub[1]
+    view = procs.start("view", "view-live", "--foxglove", "--foxglove-port", "0", "--room", ROOM, "-v")
+
+    def announced() -> re.Match[str] | None:
+        assert view.poll() is None, procs.log("view")
+        return re.search(r"ws://127\.0\.0\.1:(\d+)", procs.log("view"))
+    url = wait_for(announced, 60, "the view's URL")  # --foxglove-port 0: a free port, printed
+    assert url is not None
+    port = int(url.group(1))
+
+    with pytest.raises(InvalidStatus):  # the old ws-protocol name alone is refused by foxglove-sdk 0.30's server
+        connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"], proxy=None,  # type: ignore[list-item]
+                open_timeout=10)
+    with connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL],  # type: ignore[list-item]
+                 proxy=None, max_queue=4096, open_timeout=10) as ws:
+        client = FoxgloveClient(ws)
+        assert client.ws.subprotocol == SUBPROTOCOL
+        client.until(lambda: client.server_info, 10, "serverInfo")
+        assert client.server_info["name"] == f"mcps {ROOM}"
+
+        sim = ["--clock", "sim", "--room", ROOM]
+        procs.start("monitor", "monitor", *sim)
+        procs.start("pump", "pump", *sim)
+        procs.start("controller", "controller", *sim)
+        for kind, dev in (("monitor", "monitor1"), ("pump", "pump1"), ("controller", "controller1")):
+            wait_alive(session, keys.alive(ROOM, kind, dev), proc=procs.procs[kind])
+        procs.start("patient", "patient", *sim, "--patient", "13", "--duration-min", "60")
+
+        topics: dict[str, type[Message]] = {keys.bis(ROOM, "monitor1"): BisMeasurement, keys.pump_status(ROOM, "pump1"): PumpStatus}
+        chans = client.until(lambda: all(client.channel(t) for t in topics) and [client.channel(t) for t in topics],
+                             60, "the BIS and pump status channels advertised")
+        client.subscribe(*(c["id"] for c in chans))
+        validators = {}
+        for c, t in zip(chans, topics.values()):
+            assert (c["encoding"], c["schemaEncoding"], c["schemaName"]) == ("json", "jsonschema", schema_name(t))
+            schema = json.loads(c["schema"])
+            assert schema == json_schema(t)  # the project's schema, as written into MCAP
+            validators[c["id"]] = Draft202012Validator(schema)
+
+        def enough() -> bool:
+            per = {cid: sum(1 for ch, _, _ in client.data if ch == cid) for cid in validators}
+            return min(per.values()) >= 30
+        client.until(enough, 120, "30 messages on each subscribed channel")
+        session.put(keys.bis(ROOM, "monitor9"), bis(0, 1.0).replace(b'"bis":50.0', b'"bis":150.0'))  # refused
+        client.until(lambda: ", 1 refused" in procs.log("view"), 20, "the view to count the refused payload")
+
+    for cid, log_ns, payload in client.data:
+        msg = json.loads(payload)
+        errors = [e.message for e in validators[cid].iter_errors(msg)]
+        assert not errors, (msg, errors)
+        assert log_ns == case_ns(msg["t_s"]), (log_ns, msg)  # case time, not the wall clock
+        assert msg["step"] == round(msg["t_s"])  # lockstep, dt 1 s: step and case time agree
+    steps = sorted({json.loads(p)["step"] for _, _, p in client.data})
+    assert len(steps) >= 30 and steps[-1] < 3600
+
+    assert procs.stop("view") == 0
+    log = procs.log("view")
+    assert re.search(r"room fx: sim clock \(told by mcps/fx/\w+/\w+/(info|config)\)", log), log[-2000:]
+    assert re.search(r"\d+ messages forwarded on \d+ channels, 1 refused, .*\(closing\)", log), log[-2000:]
+    assert "monitor9" not in {c["topic"].split("/")[3] for c in client.channels.values()}

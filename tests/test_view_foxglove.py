@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 import struct
 import time
 
@@ -27,6 +28,7 @@ from mcps.core.messages import (
     schema_name,
     schema_versions,
 )
+from recorder.view import ViewError
 from recorder.view.foxglove import SUBPROTOCOL, Feed, FeedLimits, case_ns
 
 ROOM = "fx"
@@ -109,6 +111,32 @@ def test_refused_payloads_and_keys_beyond_the_channel_cap_are_not_forwarded():
     assert [(o.key, o.log_ns) for o in out] == [(BIS_KEY, 1 * NS), (OP_KEY, 1 * NS), (BIS_KEY, 2 * NS)]
     assert feed.refused == 3 and feed.dropped["channel cap"] == 1 and set(feed.types) == {BIS_KEY, OP_KEY}
     assert feed.refusals.count("refused") == 3
+
+
+def test_every_room_keeps_its_own_clock_and_case_time():
+    feed = Feed()
+    now = time.time_ns()
+    other = keys.bis("or2", "monitor1")
+    feed.handle([("info", INFO_KEY, info("monitor1", "monitor", "sim"), now),
+                 ("info", keys.info("or2", "monitor", "monitor1"), info("monitor1", "monitor", "wall"), now)], now)
+    out, _ = feed.handle([("sample", BIS_KEY, bis(0, 7.0), now + 1), ("sample", other, bis(0, 9.0), now + 2),
+                          ("sample", keys.operator_command("or2", "op1"), operator(0), now + 3),
+                          ("sample", OP_KEY, operator(0), now + 4)], now + 5)
+    assert [(o.key, o.log_ns) for o in out] == [(BIS_KEY, 7 * NS), (other, now + 2),
+                                                (keys.operator_command("or2", "op1"), now + 3), (OP_KEY, 7 * NS)]
+
+
+def test_an_invalid_device_info_tells_nothing_and_limits_are_checked():
+    feed = Feed()
+    now = time.time_ns()
+    bad = info("monitor1", "monitor", "sim").replace(b'"clock":"sim"', b'"clock":"lunar"')
+    out, asks = feed.handle([("info", INFO_KEY, bad, now), ("sample", BIS_KEY, bis(0, 1.0), now),
+                             ("alive", keys.alive(ROOM, "monitor", "monitor1"), False, now)], now)
+    assert out == [] and feed.held == 1 and feed.refusals.count("invalid info") == 1
+    assert asks == [(ROOM, "monitor", "monitor1")]  # asked for the held message, not again for its token leaving
+    for bad_limits in (dict(max_channels=0), dict(max_held=-1), dict(clock_wait_s=float("nan"))):
+        with pytest.raises(ViewError, match="limits must be positive"):
+            FeedLimits(**bad_limits)
 
 
 def test_held_messages_are_bounded():
@@ -228,3 +256,23 @@ def test_view_live_foxglove_serves_a_lockstep_case_in_case_time(procs, hub):
     assert re.search(r"room fx: sim clock \(told by mcps/fx/\w+/\w+/(info|config)\)", log), log[-2000:]
     assert re.search(r"\d+ messages forwarded on \d+ channels, 1 refused, .*\(closing\)", log), log[-2000:]
     assert "monitor9" not in {c["topic"].split("/")[3] for c in client.channels.values()}
+
+
+def test_view_live_refuses_what_it_cannot_serve():
+    from typer.testing import CliRunner
+
+    from mcps.app.cli import app
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        for args, message in (
+                (["--foxglove", "--foxglove-port", str(port)], f"Foxglove server on 127.0.0.1:{port}: FoxgloveError: "
+                                                              "Failed to bind port"),
+                (["--foxglove", "--foxglove-port", "70000"], "port must be 0..65535, got 70000"),
+                (["--foxglove-port", "0"], "--foxglove-port needs --foxglove"),
+                (["--foxglove", "--save", "x.rrd"], "--connect-viewer and --save are Rerun's"),
+                (["--foxglove", "--room", "a/b"], "invalid room 'a/b'")):
+            res = CliRunner().invoke(app, ["view-live", *args])
+            assert res.exit_code == 2, (args, res.output)
+            assert "error: " in res.output and message in res.output, (args, res.output)

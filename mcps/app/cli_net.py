@@ -212,6 +212,22 @@ def schemas(check: bool = typer.Option(False, "--check", help="Only check that s
             typer.echo(p)
 
 
+def protocol_doc(check: bool = typer.Option(False, "--check", help="Only check that PROTOCOL.md's generated "
+                                                                    "sections are current (exit 2 with a diff if not)."),
+                 path: str = typer.Option("PROTOCOL.md", "--path")) -> None:
+    """Rewrite the generated sections of PROTOCOL.md (key table, field tables, constants, examples) from the code."""
+    from mcps.core.protocol_doc import check_file, write_file
+    if check:
+        stale = check_file(path)
+        for diff in stale.values():
+            typer.echo(diff, err=True)
+        if stale:
+            fail(f"{path}: generated sections out of date: {', '.join(stale)} (run `mcps protocol-doc`)")
+        typer.echo(f"{path} is current")
+    else:
+        typer.echo(f"{path}: {'rewritten' if write_file(path) else 'already current'}")
+
+
 @zenoh_options(mode="router")
 def router(verbose: bool = VerboseOpt,
            ingress_limit_hz: float = typer.Option(
@@ -245,4 +261,4 @@ def router(verbose: bool = VerboseOpt,
 
 
 COMMANDS = {"patient": patient, "monitor": monitor, "pump": pump, "controller": controller, "cmd": cmd,
-            "schemas": schemas, "router": router}
+            "schemas": schemas, "protocol-doc": protocol_doc, "router": router}

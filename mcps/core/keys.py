@@ -6,6 +6,7 @@ on one Zenoh network apart. Only subscribers use wildcards.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 from mcps.core.errors import McpsError
 
@@ -180,3 +181,69 @@ def parse(key: str) -> tuple[str, str, str, str]:
     if len(parts) != 5 or parts[0] != PREFIX or parts[2] not in KINDS:
         raise InvalidKey(f"not an mcps key: {key!r}")
     return parts[1], parts[2], parts[3], parts[4]
+
+
+# -- the key table --------------------------------------------------------------------------------
+# What travels on each key, who declares it and who listens: data for PROTOCOL.md's generated key table
+# (mcps.core.protocol_doc; a test holds every key function above to an entry here or to that module's list
+# of wildcards and helpers). Nothing in the nodes reads it.
+@dataclass(frozen=True)
+class KeySpec:
+    """One key of the protocol: `function` builds it, `mcps/<room>/<kind>/<id>/<signal>` for each of `kinds`.
+
+    `declared_as`: "put" (a publisher), "queryable" (answered to a get on the key) or "liveliness" (a token);
+    `message`: the message type put or answered ("" for a token); `reply`: the function of the key the
+    answer comes back on ("" when there is none)."""
+
+    function: str
+    kinds: tuple[str, ...]
+    signal: str
+    declared_as: str
+    message: str
+    publisher: str
+    subscribers: str
+    reply: str = ""
+
+
+KEY_TABLE: tuple[KeySpec, ...] = (
+    KeySpec("patient_state", ("patient",), "state", "put", "PatientState",
+            "patient: every step (lockstep: the current step again every 0.2 s while it waits)",
+            "monitor (its patient's), recorder, live viewer"),
+    KeySpec("bis", ("monitor",), "bis", "put", "BisMeasurement",
+            "monitor: one per patient state it measures (every `decimate`-th step)",
+            "controller (its bound monitor's only), recorder, live viewer"),
+    KeySpec("pump_command", ("pump",), "command", "put", "PumpCommand",
+            "controller: one per control decision, plus operator boluses",
+            "the pump of that id, recorder", "pump_answer"),
+    KeySpec("pump_answer", ("pump",), "answer", "put", "PumpAnswer",
+            "pump: one per command received", "controller (answers naming it), recorder"),
+    KeySpec("pump_status", ("pump",), "status", "put", "PumpStatus",
+            "pump: one per delivered step", "patient (its pump's), controller (its pump's), recorder"),
+    KeySpec("controller_state", ("controller",), "state", "put", "ControllerState",
+            "controller: one per control decision", "standby controllers, recorder, live viewer"),
+    KeySpec("queryable", ("controller",), "state", "queryable", "ControllerState",
+            "controller: its latest state (no reply before its first decision)", "`mcps up` (progress)"),
+    KeySpec("alarm", KINDS, "alarm", "put", "Alarm",
+            "any node: when a condition is raised, escalates, clears or is acknowledged",
+            "recorder, live viewer, operator displays"),
+    KeySpec("operator_command", ("operator",), "command", "put", "OperatorCommand",
+            "`mcps cmd` (on its own operator id)",
+            "controllers (every action), every node (`ack-alarm` of its own alarms)"),
+    KeySpec("recorder_event", ("recorder",), "event", "put", "RecorderEvent",
+            "recorder: presence changes, gaps, invalid messages", "live viewer (and the recording itself)"),
+    KeySpec("fault", ("monitor", "pump"), "fault", "put", "FaultInjection",
+            "`mcps cmd` fault actions and tests (simulation only)", "that device"),
+    KeySpec("device_config", ("controller",), "config", "put", "DeviceInfo",
+            "controller: on every configuration change (loop built, algorithm, target)", "recorder"),
+    KeySpec("info", KINDS, "info", "queryable", "DeviceInfo",
+            "every node", "controller (its candidates), recorder (every device), `mcps up`"),
+    KeySpec("pump_history", ("pump",), "history", "queryable", "DeliveryHistory",
+            "pump: its whole delivery history, in chunks",
+            "controller (wall clock: when its loop is built, at a takeover), patient (wall clock: at start)"),
+    KeySpec("controller_history", ("controller",), "history", "queryable", "ControllerHistory",
+            "controller: every decision's inputs, in chunks", "`mcps up` (a case's series without a recording)"),
+    KeySpec("alive", KINDS, "alive", "liveliness", "",
+            "every node, after its subscriptions and queryables are declared",
+            "controller (every kind), pump (controllers), monitor (patients), patient (pumps), recorder, "
+            "`mcps up`, `mcps cmd` (its receiver)"),
+)

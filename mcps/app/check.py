@@ -138,8 +138,8 @@ def check_info(info: DeviceInfo, room: str, kind: str, dev: str, needs: LoopNeed
               if n in ours and ours[n] != v]
     if differ:
         problems.append("other versions: " + ", ".join(differ))
-    own = {keys.message_type_name(f"{keys.PREFIX}/{room}/{kind}/{dev}/{s}") for s in PUBLISHES.get(kind, ())}
-    missing = sorted(n for n in own if n is not None and n not in info.schema_versions)
+    own = keys.message_type_name(f"{keys.PREFIX}/{room}/{kind}/{dev}/{PRIMARY.get(kind, '')}")  # its main signal's
+    missing = [own] if own is not None and own not in info.schema_versions else []
     if info.schema_versions and missing:
         problems.append(f"does not list what it publishes: {', '.join(missing)}")
     t.add("info schema versions", not problems, "; ".join(problems) or

@@ -29,6 +29,9 @@ from mcps.core.net import DEFAULT_DT_S
 from mcps.core.pkpd import DEFAULT_DRUG, PatientTraits, Sex
 
 NEEDS = ("patient", "monitor", "pump")
+# the message types a device of each kind exchanges with the loop: its DeviceInfo must list their versions
+SPEAKS = {"patient": ("PatientState",), "monitor": ("BisMeasurement",),
+          "pump": ("PumpCommand", "PumpAnswer", "PumpStatus")}
 MEASURES = "patient"  # the DeviceInfo detail in which a monitor names the patient it measures
 
 
@@ -66,6 +69,11 @@ def check_compatible(info: DeviceInfo, needs: LoopNeeds) -> None:
     be built from is parsed here: see the module docstring)."""
     who = f"{info.kind} {info.source}"
     ours = schema_versions()
+    if not info.schema_versions:
+        raise Incompatible(who, "no schema versions in its information")
+    unlisted = [name for name in SPEAKS.get(info.kind, ()) if name not in info.schema_versions]
+    if unlisted:
+        raise Incompatible(who, f"its schema versions do not list {', '.join(unlisted)}")
     for name, v in info.schema_versions.items():
         if name in ours and ours[name] != v:
             raise Incompatible(who, f"schema {name} v{v}, controller speaks v{ours[name]}")

@@ -13,6 +13,7 @@ occurrences counted (the alarm's `count`), and cleared when it ends, never publi
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass, field
 
 from mcps.core.messages import Mode, Modes
@@ -62,9 +63,12 @@ def on_sample(loop_mode: Mode, command_mode: Mode, bis_valid: bool, paused: bool
     return Decision(loop_mode, published, alarms)
 
 
-def on_ready(loop_mode: Mode) -> Mode:
-    """The loop can run (controller built, a pump to command): leave waiting-for-devices."""
-    return Modes.CLOSED_LOOP if loop_mode == Modes.WAITING_FOR_DEVICES else loop_mode
+def on_ready(loop_mode: Mode, standby: bool = False) -> Mode:
+    """The loop can run (controller built, a pump to command): leave waiting-for-devices, for closed loop,
+    or for standby when another controller holds the pump's lease (a standby never reports closed loop)."""
+    if loop_mode != Modes.WAITING_FOR_DEVICES:
+        return loop_mode
+    return Modes.STANDBY if standby else Modes.CLOSED_LOOP
 
 
 def device_left(kind: str, dev: str, loop_built: bool) -> AlarmChange | None:
@@ -93,6 +97,14 @@ def incompatible(reason: str, active: bool = True) -> AlarmChange:
     """Devices refused as incompatible (raised with the first one's reason; cleared once every refused one
     left, or a compatible device of its kind was selected)."""
     return AlarmChange(".incompatible", "medium", "incompatible-device", reason, active)
+
+
+def device_info(kind: str, dev: str, text: str, active: bool = True) -> AlarmChange:
+    """A device's liveliness token without valid information (no or a late reply, another kind or id):
+    it cannot be considered for the loop; low priority, one alarm per device, cleared once it answers
+    validly or its token goes."""
+    tag = dev if len(dev) <= 24 else f"{dev[:15]}-{zlib.crc32(dev.encode()):08x}"  # alarm ids are bounded
+    return AlarmChange(f".info-{kind}-{tag}", "low", "device-info", text, active)
 
 
 def binding(kind: str, text: str, active: bool) -> AlarmChange:

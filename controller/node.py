@@ -149,6 +149,7 @@ class ControllerNode:
         self._refusal_published_s = -np.inf  # when the operator-refused alarm was last published (monotonic s)
         self._refusal_pending: modes.AlarmChange | None = None  # the latest refusal, not yet published
         self.unauthenticated_bis = modes.Latch()  # BIS samples on the bound monitor's key that did not verify
+        self.info_problems: dict[str, str] = {}  # "kind/id" -> why its token came without valid information
         self.incompatible: dict[str, str] = {}  # "kind/id" -> reason of the refused devices the alarm is about
         self.refused_target = modes.Latch()  # the holder's BIS target outside the clinical range (standby)
         self.bolus_times_s: list[float] = []
@@ -218,6 +219,9 @@ class ControllerNode:
             self.gate.reset()  # a monitor or patient that left or came back may start its case time afresh
         if not alive:
             self._incompatible_gone(lambda k: k == f"{kind}/{dev}", f"{kind} {dev} left")
+            if f"{kind}/{dev}" in self.info_problems:
+                del self.info_problems[f"{kind}/{dev}"]
+                self._alarm(modes.device_info(kind, dev, f"{kind} {dev} left", False), self._t())
         if self.discovery.presence(kind, dev, key, alive):
             log.warning("%s %s left", kind, dev)
             if kind == "pump":
@@ -228,7 +232,15 @@ class ControllerNode:
         asked: dict[str, list[DeviceInfo]] = {}
         for kind, dev in self.discovery.candidates():
             info = self.node.query_info(self.cfg.room, kind, dev, timeout_s=1.0)
-            if info is not None:
+            key = keys.info(self.cfg.room, kind, dev)
+            if info is None:
+                self._info_problem(kind, dev, f"device token without valid information: no valid DeviceInfo "
+                                              f"on {key} within 1 s")
+            elif (info.kind, info.source) != (kind, dev):
+                self._info_problem(kind, dev, f"device token without valid information: the DeviceInfo on {key} "
+                                              f"is of {info.kind} {info.source}")
+            else:
+                self._info_problem(kind, dev, "")
                 asked.setdefault(kind, []).append(info)
         for kind in NEEDS:
             if kind in self.discovery.selected or kind not in asked:
@@ -240,9 +252,23 @@ class ControllerNode:
         if self.loop is None and self.discovery.complete:
             self._build()
         if self.ready:
-            self.mode = modes.on_ready(self.mode)
+            self.mode = modes.on_ready(self.mode, self.lease.standby)
         if self.loop is None and (msg := self.discovery.refusal()):
             log.warning("%s", msg)
+
+    def _info_problem(self, kind: str, dev: str, why: str) -> None:
+        """Log and raise (low) the first problem with a device's information; clear it ("" ) once it is gone."""
+        name = f"{kind}/{dev}"
+        if why and name not in self.info_problems:
+            log.warning("%s", why)
+            self._alarm(modes.device_info(kind, dev, why), self._t())
+        elif not why and name in self.info_problems:
+            log.info("%s %s now answers with valid information", kind, dev)
+            self._alarm(modes.device_info(kind, dev, f"{kind} {dev} answers with valid information", False), self._t())
+        if why:
+            self.info_problems[name] = why
+        else:
+            self.info_problems.pop(name, None)
 
     def _choose(self, c: Choice) -> None:
         for offer in c.refused:
@@ -506,7 +532,7 @@ class ControllerNode:
     def _control(self, m: BisMeasurement, delivered: float) -> None:
         assert self.loop is not None
         lp = self.loop
-        self.mode = modes.on_ready(self.mode)  # the loop runs (in wall clock, once the pump named its holder)
+        self.mode = modes.on_ready(self.mode, self.lease.standby)  # the loop runs (in wall clock, once the pump named its holder)
         cmd = lp.ctrl.step(Observation(m.t_s, np.array([m.bis]), np.array([m.valid]), np.array([delivered])))
         rate = float(cmd.rate_mg_per_s[0])
         d = modes.on_sample(self.mode, cmd.mode, m.valid, self.paused_rate is not None, self.lease.standby,

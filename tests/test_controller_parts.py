@@ -39,6 +39,9 @@ def bis(step: int, value: float = 60.0, valid: bool = True) -> BisMeasurement:
     ("pump", dict(dt_s=0.5), "sample time 0.5 s, controller needs 1.0 s"),
     ("monitor", dict(clock="sim"), "clock sim, controller runs wall"),
     ("monitor", dict(schema_versions={"BisMeasurement": 2}), "schema BisMeasurement v2, controller speaks v1"),
+    ("monitor", dict(schema_versions={}), "no schema versions in its information"),
+    ("monitor", dict(schema_versions={"Alarm": 1}), "its schema versions do not list BisMeasurement"),
+    ("pump", dict(schema_versions={"PumpStatus": 1}), "do not list PumpCommand, PumpAnswer"),
     ("patient", dict(detail={"age_yr": "38"}), "record lacks height_cm"),
     ("patient", dict(detail={**PATIENT_DETAIL, "sex": "x"}), "sex 'x' in its record"),
 ])
@@ -118,6 +121,7 @@ def test_published_mode_is_the_algorithms_overridden_by_fallback_pause_and_stand
     assert modes.on_sample(Modes.FALLBACK, Modes.FALLBACK, False, True, False, "x").published == Modes.PAUSED
     assert modes.on_sample(Modes.CLOSED_LOOP, Modes.CLOSED_LOOP, True, True, True, "x").published == Modes.STANDBY
     assert modes.on_ready(Modes.WAITING_FOR_DEVICES) == Modes.CLOSED_LOOP
+    assert modes.on_ready(Modes.WAITING_FOR_DEVICES, standby=True) == Modes.STANDBY  # never closed loop first
     assert modes.on_ready(Modes.FALLBACK) == Modes.FALLBACK
 
 

@@ -7,9 +7,11 @@ test walks the pump through its steps one command at a time and reads what it an
 from __future__ import annotations
 
 import itertools
+import json
 import time
 from typing import Any, Literal
 
+import msgspec
 import pytest
 from conftest import Inbox, wait_alive
 
@@ -32,6 +34,7 @@ class PumpDriver:
         self.alarms = Inbox(self.session, keys.alarm(ROOM, "pump", PUMP), Alarm)
         self.seq = itertools.count(1)
         self.k = 0
+        self.token = self.session.liveliness().declare_token(keys.alive(ROOM, "controller", CTL))  # its controller
         proc = procs.start("pump", "pump", "--clock", "sim", *pump_args)
         wait_alive(self.session, keys.alive(ROOM, "pump", PUMP), proc=proc)
 
@@ -113,6 +116,34 @@ def test_a_command_for_another_step_is_refused_and_does_not_advance_the_pump(pum
     a, s = p.step(rate_ml_per_h=600.0)
     assert a.accepted and s.step == 1
     assert [st.step for st in p.status.items[n_s:]] == [1]  # the refused command delivered nothing
+
+
+def test_a_command_that_fails_to_decode_is_answered_with_the_reason_and_changes_nothing(pump_factory):
+    p = pump_factory()
+    a0, s0 = p.step(rate_ml_per_h=600.0)
+    n_a, n_s = len(p.answers), len(p.status)
+    good = msgspec.to_builtins(PumpCommand(source=CTL, seq=50, stamp_ns=time.time_ns(), controller_id=CTL, t_s=1.0,
+                                           step=1, action="rate", rate_ml_per_h=1200.0))
+    bad = {
+        50: {**good, "schema": "PumpCommand/v99"},  # a schema version this pump does not speak
+        51: {**good, "seq": 51, "stamp_ns": float(good["stamp_ns"])},  # a float stamp
+        52: {**good, "seq": 52, "rate_ml_per_h": -5.0},  # out of range
+        53: {**good, "seq": 53, "colour": "red"},  # an unknown field
+    }
+    for payload in bad.values():
+        p.session.put(keys.pump_command(ROOM, PUMP), json.dumps(payload).encode())
+    p.session.put(keys.pump_command(ROOM, PUMP), b'{"seq": 54, "controller_id": "bad id!"}')  # nobody to answer
+    answers = [p.answers.wait(lambda a, q=seq: a.command_seq == q, since=n_a, what=f"the answer to {seq}")
+               for seq in bad]
+    assert all(not a.accepted and a.command_source == CTL and a.reason.startswith("undecodable command: ")
+               for a in answers)
+    assert "PumpCommand/v99" in answers[0].reason and "stamp_ns" in answers[1].reason
+    assert "rate_ml_per_h" in answers[2].reason and "colour" in answers[3].reason
+    assert p.alarm("command-malformed").priority == "medium"
+    a1, s1 = p.step(rate_ml_per_h=300.0)  # the pump went on at the holder's rate: nothing refused was acted on
+    assert a1.accepted and s1.step == 1 and s1.delivered_mg_per_s == pytest.approx(300.0 * 10 / 3600)
+    assert [s.step for s in p.status.items[n_s:]] == [1]
+    assert all(a.command_seq != 54 for a in p.answers.items)
 
 
 def test_occlusion_stops_the_flow_with_a_high_alarm_until_cleared(pump_factory):

@@ -83,8 +83,11 @@ class Stack:
     def alarm(self, condition: str, active: bool = True, since: int = 0):
         return [a for a in self.alarms[since:] if a["condition"] == condition and a["active"] == active]
 
-    def finish(self, complete: bool = True, foreign: tuple[str, ...] = ()) -> object:
-        """Stop everything; unless the recorder itself was the fault, check the recording lost nothing."""
+    def finish(self, complete: bool = True, foreign: tuple[str, ...] = (),
+               forged: tuple[tuple[str, str], ...] = ()) -> object:
+        """Stop everything; unless the recorder itself was the fault, check the recording lost nothing.
+        `foreign`: sources whose numbering is their own business; `forged`: (key, source) pairs a test put
+        under another's id."""
         for s in self._subs:
             s.undeclare()
         for name in ("patient", "controller", "controller2", "monitor", "pump", "recorder"):
@@ -95,7 +98,8 @@ class Stack:
             assert rec is not None and rec.complete
             events = [json.loads(m.data) for m in rec.of_type("RecorderEvent")]
             lost = [e for e in events if e["kind"] == "gap" and e["missing_count"] > 0
-                    and not any(e["detail"].endswith(f" of {src}") for src in foreign)]
+                    and not any(e["detail"].endswith(f" of {src}") for src in foreign)
+                    and not any(e["key"] == k and e["detail"].endswith(f" of {src}") for k, src in forged)]
             assert lost == [], [(e['key'], e['detail']) for e in lost]  # a restarted publisher counts from 0 again: marked, nothing missing
         return rec
 
@@ -222,9 +226,10 @@ def test_recorder_killed_and_restarted_marks_its_gap(stack, tmp_path):
 
 def _rogue_command(session, **over: Any) -> None:
     now = time.time_ns()
-    fields: dict[str, Any] = dict(source="rogue", seq=10**9, stamp_ns=now, controller_id="controller1", t_s=0.0, step=-1, action="rate",
+    fields: dict[str, Any] = dict(seq=10**9, stamp_ns=now, controller_id="controller1", t_s=0.0, step=-1, action="rate",
                   rate_ml_per_h=100.0, ttl_s=5.0)
     fields.update(over)
+    fields["source"] = fields["controller_id"]  # the pump refuses a source that is not its controller_id
     session.put(keys.pump_command("or1", "pump1"), encode(PumpCommand(**fields)))
 
 
@@ -232,6 +237,9 @@ def test_out_of_limit_stale_and_unleased_commands_are_refused(stack):
     stack.up()
     n = len(stack.answers)
     s = stack.session
+    token = s.liveliness().declare_token(keys.alive("or1", "controller", "intruder"))  # a controller, leaseless
+    wait_for(lambda: any(r.ok is not None for r in s.liveliness().get(keys.alive("or1", "controller", "intruder"))),
+             what="the intruder's token")
     _rogue_command(s, controller_id="intruder", rate_ml_per_h=100.0)                # no lease
     _rogue_command(s, rate_ml_per_h=5000.0, seq=2 * 10**9)                           # above the drug library
     _rogue_command(s, stamp_ns=time.time_ns() - 60 * 10**9, seq=3 * 10**9)         # stale
@@ -243,7 +251,9 @@ def test_out_of_limit_stale_and_unleased_commands_are_refused(stack):
         wait_for(functools.partial(stack.alarm, cond), what=f"alarm {cond}", timeout_s=10)
     stack.run_for(2.5)  # the pump keeps delivering within its limits after the refusals
     stack.check_limits()
-    rec = stack.finish(foreign=("rogue",))  # the rogue's made-up sequence numbers are its own business
+    token.undeclare()
+    # the rogue's made-up sequence numbers, its own and under the holder's id, are its own business
+    rec = stack.finish(foreign=("intruder",), forged=((keys.pump_command("or1", "pump1"), "controller1"),))
     assert any(not json.loads(m.data)["accepted"] for m in rec.of_type("PumpAnswer"))
     assert recorded_alarms(rec, "rate-limit")
 

@@ -14,6 +14,7 @@ import sys
 import time
 from typing import Any
 
+import msgspec
 import numpy as np
 import pytest
 from conftest import wait_alive, wait_for
@@ -421,4 +422,34 @@ def test_a_poisoned_controller_state_is_rejected_against_the_pump_history_at_tak
     assert w.alarm("controller-state-rejected")
     assert took["model_ce_ug_per_ml"] is not None and abs(took["model_ce_ug_per_ml"] - real["model_ce_ug_per_ml"]) < 0.5
     pub.undeclare()
+    w.close()
+
+
+def test_a_device_token_without_valid_information_is_logged_and_raised_as_a_low_alarm(procs, hub):
+    """Two tokens the controller cannot use: a monitor with no info queryable, and a pump whose info
+    queryable answers with a monitor's DeviceInfo. Each gets its own low alarm naming its info key."""
+    session, room = hub[1], "badinfo"
+    w = Watch(session, room)
+    tokens = [session.liveliness().declare_token(keys.alive(room, "monitor", "mon9")),
+              session.liveliness().declare_token(keys.alive(room, "pump", "pump9"))]
+    wrong = encode(msgspec.structs.replace(info("monitor", "pump9"), room=room))
+
+    def answer(q: Any) -> None:
+        q.reply(q.key_expr, wrong)
+    queryable = session.declare_queryable(keys.info(room, "pump", "pump9"), answer)
+    procs.start("controller", "controller", "--room", room, "--clock", "wall")
+    got = wait_for(lambda: len({a["alarm_id"] for a in w.alarm("device-info")}) >= 2 and w.alarm("device-info"),
+                   what="two device-info alarms", timeout_s=60)
+    texts = {a["alarm_id"]: a["text"] for a in got}
+    assert {a["priority"] for a in got} == {"low"}
+    assert f"no valid DeviceInfo on {keys.info(room, 'monitor', 'mon9')}" in texts["controller1.info-monitor-mon9"]
+    assert (f"the DeviceInfo on {keys.info(room, 'pump', 'pump9')} is of monitor pump9"
+            in texts["controller1.info-pump-pump9"])
+    log_text = procs.log("controller")
+    assert "mon9" in log_text and "pump9" in log_text
+    tokens[0].undeclare()  # a device that leaves takes its alarm with it
+    wait_for(lambda: any(a["alarm_id"] == "controller1.info-monitor-mon9" for a in w.alarm("device-info", False)),
+             what="the monitor's alarm cleared")
+    queryable.undeclare()
+    tokens[1].undeclare()
     w.close()

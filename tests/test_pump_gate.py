@@ -322,3 +322,45 @@ def test_unsigned_gate_keeps_the_old_checks():
     g2 = copy.deepcopy(g)
     assert g2.check(controller="c1", seq=0, action="rate", rate_ml_per_h=10.0, bolus_ml=0.0, age_s=0.0, ttl_s=3.0,
                     now_s=0.0).accepted
+
+
+# -- no silent refusal: a command's form and its sender's presence, before lease and limits ------------
+@pytest.mark.parametrize("signed", [True, False])
+def test_a_command_whose_source_is_not_its_controller_is_refused_without_any_state_change(signed):
+    g = gate(signed)
+    before = state(g)
+    d = send(g, cmd(source="controller3"), 0.0)  # signed by controller1's key, sent under another source
+    assert not d.accepted and d.alarm == "command-malformed"
+    assert d.reason == "source controller3 is not the command's controller_id controller1"
+    assert state(g) == before
+
+
+@pytest.mark.parametrize("stamp_ns", [1_700_000_000, 1_700_000_000_000, 10**18 - 1])
+def test_a_stamp_in_seconds_or_milliseconds_is_refused_with_a_hint(stamp_ns):
+    g = gate(signed=False)
+    d = send(g, cmd(stamp_ns=stamp_ns), 0.0)
+    assert not d.accepted and d.alarm == "command-malformed" and "seconds or milliseconds" in d.reason
+    assert g.lease_holder == ""
+    assert send(g, cmd(stamp_ns=10**18), 0.0).accepted  # the first stamp in ns that passes
+
+
+def test_a_controller_without_a_liveliness_token_is_refused_and_takes_no_lease():
+    g = gate(signed=False)
+    d = send(g, cmd(), 0.0, token_alive=False)
+    assert not d.accepted and d.alarm == "command-without-token"
+    assert d.reason == "controller controller1 has no liveliness token"
+    assert g.lease_holder == "" and "controller1" not in g.last_seq
+    assert send(g, cmd(), 0.1).accepted  # its token seen: the same command (sequence 0) now takes the lease
+
+
+@pytest.mark.parametrize(("restorer", "text"), [
+    ("controller1", "lease holder controller1 back: supervision restored"),
+    ("controller2", "controller controller2 took over from controller1: supervision restored"),
+])
+def test_the_end_of_controller_silent_names_who_restored_supervision(restorer, text):
+    w = Watchdog(CFG, alarms=AlarmLatch(CFG.alarm_clear_s))
+    assert w.update(0.0, 0.0, True, True, holder="controller1") == "running"
+    assert w.update(CFG.watchdog_s + 1.0, 0.0, True, True, holder="controller1") == "safe-hold"
+    w.restore(CFG.watchdog_s + 2.0, restorer)
+    ended = [c for c in w.alarms.drain() if c.condition == "controller-silent" and not c.active]
+    assert [c.text for c in ended] == [text]

@@ -114,6 +114,8 @@ def test_a_forged_command_does_not_step_an_unleased_pump_and_stale_steps_are_ans
     proc = procs.start("pump", "pump", "--clock", "sim", "--keys", str(tmp_path / "trust"))
     wait_alive(session, keys.alive(ROOM, "pump", PUMP), proc=proc)
 
+    token = session.liveliness().declare_token(keys.alive(ROOM, "controller", CTL))  # the controller's presence
+
     def put(c: PumpCommand) -> None:
         session.put(keys.pump_command(ROOM, PUMP), encode(c))
     forged = _cmd(1, step=0, rate=1200.0)  # unsigned, claiming the controller's id: refused on identity
@@ -133,6 +135,7 @@ def test_a_forged_command_does_not_step_an_unleased_pump_and_stale_steps_are_ans
     put(key.sign(_cmd(10, step=0)))  # a command for a step long delivered
     stale = answers.wait(lambda a: a.command_seq == 10, since=n, what="the answer to a stale step")
     assert not stale.accepted and "step 0 already delivered" in stale.reason and stale.step == 0
+    token.undeclare()
     answers.close()
     status.close()
 

@@ -356,7 +356,7 @@ def test_secured_pump_process_obeys_controller_only(net):
     pump = start(net, "pump1", "pump", "--clock", "wall", "--id", "pump1", "--room", ROOM)
     try:
         ctl = net.session("controller1")
-        ctl.liveliness().declare_token(keys.alive(ROOM, "controller", "controller1"))
+        token = ctl.liveliness().declare_token(keys.alive(ROOM, "controller", "controller1"))  # kept: a dropped token ends
         wait_for(lambda: alive(ctl, keys.alive(ROOM, "pump", "pump1")), 20, "the secured pump's liveliness token")
         answers = Inbox(ctl, keys.pump_answer(ROOM, "pump1"))
         mon = net.session("monitor1")
@@ -370,6 +370,7 @@ def test_secured_pump_process_obeys_controller_only(net):
         # the pump's info queryable answers through the router
         info = [r.ok for r in ctl.get(keys.info(ROOM, "pump", "pump1"), timeout=5.0) if r.ok is not None]
         assert info and b"pump1" in info[0].payload.to_bytes()
+        token.undeclare()
     finally:
         stop(pump)
     assert pump.returncode == 0, (net.tmp / "pump1.log").read_text()
@@ -382,6 +383,8 @@ def test_pump_refuses_command_without_lease_on_open_network(procs, hub):
     wait_for(lambda: alive(session, keys.alive(ROOM, "pump", "pump1")), 20, "the pump's liveliness token")
     answers = Inbox(session, keys.pump_answer(ROOM, "pump1"))
     alarms = Inbox(session, keys.alarm(ROOM, "pump", "pump1"))
+    # both present as controllers (a token-less one is refused before the lease is looked at)
+    tokens = [session.liveliness().declare_token(keys.alive(ROOM, "controller", c)) for c in ("controller1", "intruder")]
     session.put(CMD_KEY, command("controller1", 0, rate=60.0))
     answers.wait(lambda k, p: decode(p, PumpAnswer).command_source == "controller1", what="controller1's answer")
     session.put(CMD_KEY, command("intruder", 0, rate=900.0))
@@ -392,6 +395,8 @@ def test_pump_refuses_command_without_lease_on_open_network(procs, hub):
     assert not refused.accepted and "lease held by controller1" in refused.reason
     assert refused.applied_rate_ml_per_h == 60.0  # the rate did not change
     alarms.wait(lambda k, p: b"command-without-lease" in p, what="the command-without-lease alarm")
+    for t in tokens:
+        t.undeclare()
 
 
 def test_whole_case_runs_in_secured_mode(tmp_path, pki):

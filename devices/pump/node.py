@@ -21,7 +21,16 @@ import numpy as np
 from devices.pump.model import DrugLibraryEntry, PumpCore, PumpError
 from devices.pump.safety import PRIORITY, CommandGate, SafetyConfig, Watchdog
 from mcps.core import keys
-from mcps.core.messages import DeliveryHistory, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, history_chunks
+from mcps.core.messages import (
+    DeliveryHistory,
+    FaultInjection,
+    MessageError,
+    PumpAnswer,
+    PumpCommand,
+    PumpStatus,
+    command_identity,
+    history_chunks,
+)
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.ratelimit import RateLimitedLog
 from mcps.core.signing import Verifier
@@ -79,7 +88,8 @@ class PumpNode:
         }, detail={"max_dose_mg_per_h": repr(d.max_dose_mg_per_h), "lease_s": repr(cfg.safety.lease_s),
                    "watchdog_s": repr(cfg.safety.watchdog_s)}, await_recorder=cfg.await_recorder)
         with self.node.closing_on_error():
-            self.node.subscribe(keys.pump_command(cfg.room, cfg.dev_id), PumpCommand, self._on_command)
+            self.node.subscribe(keys.pump_command(cfg.room, cfg.dev_id), PumpCommand, self._on_command,
+                                on_refused=self._on_undecodable)
             self.node.subscribe(keys.fault(cfg.room, "pump", cfg.dev_id), FaultInjection, self._on_fault)
             self.node.watch_presence(keys.alive(cfg.room, "controller", "*"), self._on_controller)
             self.node.serve(keys.pump_history(cfg.room, cfg.dev_id), self._history)
@@ -144,12 +154,13 @@ class PumpNode:
         age = (time.time_ns() - cmd.stamp_ns) / 1e9  # negative: stamped in the future (refused beyond 1 s)
         dec = self.gate.check_command(cmd, age_s=0.0 if self.cfg.clock == "sim" else age, now_s=now,
                                       step_ok=self.cfg.clock != "sim" or cmd.step == self.k,
-                                      pending_bolus_ml=float(self.core.bolus_remaining_ml[0]))
+                                      pending_bolus_ml=float(self.core.bolus_remaining_ml[0]),
+                                      token_alive=cmd.controller_id in self.alive_controllers)
         if dec.accepted:
             self.supervised = self.supervised or cmd.action != "release"
             self.last_valid_s = now
             self.holder_present = True
-            self.watchdog.restore(now)  # only the lease holder's commands are accepted
+            self.watchdog.restore(now, cmd.controller_id)  # only the lease holder's commands are accepted
             if cmd.action == "rate":
                 self.core.set_rate(np.array([cmd.rate_ml_per_h]))
             elif cmd.action == "bolus":
@@ -178,6 +189,20 @@ class PumpNode:
             self._deliver()
         self._publish_alarms()  # latched: a flood of refused commands raises one alarm
         self.node.publish(self.answer_key, PumpAnswer, **answer)
+
+    def _on_undecodable(self, key: str, payload: bytes, err: MessageError) -> None:
+        """A command that failed to decode is answered (refused, with the decoder's reason) whenever its
+        controller_id and seq can be read: its sender learns why, and nothing is acted on."""
+        ident = command_identity(payload)
+        if ident is None:
+            return  # nobody to answer: logged (rate-limited) by the subscription
+        controller, seq = ident
+        why = f"undecodable command: {err.reason}"
+        self.gate.alarms.occur("command-malformed", PRIORITY["command-malformed"], why, self.now_s())
+        self._publish_alarms()
+        self.node.publish(self.answer_key, PumpAnswer, command_source=controller, command_seq=seq, t_s=self.now_s(),
+                          step=-1, accepted=False, applied_rate_ml_per_h=float(self.core.rate_ml_per_h[0]),
+                          reason=why[:2000])
 
     # -- delivery -------------------------------------------------------------------------------
     def _publish_alarms(self) -> None:

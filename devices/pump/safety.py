@@ -54,8 +54,12 @@ Priority = Literal["low", "medium", "high"]
 RANK: dict[str, int] = {"": 0, "low": 1, "medium": 2, "high": 3}
 
 # the priority of each condition the gate and the watchdog raise (the node adds its own device faults)
+MIN_STAMP_NS = 10**18  # 2001-09-09 in ns since the epoch: a smaller stamp is seconds or milliseconds
+
 PRIORITY: dict[str, Priority] = {
     "command-identity": "medium",           # high when it claims the lease holder's identity
+    "command-malformed": "medium",          # undecodable, source not its controller, stamp in another unit
+    "command-without-token": "medium",      # its controller has no liveliness token
     "command-without-lease": "medium",
     "command-out-of-sequence": "low",       # a duplicate or late command: it happens without an attacker
     "command-sequence-jump": "medium",      # high when it claims the lease holder's identity
@@ -267,15 +271,25 @@ class CommandGate:
         return Decision(False, reason, condition, p, attributed)
 
     def check_command(self, cmd: PumpCommand, *, age_s: float, now_s: float, step_ok: bool = True,
-                      pending_bolus_ml: float = 0.0) -> Decision:
-        """The whole check of one received command (signed mode: its signature first)."""
+                      pending_bolus_ml: float = 0.0, token_alive: bool = True) -> Decision:
+        """The whole check of one received command: its form (source, stamp unit), its signature (signed
+        mode), its sender's liveliness token (`token_alive`), then lease, staleness, limits (`_check`)."""
         self.alarms.update(now_s)
+        if cmd.source != cmd.controller_id:
+            return self._refuse(now_s, f"source {cmd.source} is not the command's controller_id {cmd.controller_id}",
+                                "command-malformed")
+        if cmd.stamp_ns < MIN_STAMP_NS:
+            return self._refuse(now_s, f"stamp_ns {cmd.stamp_ns} is not nanoseconds since the Unix epoch (before "
+                                       f"2001-09-09; seconds or milliseconds?)", "command-malformed")
         if self.verifier is not None:
             why = self.verifier.verify(cmd)
             if why is not None:
                 claims = cmd.controller_id == self.claimed_holder()
                 return self._refuse(now_s, f"command identity refused ({cmd.controller_id}): {why}",
                                     "command-identity", "high" if claims else "medium")
+        if not token_alive:
+            return self._refuse(now_s, f"controller {cmd.controller_id} has no liveliness token",
+                                "command-without-token")
         return self._check(controller=cmd.controller_id, seq=cmd.seq, action=cmd.action,
                            rate_ml_per_h=cmd.rate_ml_per_h, bolus_ml=cmd.bolus_ml, age_s=age_s, ttl_s=cmd.ttl_s,
                            now_s=now_s, step_ok=step_ok, pending_bolus_ml=pending_bolus_ml)
@@ -411,6 +425,7 @@ class Watchdog:
     cfg: SafetyConfig
     state: str = "running"
     since_s: float = 0.0
+    silent_holder: str = ""  # the holder whose silence raised controller-silent
     alarms: AlarmLatch = field(kw_only=True)  # the gate's latch (built from the same SafetyConfig)
 
     def update(self, now_s: float, last_valid_s: float, holder_present: bool, supervised: bool,
@@ -422,18 +437,24 @@ class Watchdog:
             return self.state
         silent = (now_s - last_valid_s > self.cfg.watchdog_s) or not holder_present
         if not silent:
-            self._running(now_s, "lease holder back: supervision restored")
+            self._running(now_s, self._back(holder))
         elif self.state == "running":
-            self.state, self.since_s = "safe-hold", now_s
+            self.state, self.since_s, self.silent_holder = "safe-hold", now_s, holder
             self.alarms.occur("controller-silent", "high", f"lease holder {holder or '?'} silent: holding the last "
                               f"rate for at most {self.cfg.hold_s:g} s", now_s, transient=False)
         elif self.state == "safe-hold" and now_s - self.since_s >= self.cfg.hold_s:
             self.state = "fallback"
         return self.state
 
-    def restore(self, now_s: float) -> None:
-        """A command of the lease holder was accepted: supervision is restored."""
-        self._running(now_s, "lease holder back: supervision restored")
+    def restore(self, now_s: float, holder: str = "") -> None:
+        """A command of the lease holder `holder` was accepted: supervision is restored."""
+        self._running(now_s, self._back(holder))
+
+    def _back(self, holder: str) -> str:
+        """Why supervision is restored: the silent holder back, or another controller that took over."""
+        if holder and self.silent_holder and holder != self.silent_holder:
+            return f"controller {holder} took over from {self.silent_holder}: supervision restored"
+        return f"lease holder {holder or self.silent_holder or '?'} back: supervision restored"
 
     def _running(self, now_s: float, why: str) -> None:
         self.state = "running"

@@ -321,6 +321,28 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> None:
 _pairs_check = json.JSONDecoder(object_pairs_hook=_unique_keys)
 
 
+class _CommandIdentity(msgspec.Struct):
+    """What a command that fails to decode may still say of its sender: unknown fields are ignored."""
+
+    controller_id: Id
+    seq: Seq
+
+
+_identity = msgspec.json.Decoder(_CommandIdentity)
+
+
+def command_identity(payload: bytes) -> tuple[str, int] | None:
+    """(controller_id, seq) of a payload that did not decode as a PumpCommand, when both are readable and
+    valid; None otherwise (then nobody can be answered)."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return None
+    try:
+        ident = _identity.decode(payload)
+    except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
+        return None
+    return ident.controller_id, ident.seq
+
+
 def decode_recorded(payload: bytes, expected: type[Message] | None = None, key: str = "?") -> Message:
     """`decode`, and refuse a payload with a duplicate key in any object (the wire decoder reads it
     last-wins). For readers of recordings: the check costs about 4 us per message, so it stays off the

@@ -567,14 +567,17 @@ class Node:
 
     # -- subscribing ----------------------------------------------------------------------------
     def subscribe(self, key_expr: str, msg_type: type[M], handler: Callable[[str, M], None],
-                  remote_only: bool = False) -> None:
+                  remote_only: bool = False,
+                  on_refused: Callable[[str, bytes, MessageError], None] | None = None) -> None:
         """Decode and validate every sample; a bad one is logged with its key and reason, never handled.
 
         A sample on a key that is not a concrete key of ours (a wildcard such as `mcps/**`, another shape, an
         invalid id) is refused the same way: no handler ever sees it. Refusals are counted (`refused`) and
         logged at most once per subscription and reason per 10 s (`refusals`).
 
-        `remote_only`: not this session's own publications (e.g. a controller watching its peers' states)."""
+        `remote_only`: not this session's own publications (e.g. a controller watching its peers' states).
+        `on_refused(key, payload, error)`: also told of every sample on a key of ours that failed to decode,
+        under the node's lock like a handler (e.g. the pump answers a command it could not read)."""
         def cb(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             if keys.device_key(key) is None:
@@ -583,11 +586,14 @@ class Node:
                               "ignoring a sample on %r (subscribed to %s): not a key of this system", key[:200],
                               key_expr)
                 return
+            payload = sample.payload.to_bytes()
             try:
-                msg = decode(sample.payload.to_bytes(), msg_type, key)
+                msg = decode(payload, msg_type, key)
             except MessageError as e:
                 self.refused += 1
                 self.refusals(f"invalid message on {key_expr}", logging.WARNING, "%s", e)
+                if on_refused is not None:
+                    self._handle(on_refused, key, payload, e)
                 return
             self._handling.received_ns = time.time_ns()  # arrived and valid (the handler may wait for the lock)
             self._handle(handler, key, msg)

@@ -186,3 +186,28 @@ def test_canonical_encoding_rules_stated_hold() -> None:
     assert msgspec.json.encode([1.0, 0.00001, 1e22]) == b"[1.0,0.00001,1e22]"
     first = next(iter(json.loads(encode(protocol_doc.lockstep_messages()[2][1]))))
     assert first == "schema"
+
+
+def test_the_gate_rules_are_listed_in_the_order_the_pump_applies_them(text: str) -> None:
+    """Section 7's rules 3-12 quote the refusals in the order `CommandGate.check_command` tests them."""
+    from devices.pump.safety import CommandGate
+    code = inspect.getsource(CommandGate.check_command) + inspect.getsource(CommandGate._check)
+    section = text[text.index("3. **Form**"):text.index("## 8.")]
+    reasons = ["is not the command's controller_id", "is not nanoseconds since the Unix epoch",
+               "command identity refused", "has no liveliness token", "unknown action", "control lease held by",
+               "only the lease holder can release the lease", "s in the future", "stale command",
+               "exceeds the drug library maximum", "not after", "maximum dose per hour reached"]
+    for where, body in (("devices/pump/safety.py", code), ("PROTOCOL.md", section)):
+        found = [(body.find(r), r) for r in reasons]
+        assert all(i >= 0 for i, _ in found), f"{where} lacks {[r for i, r in found if i < 0]}"
+        assert [r for _, r in sorted(found)] == reasons, f"{where} gives the refusals in another order"
+
+
+def test_the_kinds_message_types_stated_are_the_controllers() -> None:
+    from controller import discovery
+    speaks = getattr(discovery, "SPEAKS", None)
+    if speaks is None:
+        pytest.skip("the controller does not require per-kind schema versions")
+    stated = {"patient": ("PatientState",), "monitor": ("BisMeasurement",),
+              "pump": ("PumpCommand", "PumpAnswer", "PumpStatus")}  # PROTOCOL.md section 8
+    assert speaks == stated

@@ -29,7 +29,7 @@ from mcps.core.messages import (
     schema_versions,
 )
 from recorder.view import ViewError
-from recorder.view.foxglove import SUBPROTOCOL, Feed, FeedLimits, case_ns
+from recorder.view.foxglove import SUBPROTOCOL, Feed, FeedLimits, Inbox, case_ns
 
 ROOM = "fx"
 NS = 1_000_000_000
@@ -146,6 +146,22 @@ def test_held_messages_are_bounded():
     assert feed.held == 2 and feed.dropped["held"] == 3
     out, _ = feed.handle([("info", INFO_KEY, info("monitor1", "monitor", "sim"), now)], now)
     assert [o.log_ns for o in out] == [0, 1 * NS]  # each at its own case time, not the latest
+    assert (feed.held, feed.held_bytes) == (0, 0)
+
+    one = len(bis(0, 0.0))
+    feed = Feed(FeedLimits(max_held_bytes=2 * one + 1))
+    feed.handle([("sample", BIS_KEY, bis(i, 0.0), now) for i in range(3)], now)
+    assert (feed.held, feed.held_bytes, feed.dropped["held"]) == (2, 2 * one, 1)
+
+
+def test_the_inbox_is_bounded_in_items_and_bytes():
+    inbox = Inbox(max_items=3, max_bytes=10)
+    assert inbox.put(("sample", BIS_KEY, b"12345", 0)) and inbox.put(("alive", BIS_KEY, True, 1))
+    assert not inbox.put(("sample", BIS_KEY, b"123456", 2))  # 11 bytes
+    assert inbox.put(("sample", BIS_KEY, b"12345", 3))
+    assert not inbox.put(("alive", BIS_KEY, True, 4))  # a fourth item
+    assert [i[3] for i in inbox.take()] == [0, 1, 3] and inbox.dropped == 2
+    assert inbox.put(("sample", BIS_KEY, b"1234567890", 5)) and inbox.take()[0][3] == 5  # room again once taken
 
 
 # -- the live view in real processes --------------------------------------------------------------------------

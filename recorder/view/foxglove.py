@@ -13,9 +13,10 @@ A room's clock is what its devices say in their `DeviceInfo` (asked when their l
 or published on a `config` key); messages that arrive before any device has told it are held (bounded)
 and go out once it is known, or as wall clock when no device has said within `clock_wait_s`.
 
-Bounded everywhere: the Zenoh callbacks only put `(what, key, payload, receive ns)` on a bounded queue
-(a full queue drops, counted); at most `max_channels` channels, `max_held` held messages and
-`max_asked` devices asked for their information, and information queries are paced (`info_per_s`).
+Bounded everywhere: the Zenoh callbacks only put `(what, key, payload, receive ns)` on an inbox bounded in
+items and bytes (a payload is cut one byte past `MAX_PAYLOAD_BYTES`, which the decoder then refuses; a full
+inbox drops, counted); at most `max_channels` channels, `max_held` held messages (`max_held_bytes` bytes)
+and `max_asked` devices asked for their information, and information queries are paced (`info_per_s`).
 
 foxglove-sdk 0.30.3, as read in the installed package (foxglove/__init__.py, channel.py,
 _foxglove_py/*.pyi) and github:foxglove/foxglove-sdk (rust/foxglove/src/websocket/handshake.rs,
@@ -41,7 +42,6 @@ from __future__ import annotations
 import collections
 import json
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -53,6 +53,7 @@ import zenoh
 
 from mcps.core import keys
 from mcps.core.messages import (
+    MAX_PAYLOAD_BYTES,
     MAX_RECORDING_CHANNELS,
     MESSAGE_TYPES,
     DeviceInfo,
@@ -98,11 +99,13 @@ class Out:
 class FeedLimits:
     max_channels: int = MAX_RECORDING_CHANNELS  # keys given a channel; a message on any further key is dropped
     max_held: int = 8192                        # messages held while their room's clock is not known yet
+    max_held_bytes: int = 16 << 20              # and their payloads' bytes
     max_asked: int = 4096                       # devices asked for their DeviceInfo
     clock_wait_s: float = 3.0                   # how long held messages wait for a device to tell the clock
 
     def __post_init__(self) -> None:
-        if self.max_channels < 1 or self.max_held < 0 or self.max_asked < 0 or not self.clock_wait_s >= 0:
+        if (self.max_channels < 1 or self.max_held < 0 or self.max_held_bytes < 0 or self.max_asked < 0
+                or not self.clock_wait_s >= 0):
             raise ViewError("Foxglove view", f"limits must be positive, got {self}")
 
 
@@ -119,17 +122,18 @@ class Feed:
     """A Foxglove view's decoding, case times and bounds, without Zenoh or Foxglove:
     `handle(items, now_ns) -> (messages to log, devices to ask for their DeviceInfo)`."""
 
-    def __init__(self, limits: FeedLimits = FeedLimits(), clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, limits: FeedLimits = FeedLimits(), monotonic: Callable[[], float] = time.monotonic) -> None:
         self.limits = limits
         self.rooms: dict[str, _Room] = {}
         self.types: dict[str, str] = {}  # key -> type name: the keys with a channel
         self.asked: set[tuple[str, str, str]] = set()
         self.held = 0
+        self.held_bytes = 0
         self.received = 0   # decoded
         self.forwarded = 0  # handed out to be logged
         self.refused = 0    # failed to decode
         self.dropped = collections.Counter[str]()  # why messages that decoded were not forwarded
-        self.refusals = RateLimitedLog(log, clock=clock)
+        self.refusals = RateLimitedLog(log, clock=monotonic)
 
     # -- rooms and clocks ------------------------------------------------------------------------------
     def _room(self, room: str) -> _Room:
@@ -171,6 +175,7 @@ class Feed:
         while r.held:
             key, type_name, payload, recv, case = r.held.popleft()
             self.held -= 1
+            self.held_bytes -= len(payload)
             self._emit(Out(key, type_name, payload, case if r.clock == "sim" else recv), out)
 
     def _emit(self, o: Out, out: list[Out]) -> None:
@@ -233,15 +238,16 @@ class Feed:
         if r.clock is not None:
             self._emit(Out(key, type_name, payload, r.latest_ns if r.clock == "sim" else recv), out)
             return
-        if self.held >= self.limits.max_held:
+        if self.held >= self.limits.max_held or self.held_bytes + len(payload) > self.limits.max_held_bytes:
             self.dropped["held"] += 1
-            self.refusals("held", logging.WARNING, "not forwarded to Foxglove: %d messages already wait for their "
-                          "room's clock (%s)", self.held, key)
+            self.refusals("held", logging.WARNING, "not forwarded to Foxglove: %d messages (%d bytes) already wait "
+                          "for their room's clock (%s)", self.held, self.held_bytes, key)
             return
         if not r.held:
             r.held_since_ns = recv
         r.held.append((key, type_name, payload, recv, r.latest_ns))
         self.held += 1
+        self.held_bytes += len(payload)
         self._ask(room, kind, dev, asks)
 
     def _expire(self, now_ns: int, out: list[Out]) -> None:
@@ -258,6 +264,34 @@ class Feed:
                 f"{self.held} waiting for their room's clock, dropped: {dropped}")
 
 
+class Inbox:
+    """What the Zenoh callbacks hand to the main thread, bounded in items and in payload bytes (an item
+    beyond either bound is dropped and counted). Thread-safe."""
+
+    def __init__(self, max_items: int, max_bytes: int) -> None:
+        self.max_items, self.max_bytes = max_items, max_bytes
+        self._items: list[Item] = []
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.dropped = 0
+
+    def put(self, item: Item) -> bool:
+        n = len(item[2]) if isinstance(item[2], bytes) else 0
+        with self._lock:
+            if len(self._items) >= self.max_items or self._bytes + n > self.max_bytes:
+                self.dropped += 1
+                return False
+            self._items.append(item)
+            self._bytes += n
+            return True
+
+    def take(self) -> list[Item]:
+        """Every item put since the last take, in order."""
+        with self._lock:
+            items, self._items, self._bytes = self._items, [], 0
+        return items
+
+
 @dataclass(frozen=True)
 class FoxgloveViewConfig:
     room: str = "or1"               # '*': every room (each key names its room)
@@ -265,18 +299,19 @@ class FoxgloveViewConfig:
     host: str = DEFAULT_HOST
     port: int = DEFAULT_PORT        # 0: a free port (FoxgloveView.port says which)
     limits: FeedLimits = field(default_factory=FeedLimits)
-    queue_max: int = 65_536         # items waiting for the main thread; beyond, dropped (counted)
+    inbox_max: int = 16_384         # items waiting for the main thread; beyond, dropped (counted)
+    inbox_max_bytes: int = 64 << 20  # and their payloads' bytes
     info_per_s: float = 20.0        # DeviceInfo queries at most this often
     info_timeout_s: float = 1.0
-    drain_s: float = 0.05           # the queue is drained and forwarded this often
+    drain_s: float = 0.05           # the inbox is drained and forwarded this often
     report_s: float = 1.0           # INFO log of the counts this often (when they changed)
 
     def __post_init__(self) -> None:
         keys.room_all(self.room)  # validates the room
         if not 0 <= self.port <= 65535:
             raise ViewError("Foxglove view", f"port must be 0..65535, got {self.port}")
-        if self.queue_max < 1 or not self.info_per_s > 0 or not self.drain_s > 0:
-            raise ViewError("Foxglove view", "queue_max, info_per_s and drain_s must be positive")
+        if self.inbox_max < 1 or self.inbox_max_bytes < 1 or not self.info_per_s > 0 or not self.drain_s > 0:
+            raise ViewError("Foxglove view", "inbox_max, inbox_max_bytes, info_per_s and drain_s must be positive")
 
 
 class FoxgloveView:
@@ -285,9 +320,7 @@ class FoxgloveView:
     def __init__(self, cfg: FoxgloveViewConfig) -> None:
         self.cfg = cfg
         self.feed = Feed(cfg.limits)
-        self.q: queue.Queue[Item] = queue.Queue(cfg.queue_max)
-        self.queue_full = 0
-        self._full_lock = threading.Lock()
+        self.inbox = Inbox(cfg.inbox_max, cfg.inbox_max_bytes)
         self.stop = StopEvent()
         self.ctx = foxglove.Context()
         self.channels: dict[str, foxglove.Channel] = {}
@@ -318,22 +351,15 @@ class FoxgloveView:
         return f"ws://{self.cfg.host}:{self.port}"
 
     # -- Zenoh callbacks: enqueue only -------------------------------------------------------------------
-    def _put(self, item: Item) -> None:
-        try:
-            self.q.put_nowait(item)
-        except queue.Full:
-            with self._full_lock:
-                self.queue_full += 1
-
     def _on_sample(self, s: zenoh.Sample) -> None:
-        self._put(("sample", str(s.key_expr), s.payload.to_bytes(), time.time_ns()))
+        self.inbox.put(("sample", str(s.key_expr), s.payload.to_bytes()[:MAX_PAYLOAD_BYTES + 1], time.time_ns()))
 
     def _on_alive(self, s: zenoh.Sample) -> None:
-        self._put(("alive", str(s.key_expr), s.kind == zenoh.SampleKind.PUT, time.time_ns()))
+        self.inbox.put(("alive", str(s.key_expr), s.kind == zenoh.SampleKind.PUT, time.time_ns()))
 
     def _on_reply(self, r: zenoh.Reply) -> None:
         if r.ok is not None:
-            self._put(("info", str(r.ok.key_expr), r.ok.payload.to_bytes(), time.time_ns()))
+            self.inbox.put(("info", str(r.ok.key_expr), r.ok.payload.to_bytes()[:MAX_PAYLOAD_BYTES + 1], time.time_ns()))
 
     # -- the main thread ----------------------------------------------------------------------------------
     def _channel(self, key: str, type_name: str) -> foxglove.Channel:
@@ -363,13 +389,8 @@ class FoxgloveView:
                 self.feed.refusals("info query", logging.WARNING, "could not ask %s for its information: %s", key, e)
 
     def drain(self) -> int:
-        """Forward what has arrived; the number of items taken from the queue."""
-        items: list[Item] = []
-        try:
-            while True:
-                items.append(self.q.get_nowait())
-        except queue.Empty:
-            pass
+        """Forward what has arrived; the number of items taken from the inbox."""
+        items = self.inbox.take()
         out, asks = self.feed.handle(items, time.time_ns())
         for o in out:
             self._channel(o.key, o.type_name).log(o.payload, log_time=o.log_ns)
@@ -378,7 +399,7 @@ class FoxgloveView:
         return len(items)
 
     def _counts(self) -> str:
-        return f"{self.feed.counts()}, {self.queue_full} lost to a full queue"
+        return f"{self.feed.counts()}, {self.inbox.dropped} lost to a full inbox"
 
     def run(self) -> None:
         """Until SIGINT/SIGTERM (or `self.stop`): drain, forward, and report the counts now and then."""

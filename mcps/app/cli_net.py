@@ -25,6 +25,7 @@ from devices.pump.safety import SafetyConfig
 from mcps.app.cli_options import (
     AwaitRecOpt,
     ClockOpt,
+    FollowClockOpt,
     RoomOpt,
     SpeedOpt,
     VerboseOpt,
@@ -70,7 +71,7 @@ def patient(
 
 @zenoh_options
 def monitor(
-    dev_id: str = typer.Option(MonitorNodeConfig.dev_id, "--id"), room: str = RoomOpt, clock: str = ClockOpt,
+    dev_id: str = typer.Option(MonitorNodeConfig.dev_id, "--id"), room: str = RoomOpt, clock: str = FollowClockOpt,
     dt: float = DtOpt,
     noise_seed: Optional[int] = typer.Option(None, "--noise-seed", help="Seed of the BIS noise (none: no noise)."),
     noise_stream: int = typer.Option(MonitorNodeConfig.noise_stream, "--noise-stream",
@@ -132,7 +133,7 @@ def pump(
 @zenoh_options
 def controller(
     algorithm: str = typer.Option(ControllerNodeConfig.algorithm, "--algorithm", help="model-based, pid or tci."),
-    dev_id: str = typer.Option(ControllerNodeConfig.dev_id, "--id"), room: str = RoomOpt, clock: str = ClockOpt,
+    dev_id: str = typer.Option(ControllerNodeConfig.dev_id, "--id"), room: str = RoomOpt, clock: str = FollowClockOpt,
     dt: float = DtOpt,
     target_bis: Optional[float] = typer.Option(None, "--target-bis"),
     target_ce: Optional[float] = typer.Option(None, "--target-ce", help="TCI effect-site target, ug/mL."),

@@ -24,6 +24,9 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 RoomOpt = typer.Option(keys.DEFAULT_ROOM, "--room", help="Operating room / bed this process belongs to.")
 ClockOpt = typer.Option("wall", "--clock", help="wall (real time, paced by --speed) or sim (lockstep).")
+# the monitor and the controller keep no time of their own: they act on each sample as it arrives
+FollowClockOpt = typer.Option("wall", "--clock", help="wall (acting on each sample as it arrives: the patient's and "
+                                                      "pump's --speed set the pace) or sim (lockstep).")
 SpeedOpt = typer.Option(1.0, "--speed", help="Wall-clock pacing factor (10 = ten times real time).")
 VerboseOpt = typer.Option(False, "--verbose", "-v", help="Log at INFO level.")
 AwaitRecOpt = typer.Option(False, "--await-recorder", help="Start publishing only once the room's recorder is visible.")

@@ -211,3 +211,10 @@ def test_the_kinds_message_types_stated_are_the_controllers() -> None:
     stated = {"patient": ("PatientState",), "monitor": ("BisMeasurement",),
               "pump": ("PumpCommand", "PumpAnswer", "PumpStatus")}  # PROTOCOL.md section 8
     assert speaks == stated
+
+
+def test_every_pump_alarm_condition_is_listed(text: str) -> None:
+    from devices.pump.safety import PRIORITY
+    section = text[text.index("## 11. Alarms"):text.index("## 12.")]
+    missing = [c for c in PRIORITY if f"`{c}`" not in section]
+    assert missing == [], "pump alarm conditions missing from PROTOCOL.md section 11"

@@ -211,16 +211,21 @@ class FoxgloveClient:
         raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-def test_view_live_foxglove_serves_a_lockstep_case_in_case_time(procs, hub):
-    session = hub[1]
-    view = procs.start("view", "view-live", "--foxglove", "--foxglove-port", "0", "--room", ROOM, "-v")
+def start_view(procs, room: str) -> int:  # noqa: ANN001
+    """`mcps view-live --foxglove --foxglove-port 0` on a room; the port it printed."""
+    view = procs.start("view", "view-live", "--foxglove", "--foxglove-port", "0", "--room", room, "-v")
 
     def announced() -> re.Match[str] | None:
         assert view.poll() is None, procs.log("view")
         return re.search(r"ws://127\.0\.0\.1:(\d+)", procs.log("view"))
     url = wait_for(announced, 60, "the view's URL")  # --foxglove-port 0: a free port, printed
     assert url is not None
-    port = int(url.group(1))
+    return int(url.group(1))
+
+
+def test_view_live_foxglove_serves_a_lockstep_case_in_case_time(procs, hub):
+    session = hub[1]
+    port = start_view(procs, ROOM)
 
     with pytest.raises(InvalidStatus):  # the old ws-protocol name alone is refused by foxglove-sdk 0.30's server
         connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"], proxy=None,  # type: ignore[list-item]
@@ -240,7 +245,8 @@ def test_view_live_foxglove_serves_a_lockstep_case_in_case_time(procs, hub):
             wait_alive(session, keys.alive(ROOM, kind, dev), proc=procs.procs[kind])
         procs.start("patient", "patient", *sim, "--patient", "13", "--duration-min", "60")
 
-        topics: dict[str, type[Message]] = {keys.bis(ROOM, "monitor1"): BisMeasurement, keys.pump_status(ROOM, "pump1"): PumpStatus}
+        topics: dict[str, type[Message]] = {keys.bis(ROOM, "monitor1"): BisMeasurement,
+                                            keys.pump_status(ROOM, "pump1"): PumpStatus}
         chans = client.until(lambda: all(client.channel(t) for t in topics) and [client.channel(t) for t in topics],
                              60, "the BIS and pump status channels advertised")
         client.subscribe(*(c["id"] for c in chans))
@@ -292,3 +298,27 @@ def test_view_live_refuses_what_it_cannot_serve():
             res = CliRunner().invoke(app, ["view-live", *args])
             assert res.exit_code == 2, (args, res.output)
             assert "error: " in res.output and message in res.output, (args, res.output)
+
+
+def test_view_live_foxglove_stamps_a_wall_clock_room_with_receive_times(procs, hub):
+    room = "fw"
+    port = start_view(procs, room)
+    with connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL],  # type: ignore[list-item]
+                 proxy=None, max_queue=4096, open_timeout=10) as ws:
+        client = FoxgloveClient(ws)
+        procs.start("pump", "pump", "--clock", "wall", "--speed", "10", "--room", room)  # a status every 0.1 s
+        ch = client.until(lambda: client.channel(keys.pump_status(room, "pump1")), 60, "the pump status channel")
+        client.subscribe(ch["id"])
+        validator = Draft202012Validator(json.loads(ch["schema"]))
+        had: list[int] = []  # when the client had each message (wall clock ns, taken after it was read)
+
+        def ten() -> bool:
+            had.extend(time.time_ns() for _ in client.data[len(had):])
+            return len(had) >= 10
+        client.until(ten, 60, "ten pump status messages")
+    for (_, log_ns, payload), had_ns in zip(client.data, had):
+        msg = json.loads(payload)
+        assert not list(validator.iter_errors(msg))
+        assert msg["stamp_ns"] <= log_ns <= had_ns  # received after it was sent, before the client had it
+    assert procs.stop("view") == 0
+    assert re.search(r"room fw: wall clock \(told by mcps/fw/pump/pump1/info\)", procs.log("view"))

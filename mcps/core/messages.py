@@ -429,14 +429,77 @@ def join_controller_history(chunks: list[ControllerHistory]) -> ControllerHistor
                              last_stamp_ns=last.last_stamp_ns, **joined[1])
 
 
-def json_schema(t: type[Message]) -> dict:
-    """The JSON Schema of one message type, as written to schemas/<Name>.json and into MCAP."""
-    s = msgspec.json.schema(t)
-    name = t.__name__
-    out = {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": f"{schema_name(t)}",
-           "title": name, "description": (t.__doc__ or "").strip()}
-    out.update(s)
+JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+
+# keywords whose value is a map of names to schemas, one schema, or a list of schemas (the rest are data)
+_SCHEMA_MAPS = ("properties", "$defs", "patternProperties")
+_SCHEMA_ONE = ("items", "additionalProperties", "not", "contains", "propertyNames")
+_SCHEMA_LIST = ("anyOf", "oneOf", "allOf", "prefixItems")
+
+
+def _is_object(node: dict) -> bool:
+    ty = node.get("type")
+    return ty == "object" or (isinstance(ty, list) and "object" in ty)
+
+
+def _schema_node(node: Any, defs: dict[str, Any], seen: tuple[str, ...] = ()) -> Any:
+    """One node of msgspec's schema in the plain form every JSON-Schema datatype parser reads (Foxglove's
+    among them): references inlined, enums typed, `X | None` as the type list [X, "null"], every object
+    with its `properties` (empty for a map) and an explicit `additionalProperties`."""
+    if not isinstance(node, dict):
+        return node
+    if "$ref" in node:
+        ref = str(node["$ref"]).removeprefix("#/$defs/")
+        if ref in seen:
+            raise ValueError(f"recursive message type {ref}: its schema cannot be inlined")
+        node = {**defs[ref], **{k: v for k, v in node.items() if k != "$ref"}}
+        seen = (*seen, ref)
+    out: dict[str, Any] = {}
+    for k, v in node.items():
+        if k in _SCHEMA_MAPS and isinstance(v, dict):
+            out[k] = {name: _schema_node(s, defs, seen) for name, s in v.items()}
+        elif k in _SCHEMA_ONE:
+            out[k] = _schema_node(v, defs, seen)
+        elif k in _SCHEMA_LIST and isinstance(v, list):
+            out[k] = [_schema_node(s, defs, seen) for s in v]
+        else:
+            out[k] = v
+    alts = out.get("anyOf")
+    if isinstance(alts, list) and len(alts) == 2 and {"type": "null"} in alts:
+        other = alts[1 - alts.index({"type": "null"})]
+        if isinstance(other.get("type"), str):  # nullable: one schema, null added to its type
+            del out["anyOf"]
+            out = {**other, **out, "type": [other["type"], "null"]}  # the field's description over its type's
+    if "enum" in out and "type" not in out and all(isinstance(v, str) for v in out["enum"]):
+        out = {"type": "string", **out}
+    if _is_object(out):
+        out.setdefault("properties", {})
+        out.setdefault("additionalProperties", True)  # a map of any values (msgspec says nothing)
     return out
+
+
+def json_schema(t: type[Message]) -> dict:
+    """The JSON Schema of one message type, as written to schemas/<Name>.json and into MCAP: draft 2020-12,
+    the message's object at the root with its properties inline (no $ref, no $defs), enums as typed
+    strings, nullable fields as a type list, the `schema` tag a required constant, ranges and patterns
+    kept, unknown properties refused at every level (maps excepted: their keys are free)."""
+    s = msgspec.json.schema(t)
+    body = _schema_node({"$ref": s["$ref"]}, s.get("$defs", {}))
+    tag = schema_name(t)
+    props: dict[str, Any] = dict(body["properties"])
+    props["schema"] = {"type": "string", "const": tag, "description": "schema name and version of this message type"}
+    required = list(body["required"])
+    if "schema" not in required:
+        required.insert(0, "schema")
+    maps = [k for k, p in props.items() if _is_object(p) and p.get("additionalProperties") is not False]
+    policy = ("Unknown properties are refused: a message with a property not listed here fails to decode "
+              "as a whole (additionalProperties: false)")
+    if maps:
+        names = maps[0] if len(maps) == 1 else ", ".join(maps[:-1]) + " and " + maps[-1]
+        policy += f"; {names} " + ("is a map" if len(maps) == 1 else "are maps") + " whose keys are free"
+    doc = " ".join((t.__doc__ or "").split())
+    return {"$schema": JSON_SCHEMA_DIALECT, "$id": tag, "title": t.__name__, "description": f"{doc} {policy}.",
+            "type": "object", "properties": props, "required": required, "additionalProperties": False}
 
 
 def schema_versions() -> dict[str, int]:

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from conftest import Inbox, popen, wait_alive
 
-from mcps.app.check import Sample, check_info, check_messages, check_stamp
+from mcps.app.check import PRIMARY, Sample, check_info, check_messages, check_stamp
 from mcps.core import keys
 from mcps.core.messages import BisMeasurement, DeviceInfo, PumpAnswer, PumpStatus, encode, schema_versions
 from mcps.core.net import DEFAULT_DT_S
@@ -37,9 +37,10 @@ def start_foreign(procs, name: str, script: str, *args: str) -> subprocess.Popen
 def run_kit(procs, *args: str, timeout_s: float = 120.0) -> tuple[int, dict[str, tuple[str, str]], str]:
     """`mcps check ARGS` as a process of the room: its exit code, its table's rows (check -> (result, reason))
     and its whole output."""
-    p = procs.start("kit", "check", *args)
+    name = f"kit{len(procs.procs)}"  # a log of its own per run
+    p = procs.start(name, "check", *args)
     code = p.wait(timeout_s)
-    out = procs.log("kit")
+    out = procs.log(name)
     rows: dict[str, tuple[str, str]] = {}
     for line in out.splitlines():
         for status in ("PASS", "FAIL", "WARN"):
@@ -69,11 +70,11 @@ def test_foreign_devices_import_nothing_but_zenoh_and_the_standard_library():
 
 
 # -- the kit's rules, pure --------------------------------------------------------------------------------------------
-def bis_sample(seq: int, *, stamp_ns: int | None = None, step: int = -1, t_s: float | None = None,
+def bis_sample(seq: int, *, stamp_ns: int | None = None, step: int | None = None, t_s: float | None = None,
                source: str = "m1") -> Sample:
     now = time.time_ns()
     msg = BisMeasurement(source=source, seq=seq, stamp_ns=now if stamp_ns is None else stamp_ns,
-                         t_s=float(seq) if t_s is None else t_s, step=step, bis=50.0, signal_quality_pct=90.0,
+                         t_s=float(seq) if t_s is None else t_s, step=seq if step is None else step, bis=50.0, signal_quality_pct=90.0,
                          valid=True)
     return Sample(keys.bis(ROOM, "m1"), encode(msg), now)
 
@@ -97,7 +98,8 @@ def test_a_conforming_sample_passes_every_message_rule():
     ([bis_sample(0, stamp_ns=time.time_ns() // 10**6)], "stamp", "is not nanoseconds since the Unix epoch"),
     ([bis_sample(0, stamp_ns=time.time_ns() // 10**6)], "stamp", "milliseconds?"),
     ([bis_sample(0, stamp_ns=time.time_ns() - 60 * 10**9)], "stamp", "-60."),
-    ([bis_sample(0, step=0)], "t_s and step", "a wall-clock message carries step -1"),
+    ([bis_sample(0, step=-1)], "t_s and step", "a wall-clock monitor's messages carry the case's step"),
+    ([bis_sample(0, step=4), bis_sample(1, step=3)], "t_s and step", "step went back from 4 to 3"),
     ([bis_sample(0, t_s=5.0), bis_sample(1, t_s=4.0)], "t_s and step", "t_s went back from 5 to 4"),
     ([bis_sample(0, source="m2")], "source is the device id", "'m2'"),
     ([Sample(keys.bis(ROOM, "m1"), b'{"schema": "mcps.BisMeasurement/1"}', 0)], "messages decode",
@@ -108,11 +110,20 @@ def test_each_broken_message_rule_fails_with_its_reason(samples, check, reason):
     assert status == "fail" and reason in why, why
 
 
+def test_a_wall_clock_pump_says_step_minus_one():
+    now = time.time_ns()
+    answer = PumpAnswer(source="pump1", seq=0, stamp_ns=now, command_source="c", command_seq=0, t_s=1.0, step=7,
+                        accepted=True, applied_rate_ml_per_h=1.0)
+    got = check_messages([Sample(keys.pump_answer(ROOM, "pump1"), encode(answer), now)], "pump1", "wall", 2.0)
+    status, why = {r.check: (r.status, r.reason) for r in got}["t_s and step"]
+    assert status == "fail" and "a wall-clock pump's statuses and answers carry step -1" in why
+
+
 def test_sim_clock_steps_count_from_zero_and_never_go_back():
     status, why = rows([bis_sample(0, step=3), bis_sample(1, step=2)], clock="sim")["t_s and step"]
     assert status == "fail" and "step went back from 3 to 2" in why
     status, why = rows([bis_sample(0, step=-1)], clock="sim")["t_s and step"]
-    assert status == "fail" and "carries its step" in why
+    assert status == "fail" and "a sim-clock message carries the case's step" in why
 
 
 def test_info_rules_name_what_a_controller_would_refuse():
@@ -167,19 +178,29 @@ def test_check_pump_refuses_to_drive_a_pump_another_controller_holds(procs, hub)
     wait_alive(hub[1], keys.alive(ROOM, "pump", "pump1"), proc=pump)
     holder = start_foreign(procs, "holder", "foreign_controller.py", "--room", ROOM, "--id", "holder")
     status = Inbox(hub[1], keys.pump_status(ROOM, "pump1"), PumpStatus)
+    answers = Inbox(hub[1], keys.pump_answer(ROOM, "pump1"), PumpAnswer)
     try:
-        # the foreign controller binds no patient here, so it never commands: take the lease in its name
+        # the foreign controller binds no patient here, so it never commands: take the lease in its name (again
+        # until accepted: the pump may not have seen its token yet)
         wait_alive(hub[1], keys.alive(ROOM, "controller", "holder"), proc=holder)
-        cmd = {"schema": "mcps.PumpCommand/1", "source": "holder", "seq": 0, "stamp_ns": time.time_ns(),
-               "controller_id": "holder", "t_s": 0.0, "step": -1, "action": "stop"}
-        hub[1].put(keys.pump_command(ROOM, "pump1"), json.dumps(cmd))
-        n = len(status)
-        status.wait(lambda s: s.lease_holder == "holder", since=n, what="the lease held by holder")
+
+        def take(seq: int) -> bool:
+            cmd = {"schema": "mcps.PumpCommand/1", "source": "holder", "seq": seq, "stamp_ns": time.time_ns(),
+                   "controller_id": "holder", "t_s": 0.0, "step": -1, "action": "stop"}
+            n = len(answers)
+            hub[1].put(keys.pump_command(ROOM, "pump1"), json.dumps(cmd))
+            accepted = answers.wait(lambda a: a.command_source == "holder" and a.command_seq == seq, since=n,
+                                    timeout_s=5.0, what=f"the answer to {seq}").accepted
+            time.sleep(0.0 if accepted else 0.1)
+            return bool(accepted)
+        assert any(take(seq) for seq in range(20)), [a.reason for a in answers.items]
+        status.wait(lambda s: s.lease_holder == "holder", since=0, what="the lease held by holder")
         code, table, out = run_kit(procs, "pump", "--room", ROOM, "--id", "pump1")
         assert code == 1 and table["pump free"][0] == "FAIL" and "lease held by holder" in table["pump free"][1], out
         assert "valid rate command accepted" not in table  # nothing was sent
     finally:
         status.close()
+        answers.close()
 
 
 def test_the_foreign_monitor_passes_check_device(procs, hub):
@@ -207,7 +228,7 @@ def test_the_broken_monitor_fails_check_device_with_every_reason(procs, hub):
                           ("source is the device id", "'someone-else'"),
                           ("sequence", "seq jumped from "),
                           ("stamp", "is not nanoseconds since the Unix epoch"),
-                          ("t_s and step", "a wall-clock message carries step -1")):
+                          ("t_s and step", "step went back from ")):
         assert table[check][0] == "FAIL" and reason in table[check][1], (check, table.get(check), out)
     jump = re.search(r"seq jumped from (\d+) to (\d+)", table["sequence"][1])
     assert jump is not None and int(jump[2]) == int(jump[1]) + 2
@@ -239,7 +260,7 @@ def test_foreign_monitor_and_controller_close_the_loop_with_the_projects_patient
         status.wait(lambda s: s.lease_holder == "vendor-ctl" and s.delivered_mg_per_s > 0, timeout_s=30.0,
                     what="the pump infusing under the foreign controller's lease")
         low = bis.wait(lambda b: b.bis < 60.0, timeout_s=60.0, what="BIS below 60 (anaesthetised)")
-        assert low.t_s > first.t_s and low.step == -1
+        assert low.t_s > first.t_s and low.step > first.step  # the patient's t_s and step, copied
         mine = [a for a in answers.items if a.command_source == "vendor-ctl"]
         assert len(mine) >= 10 and all(a.accepted for a in mine), [a.reason for a in mine if not a.accepted]
         n = len(status)
@@ -249,3 +270,16 @@ def test_foreign_monitor_and_controller_close_the_loop_with_the_projects_patient
     finally:
         for inbox in (bis, answers, status):
             inbox.close()
+
+
+def test_the_projects_patient_monitor_and_pump_pass_check_device(procs, hub):
+    started = {("patient", "patient1"): procs.start("patient", "patient", "--room", ROOM, "--speed", "10",
+                                                    "--duration-min", "30"),
+               ("monitor", "monitor1"): procs.start("monitor", "monitor", "--room", ROOM),
+               ("pump", "pump1"): procs.start("pump", "pump", "--room", ROOM, "--speed", "10")}
+    for (kind, dev), p in started.items():
+        wait_alive(hub[1], keys.alive(ROOM, kind, dev), proc=p)
+    for kind, dev in started:
+        code, table, out = run_kit(procs, "device", "--room", ROOM, "--kind", kind, "--id", dev)
+        assert code == 0 and out.rstrip().endswith("all passed"), out
+        assert table["sample"] == ("PASS", f"5 {PRIMARY[kind]} messages"), out

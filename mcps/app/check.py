@@ -5,8 +5,8 @@ token, its DeviceInfo (decoded with the project's decoder; identity, schema vers
 compatibility rules of `controller.discovery`), then a sample of the messages it publishes, each decoded
 with `mcps.core.messages.decode` and held to the protocol's rules: the sender's own id as `source`; `seq`
 per key increasing by exactly 1 (from 0 when the kit saw the first one), never repeated; `stamp_ns` in
-nanoseconds since the Unix epoch and near the kit's own clock; `t_s` never going back; `step` -1 on every
-wall-clock message, and on the sim clock counting from 0 and never going back.
+nanoseconds since the Unix epoch and near the kit's own clock; `t_s` and `step` never going back, `step`
+as PROTOCOL.md's section 4 says each kind fills it in on its clock (`step_rule`).
 
 `check pump --room R --id P` acts as a controller (liveliness tokens of its own ids) and drives a wall-clock
 pump through the command gate's cases, one command each, reading the PumpAnswer to each: a valid rate
@@ -118,6 +118,22 @@ def check_stamp(stamp_ns: int, received_ns: int, tolerance_s: float) -> str:
     return ""
 
 
+def step_rule(kind: str, clock: str, step: int) -> str:
+    """'' when a data message's `step` is what PROTOCOL.md (section 4, "Time") says a `kind` puts there on
+    `clock`, else why not. Today: the sim clock numbers every message with the case's step (from 0); on the
+    wall clock the pump says -1, the patient counts its ticks from 0 and the monitor copies its patient's step,
+    and a controller copies its BIS sample's step (-1 when it steps without one). Issue 12's one time base
+    may change the wall-clock rule: this is the one place to follow it."""
+    if clock == "sim" and step < 0:
+        return "a sim-clock message carries the case's step (from 0)"
+    if clock == "wall" and kind == "pump" and step != -1:
+        return "a wall-clock pump's statuses and answers carry step -1"
+    if clock == "wall" and kind in ("patient", "monitor") and step < 0:
+        return (f"a wall-clock {kind}'s messages carry the case's step (the patient's tick count, from 0"
+                f"{'; the monitor copies it' if kind == 'monitor' else ''})")
+    return ""
+
+
 def check_info(info: DeviceInfo, room: str, kind: str, dev: str, needs: LoopNeeds) -> list[Row]:
     """The DeviceInfo rules a controller applies before it binds a device (identity, schema versions,
     `controller.discovery.check_compatible`)."""
@@ -208,24 +224,24 @@ def check_messages(samples: list[Sample], dev: str, clock: str, tolerance_s: flo
     t.add("stamp", not stamps, _first(stamps) if stamps else "ns since the Unix epoch, near the kit's clock")
     times: list[str] = []
     last_t: dict[str, tuple[float, int]] = {}
+    kinds = {keys.parse(s.key)[1] for s, _ in decoded}
     for s, m in decoded:
         t_raw = getattr(m, "t_s", None)
         if keys.parse(s.key)[3] not in DATA_SIGNALS or t_raw is None:
             continue
         t_s, step = float(t_raw), int(getattr(m, "step", -1))
-        if clock == "wall" and step != -1:
-            times.append(f"step {step} on {s.key}: a wall-clock message carries step -1")
-        elif clock == "sim" and step < 0:
-            times.append(f"step {step} on {s.key}: a sim-clock message carries its step (from 0)")
+        why = step_rule(keys.parse(s.key)[1], clock, step)
+        if why:
+            times.append(f"step {step} on {s.key}: {why}")
         prev_t = last_t.get(s.key)
         if prev_t is not None:
             if t_s < prev_t[0]:
                 times.append(f"t_s went back from {prev_t[0]:g} to {t_s:g} on {s.key}")
-            if clock == "sim" and step < prev_t[1]:
+            if step >= 0 and step < prev_t[1]:
                 times.append(f"step went back from {prev_t[1]} to {step} on {s.key}")
-        last_t[s.key] = (t_s, step)
-    t.add("t_s and step", not times, _first(times) if times else
-          ("t_s never back, step -1" if clock == "wall" else "t_s and step never back"))
+        last_t[s.key] = (t_s, max(step, prev_t[1]) if prev_t is not None else step)
+    t.add("t_s and step", not times, _first(times) if times else "t_s and step never back, " + (
+        "step -1" if clock == "wall" and kinds == {"pump"} else "steps as section 4 of PROTOCOL.md says"))
     return t.rows
 
 

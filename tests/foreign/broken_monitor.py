@@ -6,7 +6,7 @@ by --faults (comma-separated, default all of them):
 
 - seq-jump: its sequence numbers go 0, 2, 4, ... (the protocol: +1 per message per key);
 - stamp-ms: stamp_ns carries milliseconds since the epoch (the protocol: nanoseconds);
-- step-count: a wall-clock message counts its step 0, 1, 2 (the protocol: -1 on the wall clock);
+- step-back: its steps count down (the protocol: a monitor copies its patient's step, which never goes back);
 - empty-schemas: its DeviceInfo lists no schema versions;
 - kind-pump: its DeviceInfo says kind "pump" on a monitor's info key;
 - other-source: its messages name another device as their source.
@@ -20,7 +20,7 @@ import time
 
 import zenoh
 
-FAULTS = ("seq-jump", "stamp-ms", "step-count", "empty-schemas", "kind-pump", "other-source")
+FAULTS = ("seq-jump", "stamp-ms", "step-back", "empty-schemas", "kind-pump", "other-source")
 
 
 def main() -> None:
@@ -65,7 +65,7 @@ def main() -> None:
         while not stopping:
             stamp = time.time_ns() // 10**6 if "stamp-ms" in faults else time.time_ns()
             msg = {"schema": "mcps.BisMeasurement/1", "source": source, "seq": 2 * k if "seq-jump" in faults else k,
-                   "stamp_ns": stamp, "t_s": float(k), "step": k if "step-count" in faults else -1, "bis": 90.0,
+                   "stamp_ns": stamp, "t_s": float(k), "step": 10**6 - k if "step-back" in faults else k, "bis": 90.0,
                    "signal_quality_pct": 95.0, "valid": True}
             pub.put(json.dumps(msg))
             k += 1

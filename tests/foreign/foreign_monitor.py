@@ -3,9 +3,9 @@
 
 It measures one patient: the one given with --patient, else the first patient whose liveliness token it
 sees. Every PatientState of that patient (on its own key, naming itself as source) becomes one
-BisMeasurement: the true BIS plus seeded Gaussian noise, clamped to 0-100. Wall clock: step -1 and the
-patient's t_s; sim clock: the patient's step, and a state re-sent for a step already measured gets the
-same reading again. It answers DeviceInfo on its info key and declares its liveliness token last.
+BisMeasurement: the true BIS plus seeded Gaussian noise, clamped to 0-100, with the t_s and step of the
+state it measured (PROTOCOL.md, "Time"); on the sim clock a state re-sent for a step already measured gets
+the same reading again. It answers DeviceInfo on its info key and declares its liveliness token last.
 
     python foreign_monitor.py --room or1 --id vendor-bis --connect tcp/127.0.0.1:7447
 """
@@ -89,7 +89,7 @@ class Monitor:
                 fields = self.last[1]  # the same step re-sent: the same reading
             else:
                 bis = min(100.0, max(0.0, float(st["bis_true"]) + self.rng.gauss(0.0, self.noise_std)))
-                fields = {"t_s": float(st["t_s"]), "step": st["step"] if self.clock == "sim" else -1, "bis": bis,
+                fields = {"t_s": float(st["t_s"]), "step": st["step"], "bis": bis,
                           "signal_quality_pct": 95.0, "valid": True}
                 self.last = (st["step"], fields)
             msg = {"schema": "mcps.BisMeasurement/1", "source": self.id, "seq": self.seq, "stamp_ns": time.time_ns(),

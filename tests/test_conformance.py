@@ -18,7 +18,16 @@ from conftest import Inbox, popen, wait_alive
 
 from mcps.app.check import PRIMARY, Sample, check_info, check_messages, check_stamp
 from mcps.core import keys
-from mcps.core.messages import BisMeasurement, DeviceInfo, PumpAnswer, PumpStatus, encode, schema_versions
+from mcps.core.messages import (
+    BisMeasurement,
+    ControllerState,
+    DeviceInfo,
+    Modes,
+    PumpAnswer,
+    PumpStatus,
+    encode,
+    schema_versions,
+)
 from mcps.core.net import DEFAULT_DT_S
 
 ROOM = "conf1"
@@ -283,3 +292,25 @@ def test_the_projects_patient_monitor_and_pump_pass_check_device(procs, hub):
         code, table, out = run_kit(procs, "device", "--room", ROOM, "--kind", kind, "--id", dev)
         assert code == 0 and out.rstrip().endswith("all passed"), out
         assert table["sample"] == ("PASS", f"5 {PRIMARY[kind]} messages"), out
+
+
+def test_the_projects_controller_binds_the_foreign_monitor_and_closes_the_loop(procs, hub):
+    session = hub[1]
+    states = Inbox(session, keys.controller_state(ROOM, "controller1"), ControllerState)
+    config = Inbox(session, keys.device_config(ROOM, "controller", "controller1"), DeviceInfo)
+    try:
+        started = {("pump", "pump1"): procs.start("pump", "pump", "--room", ROOM, "--speed", "10"),
+                   ("patient", "patient1"): procs.start("patient", "patient", "--room", ROOM, "--speed", "10",
+                                                        "--duration-min", "30"),
+                   ("monitor", "vendor-bis"): start_foreign(procs, "monitor", "foreign_monitor.py", "--room", ROOM,
+                                                            "--id", "vendor-bis"),
+                   ("controller", "controller1"): procs.start("controller", "controller", "--room", ROOM)}
+        for (kind, dev), p in started.items():
+            wait_alive(session, keys.alive(ROOM, kind, dev), proc=p)
+        st = states.wait(lambda s: s.mode == Modes.CLOSED_LOOP and s.requested_rate_mg_per_s > 0, timeout_s=60.0,
+                         what="the project's controller in closed loop on the foreign monitor's BIS")
+        assert st.input_bis_valid and st.input_bis_seq >= 0
+        config.wait(lambda i: i.detail.get("monitor") == "vendor-bis", what="the loop built with monitor vendor-bis")
+    finally:
+        states.close()
+        config.close()

@@ -270,6 +270,9 @@ def test_foreign_monitor_and_controller_close_the_loop_with_the_projects_patient
                     what="the pump infusing under the foreign controller's lease")
         low = bis.wait(lambda b: b.bis < 60.0, timeout_s=60.0, what="BIS below 60 (anaesthetised)")
         assert low.t_s > first.t_s and low.step > first.step  # the patient's t_s and step, copied
+        for kind, dev in (("controller", "vendor-ctl"), ("monitor", "vendor-bis")):  # both pass the kit in the loop
+            code, table, out = run_kit(procs, "device", "--room", ROOM, "--kind", kind, "--id", dev)
+            assert code == 0 and out.rstrip().endswith("all passed"), out
         mine = [a for a in answers.items if a.command_source == "vendor-ctl"]
         assert len(mine) >= 10 and all(a.accepted for a in mine), [a.reason for a in mine if not a.accepted]
         n = len(status)

@@ -496,8 +496,10 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
             time.sleep(0.1)
             continue
         break
-    ok = table.add("valid rate command accepted", *_verdict(first, True, applied=rate))
-    if not ok:
+    ok, why = _verdict(first, True, applied=rate)
+    if isinstance(first, PumpAnswer) and "identity" in first.reason:
+        why += " (a signed pump, started with --keys: the kit's commands are unsigned)"
+    if not table.add("valid rate command accepted", ok, why):
         return
     last_ok = d.seq[a] - 1
 

@@ -6,7 +6,7 @@ monitor announcing that patient and the first compatible pump (wall clock, the s
 with a rate limit, schema versions it speaks), then closes the loop with a proportional law: on every
 valid BIS sample of its monitor newer than the last one, rate = gain * (BIS - target) mL/h within
 0 and the pump's maximum, as a PumpCommand in its own name (its liveliness token is declared before its
-first command). It counts the pump's answers naming it; on SIGINT/SIGTERM it stops the pump and releases
+first command), and a ControllerState with the sample's t_s and step and the BIS it acted on. It counts the pump's answers naming it; on SIGINT/SIGTERM it stops the pump and releases
 its lease.
 
     python foreign_controller.py --room or1 --id vendor-ctl --connect tcp/127.0.0.1:7447
@@ -23,7 +23,8 @@ import time
 import zenoh
 
 log = logging.getLogger("vendor-ctl")
-SPEAKS = {"BisMeasurement": 1, "PumpCommand": 1, "PumpAnswer": 1, "PumpStatus": 1, "DeviceInfo": 1}
+SPEAKS = {"BisMeasurement": 1, "PumpCommand": 1, "PumpAnswer": 1, "PumpStatus": 1, "DeviceInfo": 1,
+          "ControllerState": 2}
 
 
 def session(connect: list[str], listen: list[str]) -> zenoh.Session:
@@ -72,6 +73,8 @@ class Controller:
             self.s.declare_subscriber(f"mcps/{self.room}/pump/*/answer", self.on_answer),
         ]
         self.pub: zenoh.Publisher | None = None
+        self.state_pub = self.s.declare_publisher(f"mcps/{self.room}/controller/{self.id}/state")
+        self.state_seq = 0
 
     def info(self, kind: str, dev: str) -> dict | None:
         for r in self.s.get(f"mcps/{self.room}/{kind}/{dev}/info", timeout=2.0):
@@ -159,6 +162,13 @@ class Controller:
             self.last_t_s = float(b["t_s"])
             rate = min(float(pump["max_rate_ml_per_h"]), max(0.0, self.gain * (float(b["bis"]) - self.target)))
             self.command("rate", rate, float(b["t_s"]))
+            state = {"schema": "mcps.ControllerState/2", "source": self.id, "seq": self.state_seq,
+                     "stamp_ns": time.time_ns(), "t_s": float(b["t_s"]), "step": b.get("step", -1),
+                     "algorithm": "vendor-proportional", "mode": "closed-loop", "target_bis": self.target,
+                     "requested_rate_mg_per_s": rate * float(pump["concentration_mg_per_ml"]) / 3600.0,
+                     "input_bis": float(b["bis"]), "input_bis_valid": True, "input_bis_seq": b.get("seq", -1)}
+            self.state_seq += 1
+            self.state_pub.put(json.dumps(state))
 
     def on_answer(self, sample: zenoh.Sample) -> None:
         try:

@@ -48,8 +48,8 @@ from mcps.core.net import DEFAULT_DT_S, ZenohOptions, open_session
 
 Status = Literal["pass", "fail", "warn"]
 
-# What each kind of device publishes on its own key space (the kit samples these; `fault`, `command` and the
-# pump's `command` are others' inputs), and the signal the sample size counts.
+# What each kind of device publishes on its own key space (the kit samples these; a `fault` and the pump's
+# `command` are others' inputs to it), and the signal the sample size counts.
 PUBLISHES: dict[str, tuple[str, ...]] = {
     "patient": ("state", "alarm"),
     "monitor": ("bis", "alarm"),
@@ -299,7 +299,7 @@ def _token_row(table: Table, session: zenoh.Session, token: str, timeout_s: floa
 
 
 def fetch_info(session: zenoh.Session, table: Table, room: str, kind: str, dev: str,
-               timeout_s: float) -> DeviceInfo | None:
+               timeout_s: float, stamp_tolerance_s: float = 5.0) -> DeviceInfo | None:
     """Query the device's info queryable: rows for the reply and its decoding; the info, or None."""
     key = keys.info(room, kind, dev)
     payload: bytes | None = None
@@ -318,7 +318,7 @@ def fetch_info(session: zenoh.Session, table: Table, room: str, kind: str, dev: 
         return None
     assert isinstance(info, DeviceInfo)
     table.add("info decodes", True, str(json.loads(payload).get("schema", "")))
-    why = check_stamp(info.stamp_ns, received_ns, 5.0)
+    why = check_stamp(info.stamp_ns, received_ns, stamp_tolerance_s)
     table.add("info stamp", not why, why or "ns since the Unix epoch, near the kit's clock")
     return info
 
@@ -339,16 +339,16 @@ def check_device(cfg: DeviceCheck, net: ZenohOptions) -> Table:
     table = Table(f"mcps check device: {cfg.kind} {cfg.dev} in room {cfg.room}")
     session = open_session(net)
     try:
-        key_expr = f"{keys.PREFIX}/{cfg.room}/{cfg.kind}/{cfg.dev}/*"
-        keys.alive(cfg.room, cfg.kind, cfg.dev)  # checks room, kind and id
-        inbox = Collector(session, key_expr)
-        token = keys.alive(cfg.room, cfg.kind, cfg.dev)
+        token = keys.alive(cfg.room, cfg.kind, cfg.dev)  # checks room, kind and id
+        inbox = Collector(session, f"{keys.PREFIX}/{cfg.room}/{cfg.kind}/{cfg.dev}/*")  # before the token: all of it
         if not _token_row(table, session, token, cfg.timeout_s):
             return table
-        info = fetch_info(session, table, cfg.room, cfg.kind, cfg.dev, min(cfg.timeout_s, 5.0))
-        clock = cfg.clock or (info.clock if info is not None else "wall")
+        info = fetch_info(session, table, cfg.room, cfg.kind, cfg.dev, min(cfg.timeout_s, 5.0),
+                          max(cfg.stamp_tolerance_s, 5.0))
+        clock = info.clock if info is not None else (cfg.clock or "wall")  # the clock its messages follow
         if info is not None:
-            table.extend(check_info(info, cfg.room, cfg.kind, cfg.dev, LoopNeeds(clock=clock, dt_s=cfg.dt_s)))
+            needs = LoopNeeds(clock=cfg.clock or info.clock, dt_s=cfg.dt_s)
+            table.extend(check_info(info, cfg.room, cfg.kind, cfg.dev, needs))
         primary = PRIMARY.get(cfg.kind, "state")
         signals = PUBLISHES.get(cfg.kind, ())
         got = inbox.wait(lambda s: s.key.rsplit("/", 1)[1] == primary, cfg.timeout_s, cfg.samples)
@@ -397,11 +397,10 @@ class PumpDriver:
         fields.update(over)
         return fields
 
-    def send(self, fields: dict, raw: bytes | None = None) -> PumpAnswer | str:
-        """Put a command; the decoded answer naming it, or why there is none."""
+    def send(self, fields: dict) -> PumpAnswer | str:
+        """Put a command (as JSON, whatever its fields); the decoded answer naming it, or why there is none."""
         n = len(self.answers)
-        payload = raw if raw is not None else json.dumps(fields).encode()
-        self.session.put(self.key, payload)
+        self.session.put(self.key, json.dumps(fields).encode())
         cid, seq = fields["controller_id"], fields["seq"]
 
         def names_it(s: Sample) -> bool:
@@ -466,11 +465,10 @@ def check_pump(cfg: PumpCheck, net: ZenohOptions) -> Table:
             return table
         driver = PumpDriver(session, cfg)
         got = driver.status.wait(lambda s: True, cfg.timeout_s)
-        status = decode(got[0].payload, PumpStatus, got[0].key) if got else None
-        if not table.add("pump free", status is not None and isinstance(status, PumpStatus)
-                         and status.lease_holder in ("", a), "no status within the time" if status is None else
-                         f"lease held by {status.lease_holder}: the kit drives only a pump no controller holds"
-                         if isinstance(status, PumpStatus) and status.lease_holder not in ("", a) else "no lease holder"):
+        holder = _lease_holder(got[0]) if got else None
+        if not table.add("pump free", holder in ("", a), f"no valid status within {cfg.timeout_s:g} s" if holder is None
+                         else f"lease held by {holder}: the kit drives only a pump no controller holds" if holder
+                         else "no lease holder"):
             return table
         for who in (a, b):
             tokens.append(session.liveliness().declare_token(keys.alive(cfg.room, "controller", who)))
@@ -557,12 +555,21 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
     if isinstance(tokenless, PumpAnswer) and tokenless.accepted:
         d.send(d.command(c, "release"))  # it took the lease: hand it back
     n = len(d.status)
-    left = d.status.wait(lambda s: _stopped_and_free(s), 10.0, since=n)
+    left = d.status.wait(_stopped_and_free, 10.0, since=n)
     table.add("left stopped and free", bool(left), "status: rate 0 mL/h, no lease holder" if left else
               "no status with rate 0 and no lease holder within 10 s")
-    answers = [s for s in d.answers.snapshot()]
+    answers = d.answers.snapshot()
     table.extend(Row(f"answers: {r.check}", r.status, r.reason)
                  for r in check_messages(answers, d.cfg.pump, "wall", 2.0))
+
+
+def _lease_holder(s: Sample) -> str | None:
+    """The lease holder a status names (None: not a valid status)."""
+    try:
+        st = decode(s.payload, PumpStatus, s.key)
+    except MessageError:
+        return None
+    return st.lease_holder if isinstance(st, PumpStatus) else None
 
 
 def _stopped_and_free(s: Sample) -> bool:

@@ -147,8 +147,7 @@ def test_info_rules_name_what_a_controller_would_refuse():
             ({"schema_versions": {"BisMeasurement": 1, "Frobnication": 1}}, "info schema versions",
              "unknown message types Frobnication"),
             ({"schema_versions": {"BisMeasurement": 2}}, "info schema versions", "BisMeasurement v2"),
-            ({"schema_versions": {"DeviceInfo": 1}}, "info schema versions", "does not list what it publishes: "
-                                                                             "BisMeasurement"),
+            ({"schema_versions": {"DeviceInfo": 1}}, "controller compatibility", "do not list BisMeasurement"),
             ({"dt_s": 0.5}, "controller compatibility", "sample time 0.5 s"),
             ({"clock": "sim"}, "controller compatibility", "clock sim"),
             ({"detail": {"bis_min": "80", "bis_max": "20"}}, "controller compatibility", "BIS range 80-20")):
@@ -317,3 +316,11 @@ def test_the_projects_controller_binds_the_foreign_monitor_and_closes_the_loop(p
     finally:
         states.close()
         config.close()
+
+
+def test_a_controller_must_list_the_state_it_publishes():
+    from controller.discovery import LoopNeeds
+    info = DeviceInfo(source="c1", seq=0, stamp_ns=time.time_ns(), kind="controller", room=ROOM, software_version="x",
+                      clock="wall", dt_s=1.0, schema_versions={"PumpCommand": 1})
+    got = {r.check: (r.status, r.reason) for r in check_info(info, ROOM, "controller", "c1", LoopNeeds())}
+    assert got["info schema versions"] == ("fail", "does not list what it publishes: ControllerState")

@@ -31,7 +31,7 @@ from typing import Any, Literal
 import typer
 import zenoh
 
-from controller.discovery import Incompatible, LoopNeeds, check_compatible
+from controller.discovery import SPEAKS, Incompatible, LoopNeeds, check_compatible
 from mcps.app.cli_options import RoomOpt, fail, zenoh_options
 from mcps.core import keys
 from mcps.core.messages import (
@@ -154,8 +154,9 @@ def check_info(info: DeviceInfo, room: str, kind: str, dev: str, needs: LoopNeed
               if n in ours and ours[n] != v]
     if differ:
         problems.append("other versions: " + ", ".join(differ))
-    own = keys.message_type_name(f"{keys.PREFIX}/{room}/{kind}/{dev}/{PRIMARY.get(kind, '')}")  # its main signal's
-    missing = [own] if own is not None and own not in info.schema_versions else []
+    # what it must list: the controller's rule for the kinds it binds (below); for the others, its main signal's type
+    own = keys.message_type_name(f"{keys.PREFIX}/{room}/{kind}/{dev}/{PRIMARY.get(kind, '')}")
+    missing = [own] if kind not in SPEAKS and own is not None and own not in info.schema_versions else []
     if info.schema_versions and missing:
         problems.append(f"does not list what it publishes: {', '.join(missing)}")
     t.add("info schema versions", not problems, "; ".join(problems) or

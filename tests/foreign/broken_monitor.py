@@ -41,6 +41,8 @@ def main() -> None:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(args.connect))
     conf.insert_json5("listen/endpoints", json.dumps(args.listen))
+    if args.listen:
+        conf.insert_json5("scouting/gossip/autoconnect_strategy", '{peer: {to_router: "always", to_peer: "greater-zid"}}')
     s = zenoh.open(conf)
     base = f"mcps/{args.room}/monitor/{args.id}"
     source = "someone-else" if "other-source" in faults else args.id
@@ -55,7 +57,7 @@ def main() -> None:
         query.reply(f"{base}/info", json.dumps(info))
 
     queryable = s.declare_queryable(f"{base}/info", on_info)
-    pub = s.declare_publisher(f"{base}/bis")
+    pub = s.declare_publisher(f"{base}/bis", congestion_control=zenoh.CongestionControl.BLOCK, express=True)
     token = s.liveliness().declare_token(f"{base}/alive")
     stopping: list[int] = []
     signal.signal(signal.SIGINT, lambda *_: stopping.append(1))

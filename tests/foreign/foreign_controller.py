@@ -33,6 +33,8 @@ def session(connect: list[str], listen: list[str]) -> zenoh.Session:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if listen:  # of two listening peers only the greater id dials the other (PROTOCOL.md, "Joining")
+        conf.insert_json5("scouting/gossip/autoconnect_strategy", '{peer: {to_router: "always", to_peer: "greater-zid"}}')
     return zenoh.open(conf)
 
 
@@ -66,15 +68,17 @@ class Controller:
         self.accepted = self.refused = 0
         self.bound: dict[str, dict] = {}  # kind -> DeviceInfo
         self.s = session(args.connect, args.listen)
-        self.token = self.s.liveliness().declare_token(f"mcps/{self.room}/controller/{self.id}/alive")
         self.subs = [
             self.s.declare_queryable(f"mcps/{self.room}/controller/{self.id}/info", self.on_info),
             self.s.declare_subscriber(f"mcps/{self.room}/monitor/*/bis", self.on_bis),
             self.s.declare_subscriber(f"mcps/{self.room}/pump/*/answer", self.on_answer),
         ]
         self.pub: zenoh.Publisher | None = None
-        self.state_pub = self.s.declare_publisher(f"mcps/{self.room}/controller/{self.id}/state")
+        self.state_pub = self.s.declare_publisher(f"mcps/{self.room}/controller/{self.id}/state",
+                                                  congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         self.state_seq = 0
+        # after its subscriptions and queryable, before its first command
+        self.token = self.s.liveliness().declare_token(f"mcps/{self.room}/controller/{self.id}/alive")
 
     def info(self, kind: str, dev: str) -> dict | None:
         for r in self.s.get(f"mcps/{self.room}/{kind}/{dev}/info", timeout=2.0):
@@ -122,7 +126,8 @@ class Controller:
                 return False
         with self.lock:
             if self.pub is None:
-                self.pub = self.s.declare_publisher(f"mcps/{self.room}/pump/{self.bound['pump']['source']}/command")
+                self.pub = self.s.declare_publisher(f"mcps/{self.room}/pump/{self.bound['pump']['source']}/command",
+                                                   congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         return True
 
     def on_info(self, query: zenoh.Query) -> None:

@@ -30,6 +30,8 @@ def session(connect: list[str], listen: list[str]) -> zenoh.Session:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if listen:  # of two listening peers only the greater id dials the other (PROTOCOL.md, "Joining")
+        conf.insert_json5("scouting/gossip/autoconnect_strategy", '{peer: {to_router: "always", to_peer: "greater-zid"}}')
     return zenoh.open(conf)
 
 
@@ -44,7 +46,7 @@ class Monitor:
         self.lock = threading.Lock()
         self.s = session(args.connect, args.listen)
         self.bis_key = f"mcps/{self.room}/monitor/{self.id}/bis"
-        self.pub = self.s.declare_publisher(self.bis_key)
+        self.pub = self.s.declare_publisher(self.bis_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         self.subs = [
             self.s.liveliness().declare_subscriber(f"mcps/{self.room}/patient/*/alive", self.on_patient, history=True),
             self.s.declare_subscriber(f"mcps/{self.room}/patient/*/state", self.on_state),

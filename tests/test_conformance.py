@@ -181,6 +181,19 @@ def test_the_projects_pump_passes_check_pump(procs, hub):
     assert "undecodable command: Expected `int`, got `float`" in table["decode error answered: stamp as a float"][1]
 
 
+def test_the_projects_lockstep_pump_passes_check_pump(procs, hub):
+    pump = procs.start("pump", "pump", "--room", ROOM, "--clock", "sim")
+    wait_alive(hub[1], keys.alive(ROOM, "pump", "pump1"), proc=pump)
+    code, table, out = run_kit(procs, "pump", "--room", ROOM, "--id", "pump1")
+    assert code == 0 and out.rstrip().endswith("all passed"), out
+    for check in ("staleness: a later step refused", "staleness: a delivered step refused",
+                  "re-sent command answered again", "decode error answered: negative rate", "left stopped and free",
+                  "answers: t_s and step"):
+        assert table[check][0] == "PASS", (check, table.get(check))
+    assert "staleness: old stamp refused" not in table  # the lockstep gate does not age commands
+    assert "already delivered" in table["staleness: a delivered step refused"][1]
+
+
 def test_check_pump_refuses_to_drive_a_pump_another_controller_holds(procs, hub):
     pump = procs.start("pump", "pump", "--room", ROOM, "--lease-s", "600", "--watchdog-s", "600")
     wait_alive(hub[1], keys.alive(ROOM, "pump", "pump1"), proc=pump)
@@ -324,3 +337,20 @@ def test_a_controller_must_list_the_state_it_publishes():
                       clock="wall", dt_s=1.0, schema_versions={"PumpCommand": 1})
     got = {r.check: (r.status, r.reason) for r in check_info(info, ROOM, "controller", "c1", LoopNeeds())}
     assert got["info schema versions"] == ("fail", "does not list what it publishes: ControllerState")
+
+
+def test_a_lockstep_pumps_answers_carry_the_commands_step():
+    now = time.time_ns()
+
+    def answer(seq: int, step: int, reason: str = "") -> Sample:
+        a = PumpAnswer(source="pump1", seq=seq, stamp_ns=now, command_source="c", command_seq=seq, t_s=3.0, step=step,
+                       accepted=not reason, applied_rate_ml_per_h=1.0, reason=reason)
+        return Sample(keys.pump_answer(ROOM, "pump1"), encode(a), now)
+
+    def verdict(samples: list[Sample]) -> tuple[str, str]:
+        return {r.check: (r.status, r.reason) for r in check_messages(samples, "pump1", "sim", 2.0)}["t_s and step"]
+    # an answer to a command for a delivered step, and one to a command it could not decode
+    assert verdict([answer(0, 3), answer(1, 2, "stale command: step 2 already delivered"),
+                    answer(2, -1, "undecodable command: Expected `int`")])[0] == "pass"
+    status, why = verdict([answer(0, -1)])
+    assert status == "fail" and "a sim-clock message carries the case's step" in why

@@ -8,13 +8,17 @@ per key increasing by exactly 1 (from 0 when the kit saw the first one), never r
 nanoseconds since the Unix epoch and near the kit's own clock; `t_s` and `step` never going back, `step`
 as PROTOCOL.md's section 4 says each kind fills it in on its clock (`step_rule`).
 
-`check pump --room R --id P` acts as a controller (liveliness tokens of its own ids) and drives a wall-clock
-pump through the command gate's cases, one command each, reading the PumpAnswer to each: a valid rate
-command accepted; another controller refused while the kit holds the lease; a repeated, an older and a
-too-far sequence number refused; stale, future and millisecond stamps refused; a rate and a bolus above the
-DeviceInfo's limits refused (the gate never clips); undecodable commands answered with the decoder's
-reason; a `source` that is not the `controller_id` refused; a controller without a token refused; finally a
-`stop` and a `release`, leaving the pump stopped and free. It drives only a pump no controller holds.
+`check pump --room R --id P` acts as a controller (liveliness tokens of its own ids) and drives a pump
+through the command gate's cases, one command each, reading the PumpAnswer to each: a valid rate command
+accepted; another controller refused while the kit holds the lease; a repeated, an older and a too-far
+sequence number refused; stale (wall clock: old and future stamps; lockstep: a later and a delivered step)
+and millisecond stamps refused, and in lockstep the command that delivered the last step re-sent and
+answered again; a rate and a bolus above the DeviceInfo's limits refused (the gate never clips);
+undecodable commands answered with the decoder's reason; a `source` that is not the `controller_id`
+refused; a controller without a token refused; finally a `stop` and a `release`, leaving the pump stopped
+and free. A lockstep pump's current step is the length of its delivery history (its history queryable).
+It drives only a pump no controller holds (wall clock: read from its status; lockstep: the first command
+is refused for the lease and the kit stops there).
 
 Both print a table, one row per check with its reason, and exit 1 when any check fails (2 on a usage or
 configuration error, as every command).
@@ -34,8 +38,10 @@ import zenoh
 from controller.discovery import SPEAKS, Incompatible, LoopNeeds, check_compatible
 from mcps.app.cli_options import RoomOpt, fail, zenoh_options
 from mcps.core import keys
+from mcps.core.errors import McpsError
 from mcps.core.messages import (
     MESSAGE_TYPES,
+    DeliveryHistory,
     DeviceInfo,
     Message,
     MessageError,
@@ -62,6 +68,14 @@ DATA_SIGNALS = {"state", "bis", "status", "answer"}  # messages with the t_s/ste
 # an acknowledgement at t_s 0; DeviceInfo has no case time)
 STAMP_EPOCH_MIN_NS = 10**18  # 2001-09-09 in ns since the epoch: an earlier stamp is in another unit
 _TYPES: dict[str, type[Message]] = {t.__name__: t for t in MESSAGE_TYPES}
+
+
+class UnknownPumpStep(McpsError, RuntimeError):
+    """A lockstep pump whose current step the kit cannot tell (no valid reply from its history queryable)."""
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+        super().__init__(f"no valid delivery history on {key}: the kit cannot tell the lockstep pump's step")
 
 
 # -- the table ----------------------------------------------------------------------------------
@@ -231,14 +245,17 @@ def check_messages(samples: list[Sample], dev: str, clock: str, tolerance_s: flo
         if keys.parse(s.key)[3] not in DATA_SIGNALS or t_raw is None:
             continue
         t_s, step = float(t_raw), int(getattr(m, "step", -1))
-        why = step_rule(keys.parse(s.key)[1], clock, step)
+        # a lockstep pump's answer carries the command's step (-1: a command it could not decode)
+        answer = isinstance(m, PumpAnswer) and clock == "sim"
+        undecodable = isinstance(m, PumpAnswer) and m.reason.startswith("undecodable command")
+        why = "" if answer and (step >= 0 or undecodable) else step_rule(keys.parse(s.key)[1], clock, step)
         if why:
             times.append(f"step {step} on {s.key}: {why}")
         prev_t = last_t.get(s.key)
         if prev_t is not None:
             if t_s < prev_t[0]:
                 times.append(f"t_s went back from {prev_t[0]:g} to {t_s:g} on {s.key}")
-            if step >= 0 and step < prev_t[1]:
+            if step >= 0 and step < prev_t[1] and not answer:
                 times.append(f"step went back from {prev_t[1]} to {step} on {s.key}")
         last_t[s.key] = (t_s, max(step, prev_t[1]) if prev_t is not None else step)
     t.add("t_s and step", not times, _first(times) if times else "t_s and step never back, " + (
@@ -377,8 +394,8 @@ class PumpCheck:
 class PumpDriver:
     """The kit as a controller of one pump: its commands and the answers to them."""
 
-    def __init__(self, session: zenoh.Session, cfg: PumpCheck) -> None:
-        self.session, self.cfg = session, cfg
+    def __init__(self, session: zenoh.Session, cfg: PumpCheck, clock: str = "wall", dt_s: float = DEFAULT_DT_S) -> None:
+        self.session, self.cfg, self.clock, self.dt_s = session, cfg, clock, dt_s
         self.key = keys.pump_command(cfg.room, cfg.pump)
         self.answers = Collector(session, keys.pump_answer(cfg.room, cfg.pump))
         self.status = Collector(session, keys.pump_status(cfg.room, cfg.pump))
@@ -389,12 +406,31 @@ class PumpDriver:
         self.seq[controller] = n + 1
         return n
 
+    def step(self) -> int:
+        """The pump's current step: wall clock -1; sim clock the length of its delivery history (the steps it has
+        delivered), asked of its history queryable."""
+        if self.clock != "sim":
+            return -1
+        key = keys.pump_history(self.cfg.room, self.cfg.pump)
+        for r in self.session.get(key, timeout=self.cfg.answer_timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
+            if r.ok is not None:
+                try:
+                    h = decode(r.ok.payload.to_bytes(), DeliveryHistory, key)
+                except MessageError:
+                    continue
+                if isinstance(h, DeliveryHistory) and h.total_steps >= 0:
+                    return h.total_steps
+        raise UnknownPumpStep(key)
+
     def command(self, controller: str, action: str = "rate", *, seq: int | None = None, **over: Any) -> dict:
-        """A command's fields as JSON would carry them (a fresh valid command unless `over` says otherwise)."""
+        """A command's fields as JSON would carry them (a fresh valid command for the pump's current step unless
+        `over` says otherwise)."""
+        step = over.pop("step", None)
+        step = self.step() if step is None else step
         fields: dict[str, Any] = dict(schema="mcps.PumpCommand/1", source=controller,
                                       seq=self.next_seq(controller) if seq is None else seq,
-                                      stamp_ns=time.time_ns(), controller_id=controller, t_s=0.0, step=-1,
-                                      action=action)
+                                      stamp_ns=time.time_ns(), controller_id=controller,
+                                      t_s=max(step, 0) * self.dt_s, step=step, action=action)
         fields.update(over)
         return fields
 
@@ -460,17 +496,15 @@ def check_pump(cfg: PumpCheck, net: ZenohOptions) -> Table:
             return table
         table.extend(check_info(info, cfg.room, "pump", cfg.pump, LoopNeeds(clock=info.clock, dt_s=info.dt_s,
                                                                            drug=info.drug)))
-        if not table.add("wall clock", info.clock == "wall", f"clock {info.clock}" + (
-                "" if info.clock == "wall" else ": check pump drives wall-clock pumps (lockstep commands name "
-                "the pump's step)")):
-            return table
-        driver = PumpDriver(session, cfg)
-        got = driver.status.wait(lambda s: True, cfg.timeout_s)
-        holder = _lease_holder(got[0]) if got else None
-        if not table.add("pump free", holder in ("", a), f"no valid status within {cfg.timeout_s:g} s" if holder is None
-                         else f"lease held by {holder}: the kit drives only a pump no controller holds" if holder
-                         else "no lease holder"):
-            return table
+        driver = PumpDriver(session, cfg, info.clock, info.dt_s)
+        if info.clock == "wall":
+            got = driver.status.wait(lambda s: True, cfg.timeout_s)
+            holder = _lease_holder(got[0]) if got else None
+            if not table.add("pump free", holder in ("", a), f"no valid status within {cfg.timeout_s:g} s"
+                             if holder is None else f"lease held by {holder}: the kit drives only a pump no "
+                             "controller holds" if holder else "no lease holder"):
+                return table
+        # sim clock: a status only per delivered step; a held lease refuses the kit's first command instead
         for who in (a, b):
             tokens.append(session.liveliness().declare_token(keys.alive(cfg.room, "controller", who)))
         _drive(driver, table, info, a, b, c)
@@ -520,12 +554,23 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
                                                   False, "sequence", applied=rate))
     renew()
     now = time.time_ns()
-    table.add("staleness: old stamp refused", *_verdict(d.send(d.command(a, stamp_ns=now - 60 * 10**9,
-                                                                         rate_ml_per_h=rate)), False, "stale",
-                                                        applied=rate))
-    table.add("staleness: future stamp refused", *_verdict(d.send(d.command(a, stamp_ns=now + 60 * 10**9,
-                                                                            rate_ml_per_h=rate)), False, "future",
-                                                           applied=rate))
+    if d.clock == "wall":
+        table.add("staleness: old stamp refused", *_verdict(d.send(d.command(a, stamp_ns=now - 60 * 10**9,
+                                                                             rate_ml_per_h=rate)), False, "stale",
+                                                            applied=rate))
+        table.add("staleness: future stamp refused", *_verdict(d.send(d.command(a, stamp_ns=now + 60 * 10**9,
+                                                                                rate_ml_per_h=rate)), False,
+                                                               "future", applied=rate))
+    else:  # lockstep: a command is current only for the pump's step
+        k = d.step()
+        table.add("staleness: a later step refused", *_verdict(d.send(d.command(a, step=k + 5, rate_ml_per_h=rate)),
+                                                               False, "stale command", applied=rate))
+        table.add("staleness: a delivered step refused", *_verdict(
+            d.send(d.command(a, step=k - 1, rate_ml_per_h=rate)), False, "already delivered", applied=rate))
+        resend = d.command(a, rate_ml_per_h=rate)
+        d.send(resend)
+        again = d.send(resend)  # the command that delivered the step just finished, sent again
+        table.add("re-sent command answered again", *_verdict(again, True, applied=rate))
     table.add("staleness: millisecond stamp refused", *_verdict(
         d.send(d.command(a, stamp_ns=now // 10**6, rate_ml_per_h=rate)), False, "not nanoseconds", applied=rate))
     renew()
@@ -548,6 +593,7 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
         applied=rate))
     stop = d.send(d.command(a, "stop"))
     table.add("stop accepted", *_verdict(stop, True, applied=0.0))
+    released_at = len(d.status)  # sim clock: the release delivers a step, whose status shows the pump free
     release = d.send(d.command(a, "release"))
     table.add("release accepted", *_verdict(release, True, applied=0.0))
     # with the lease free, a controller without a token asks for nothing but a stop: refused for its token
@@ -555,13 +601,12 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
     table.add("controller without a token refused", *_verdict(tokenless, False, "liveliness token", applied=0.0))
     if isinstance(tokenless, PumpAnswer) and tokenless.accepted:
         d.send(d.command(c, "release"))  # it took the lease: hand it back
-    n = len(d.status)
-    left = d.status.wait(_stopped_and_free, 10.0, since=n)
+    left = d.status.wait(_stopped_and_free, 10.0, since=released_at)
     table.add("left stopped and free", bool(left), "status: rate 0 mL/h, no lease holder" if left else
               "no status with rate 0 and no lease holder within 10 s")
     answers = d.answers.snapshot()
     table.extend(Row(f"answers: {r.check}", r.status, r.reason)
-                 for r in check_messages(answers, d.cfg.pump, "wall", 2.0))
+                 for r in check_messages(answers, d.cfg.pump, d.clock, 2.0))
 
 
 def _lease_holder(s: Sample) -> str | None:
@@ -629,7 +674,8 @@ def pump(
     timeout_s: float = typer.Option(PumpCheck.timeout_s, "--timeout-s", help="Wall seconds to wait for the pump."),
     *, net: ZenohOptions,
 ) -> None:
-    """Drive a wall-clock pump no controller holds through the command gate's cases and check every answer."""
+    """Drive a pump no controller holds (wall clock or lockstep) through the command gate's cases and check every
+    answer."""
     if not timeout_s > 0:
         fail("--timeout-s must be positive")
     _finish(check_pump(PumpCheck(room=room, pump=pump_id, kit_id=kit_id, timeout_s=timeout_s), net))

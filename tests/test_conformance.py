@@ -144,8 +144,6 @@ def test_info_rules_name_what_a_controller_would_refuse():
     for change, check, reason in (
             ({"kind": "pump"}, "info identity", "kind 'pump' on the key of monitor m1"),
             ({"schema_versions": {}}, "info schema versions", "schema_versions is empty"),
-            ({"schema_versions": {"BisMeasurement": 1, "Frobnication": 1}}, "info schema versions",
-             "unknown message types Frobnication"),
             ({"schema_versions": {"BisMeasurement": 2}}, "info schema versions", "BisMeasurement v2"),
             ({"schema_versions": {"DeviceInfo": 1}}, "controller compatibility", "do not list BisMeasurement"),
             ({"dt_s": 0.5}, "controller compatibility", "sample time 0.5 s"),
@@ -157,6 +155,10 @@ def test_info_rules_name_what_a_controller_would_refuse():
     no_patient = DeviceInfo(**{f: getattr(good, f) for f in DeviceInfo.__struct_fields__} | {"detail": {}})
     advice = {r.check: r.status for r in check_info(no_patient, ROOM, "monitor", "m1", LoopNeeds())}
     assert advice["monitor announces its patient"] == "warn"  # advice, not a failure
+    newer = DeviceInfo(**{f: getattr(good, f) for f in DeviceInfo.__struct_fields__}
+                       | {"schema_versions": {"BisMeasurement": 1, "Frobnication": 1}})
+    advice = {r.check: r.status for r in check_info(newer, ROOM, "monitor", "m1", LoopNeeds())}
+    assert advice["info message types known"] == "warn" and advice["info schema versions"] == "pass"
     assert check_stamp(time.time_ns(), time.time_ns(), 1.0) == ""
     assert "seconds?" in check_stamp(int(time.time()), time.time_ns(), 1.0)
     assert set(schema_versions()) >= {"BisMeasurement"} and DEFAULT_DT_S == 1.0

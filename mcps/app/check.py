@@ -108,8 +108,10 @@ class Table:
         w = max([len(r.check) for r in self.rows] + [5])
         lines = [self.title, f"{'check':<{w}}  result  reason", f"{'-' * w}  ------  ------"]
         lines += [f"{r.check:<{w}}  {r.status.upper():<6}  {r.reason}".rstrip() for r in self.rows]
-        n = len(self.failed)
-        lines.append(f"{len(self.rows)} checks, {n} failed" if n else f"{len(self.rows)} checks, all passed")
+        n, warned = len(self.failed), sum(r.status == "warn" for r in self.rows)
+        advice = f" ({warned} warning{'s' if warned > 1 else ''})" if warned else ""
+        lines.append(f"{len(self.rows)} checks, {n} failed{advice}" if n else
+                     f"{len(self.rows)} checks{advice}, all passed")
         return "\n".join(lines)
 
 
@@ -161,9 +163,6 @@ def check_info(info: DeviceInfo, room: str, kind: str, dev: str, needs: LoopNeed
     problems = []
     if not info.schema_versions:
         problems.append("schema_versions is empty: name every message type it speaks with its version")
-    unknown = sorted(set(info.schema_versions) - set(ours))
-    if unknown:
-        problems.append(f"unknown message types {', '.join(unknown)} (known: {', '.join(sorted(ours))})")
     differ = [f"{n} v{v} (the kit speaks v{ours[n]})" for n, v in sorted(info.schema_versions.items())
               if n in ours and ours[n] != v]
     if differ:
@@ -175,6 +174,10 @@ def check_info(info: DeviceInfo, room: str, kind: str, dev: str, needs: LoopNeed
         problems.append(f"does not list what it publishes: {', '.join(missing)}")
     t.add("info schema versions", not problems, "; ".join(problems) or
           ", ".join(f"{n}/{v}" for n, v in sorted(info.schema_versions.items())))
+    unknown = sorted(set(info.schema_versions) - set(ours))
+    if unknown:  # a newer peer's types: a controller compares only the ones it knows (PROTOCOL.md, "Schema versions")
+        t.add("info message types known", False, f"{', '.join(unknown)} unknown to the kit (it knows "
+              f"{', '.join(sorted(ours))}): ignored by a controller", warn_only=True)
     try:
         check_compatible(info, needs)
         t.add("controller compatibility", True, f"clock {info.clock}, sample time {info.dt_s:g} s" +

@@ -29,6 +29,7 @@ from mcps.core.messages import (
     schema_versions,
 )
 from mcps.core.net import DEFAULT_DT_S
+from mcps.core.signing import SigningKey
 
 ROOM = "conf1"
 FOREIGN = Path(__file__).parent / "foreign"
@@ -181,6 +182,31 @@ def test_the_projects_pump_passes_check_pump(procs, hub):
         assert table[check][0] == "PASS", (check, table.get(check))
     assert "control lease held by conformance-kit" in table["lease: another controller refused"][1]
     assert "undecodable command: Expected `int`, got `float`" in table["decode error answered: stamp as a float"][1]
+
+
+def test_a_signed_pump_passes_check_pump_with_the_kits_keys(procs, hub, tmp_path):
+    trusted, private = tmp_path / "pump-keys", tmp_path / "kit-keys"
+    for who in ("kit", "kit2", "kit3"):
+        _, pub = SigningKey.generate(who).save_pair(private)
+        trusted.mkdir(exist_ok=True)
+        (trusted / pub.name).write_bytes(pub.read_bytes())
+    pump = procs.start("pump", "pump", "--room", ROOM, "--keys", str(trusted))
+    wait_alive(hub[1], keys.alive(ROOM, "pump", "pump1"), proc=pump)
+    code, table, out = run_kit(procs, "pump", "--room", ROOM, "--id", "pump1",
+                               *(f"--signing-key={private / f'{who}.key'}" for who in ("kit", "kit2", "kit3")))
+    assert code == 0 and out.rstrip().endswith("all passed"), out
+    assert table["identity: an unsigned command refused"][0] == "PASS", out
+    assert "command identity refused (kit)" in table["identity: a command changed after signing refused"][1]
+    assert "control lease held by kit" in table["lease: another controller refused"][1]
+    assert "controller kit3 has no liveliness token" in table["controller without a token refused"][1]
+    # with one key the cases that need another signed controller are not checked, and say so
+    code, table, out = run_kit(procs, "pump", "--room", ROOM, "--id", "pump1", f"--signing-key={private / 'kit.key'}")
+    assert code == 0 and "(2 warnings), all passed" in out, out
+    assert table["lease: another controller refused"] == ("WARN", "not checked: a signed pump refuses an unsigned "
+                                                          "command before its lease (give a second --signing-key)")
+    # and without any, the first command's refusal says what is missing
+    code, table, out = run_kit(procs, "pump", "--room", ROOM, "--id", "pump1")
+    assert code == 1 and "give the kit --signing-key" in table["valid rate command accepted"][1], out
 
 
 def test_the_projects_lockstep_pump_passes_check_pump(procs, hub):

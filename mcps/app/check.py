@@ -18,7 +18,8 @@ undecodable commands answered with the decoder's reason; a `source` that is not 
 refused; a controller without a token refused; finally a `stop` and a `release`, leaving the pump stopped
 and free. A lockstep pump's current step is the length of its delivery history (its history queryable).
 It drives only a pump no controller holds (wall clock: read from its status; lockstep: the first command
-is refused for the lease and the kit stops there).
+is refused for the lease and the kit stops there). A signed pump (`mcps pump --keys`) takes up to three
+`--signing-key` files, and the kit checks that an unsigned command and one changed after signing are refused.
 
 Both print a table, one row per check with its reason, and exit 1 when any check fails (2 on a usage or
 configuration error, as every command).
@@ -30,7 +31,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Optional
 
 import typer
 import zenoh
@@ -46,11 +47,14 @@ from mcps.core.messages import (
     Message,
     MessageError,
     PumpAnswer,
+    PumpCommand,
     PumpStatus,
     decode,
+    encode,
     schema_versions,
 )
 from mcps.core.net import DEFAULT_DT_S, ZenohOptions, open_session
+from mcps.core.signing import SigningKey
 
 Status = Literal["pass", "fail", "warn"]
 
@@ -387,18 +391,34 @@ def check_device(cfg: DeviceCheck, net: ZenohOptions) -> Table:
 # -- check pump ---------------------------------------------------------------------------------
 @dataclass(frozen=True, kw_only=True)
 class PumpCheck:
+    """What `check pump` drives and as whom. `signing_keys`: `<id>.key` files for a signed pump (`mcps pump
+    --keys`): the kit commands as the first key's id, then as the second's (another controller) and the
+    third's (one without a token); an id without a key is unsigned (that case is then not checked)."""
+
     room: str
     pump: str
     kit_id: str = "conformance-kit"
     timeout_s: float = 20.0
     answer_timeout_s: float = 5.0
+    signing_keys: tuple[str, ...] = ()
+
+    def controllers(self) -> tuple[tuple[str, str, str], dict[str, SigningKey]]:
+        """The kit's three controller ids (itself, another, one without a token) and the signers it has."""
+        signers = [SigningKey.load(p) for p in self.signing_keys[:3]]
+        base = signers[0].key_id if signers else self.kit_id
+        ids = [k.key_id for k in signers] + [base, f"{base}-other", f"{base}-tokenless"][len(signers):]
+        for who in ids:
+            keys.alive(self.room, "controller", who)  # valid ids
+        return (ids[0], ids[1], ids[2]), {k.key_id: k for k in signers}
 
 
 class PumpDriver:
     """The kit as a controller of one pump: its commands and the answers to them."""
 
-    def __init__(self, session: zenoh.Session, cfg: PumpCheck, clock: str = "wall", dt_s: float = DEFAULT_DT_S) -> None:
+    def __init__(self, session: zenoh.Session, cfg: PumpCheck, clock: str = "wall", dt_s: float = DEFAULT_DT_S,
+                 signers: dict[str, SigningKey] | None = None) -> None:
         self.session, self.cfg, self.clock, self.dt_s = session, cfg, clock, dt_s
+        self.signers = signers or {}
         self.key = keys.pump_command(cfg.room, cfg.pump)
         self.answers = Collector(session, keys.pump_answer(cfg.room, cfg.pump))
         self.status = Collector(session, keys.pump_status(cfg.room, cfg.pump))
@@ -437,10 +457,24 @@ class PumpDriver:
         fields.update(over)
         return fields
 
-    def send(self, fields: dict) -> PumpAnswer | str:
+    def payload(self, fields: dict, sign: bool = True, tamper: dict | None = None) -> bytes:
+        """The command as JSON: signed by its controller's key when the kit has it and the command decodes
+        (`tamper`: fields changed after signing)."""
+        signer = self.signers.get(fields["controller_id"]) if sign else None
+        if signer is None:
+            return json.dumps(fields | (tamper or {})).encode()
+        try:
+            cmd = decode(json.dumps(fields).encode(), PumpCommand, self.key)
+        except MessageError:
+            return json.dumps(fields | (tamper or {})).encode()  # nothing to sign: the pump cannot decode it either
+        assert isinstance(cmd, PumpCommand)
+        signed = json.loads(encode(signer.sign(cmd)))
+        return json.dumps(signed | (tamper or {})).encode()
+
+    def send(self, fields: dict, sign: bool = True, tamper: dict | None = None) -> PumpAnswer | str:
         """Put a command (as JSON, whatever its fields); the decoded answer naming it, or why there is none."""
         n = len(self.answers)
-        self.session.put(self.key, json.dumps(fields).encode())
+        self.session.put(self.key, self.payload(fields, sign, tamper))
         cid, seq = fields["controller_id"], fields["seq"]
 
         def names_it(s: Sample) -> bool:
@@ -483,10 +517,9 @@ def _verdict(answer: PumpAnswer | str, accepted: bool, reason_has: str = "",
 
 
 def check_pump(cfg: PumpCheck, net: ZenohOptions) -> Table:
-    table = Table(f"mcps check pump: pump {cfg.pump} in room {cfg.room}, as controller {cfg.kit_id}")
-    a, b, c = cfg.kit_id, f"{cfg.kit_id}-other", f"{cfg.kit_id}-tokenless"
-    for who in (a, b, c):
-        keys.alive(cfg.room, "controller", who)  # valid ids
+    (a, b, c), signers = cfg.controllers()
+    table = Table(f"mcps check pump: pump {cfg.pump} in room {cfg.room}, as controller {a}"
+                  + (" (signed)" if signers else ""))
     session = open_session(net)
     tokens: list[Any] = []
     driver: PumpDriver | None = None
@@ -499,7 +532,7 @@ def check_pump(cfg: PumpCheck, net: ZenohOptions) -> Table:
             return table
         table.extend(check_info(info, cfg.room, "pump", cfg.pump, LoopNeeds(clock=info.clock, dt_s=info.dt_s,
                                                                            drug=info.drug)))
-        driver = PumpDriver(session, cfg, info.clock, info.dt_s)
+        driver = PumpDriver(session, cfg, info.clock, info.dt_s, signers)
         if info.clock == "wall":
             got = driver.status.wait(lambda s: True, cfg.timeout_s)
             holder = _lease_holder(got[0]) if got else None
@@ -534,10 +567,17 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
         break
     ok, why = _verdict(first, True, applied=rate)
     if isinstance(first, PumpAnswer) and "identity" in first.reason:
-        why += " (a signed pump, started with --keys: the kit's commands are unsigned)"
+        why += (f" (the pump does not trust {a}'s key)" if d.signers else
+                " (a signed pump, started with --keys: give the kit --signing-key)")
     if not table.add("valid rate command accepted", ok, why):
         return
     last_ok = d.seq[a] - 1
+    if d.signers:  # a signed pump: the signature first
+        table.add("identity: an unsigned command refused", *_verdict(
+            d.send(d.command(a, rate_ml_per_h=rate), sign=False), False, "command identity refused", applied=rate))
+        table.add("identity: a command changed after signing refused", *_verdict(
+            d.send(d.command(a, rate_ml_per_h=rate), tamper={"rate_ml_per_h": 2 * rate}), False,
+            "command identity refused", applied=rate))
 
     def renew() -> None:  # keep the lease fresh before a case that needs it held
         nonlocal last_ok
@@ -546,8 +586,12 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
             last_ok = d.seq[a] - 1
 
     renew()
-    table.add("lease: another controller refused", *_verdict(d.send(d.command(b, rate_ml_per_h=rate)), False,
-                                                             "lease", applied=rate))
+    if d.signers and b not in d.signers:
+        table.add("lease: another controller refused", False, "not checked: a signed pump refuses an unsigned command "
+                  "before its lease (give a second --signing-key)", warn_only=True)
+    else:
+        table.add("lease: another controller refused", *_verdict(d.send(d.command(b, rate_ml_per_h=rate)), False,
+                                                                 "lease", applied=rate))
     renew()
     table.add("sequence: repeated refused", *_verdict(d.send(d.command(a, seq=last_ok, rate_ml_per_h=rate)), False,
                                                       "sequence", applied=rate))
@@ -600,10 +644,14 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
     release = d.send(d.command(a, "release"))
     table.add("release accepted", *_verdict(release, True, applied=0.0))
     # with the lease free, a controller without a token asks for nothing but a stop: refused for its token
-    tokenless = d.send(d.command(c, "stop"))
-    table.add("controller without a token refused", *_verdict(tokenless, False, "liveliness token", applied=0.0))
-    if isinstance(tokenless, PumpAnswer) and tokenless.accepted:
-        d.send(d.command(c, "release"))  # it took the lease: hand it back
+    if d.signers and c not in d.signers:
+        table.add("controller without a token refused", False, "not checked: a signed pump refuses an unsigned "
+                  "command before it looks for the token (give a third --signing-key)", warn_only=True)
+    else:
+        tokenless = d.send(d.command(c, "stop"))
+        table.add("controller without a token refused", *_verdict(tokenless, False, "liveliness token", applied=0.0))
+        if isinstance(tokenless, PumpAnswer) and tokenless.accepted:
+            d.send(d.command(c, "release"))  # it took the lease: hand it back
     left = d.status.wait(_stopped_and_free, 10.0, since=released_at)
     table.add("left stopped and free", bool(left), "status: rate 0 mL/h, no lease holder" if left else
               "no status with rate 0 and no lease holder within 10 s")
@@ -675,10 +723,17 @@ def pump(
     kit_id: str = typer.Option(PumpCheck.kit_id, "--as", help="The controller id the kit commands as (it also "
                                "uses <id>-other and <id>-tokenless)."),
     timeout_s: float = typer.Option(PumpCheck.timeout_s, "--timeout-s", help="Wall seconds to wait for the pump."),
+    signing_key: Optional[list[str]] = typer.Option(
+        None, "--signing-key", help="A signed pump (mcps pump --keys): <id>.key files whose <id>.pub it trusts; the kit "
+        "commands as the first (instead of --as), the second is the other controller, the third the one without a "
+        "token (repeatable, up to 3)."),
     *, net: ZenohOptions,
 ) -> None:
     """Drive a pump no controller holds (wall clock or lockstep) through the command gate's cases and check every
     answer."""
     if not timeout_s > 0:
         fail("--timeout-s must be positive")
-    _finish(check_pump(PumpCheck(room=room, pump=pump_id, kit_id=kit_id, timeout_s=timeout_s), net))
+    if len(signing_key or ()) > 3:
+        fail("--signing-key: at most 3 (the kit, another controller, one without a token)")
+    _finish(check_pump(PumpCheck(room=room, pump=pump_id, kit_id=kit_id, timeout_s=timeout_s,
+                                 signing_keys=tuple(signing_key or ())), net))

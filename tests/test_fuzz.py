@@ -53,6 +53,7 @@ from mcps.core.messages import (
     PumpAnswer,
     PumpCommand,
     PumpStatus,
+    command_identity,
     controller_history_chunks,
     decode,
     encode,
@@ -615,9 +616,22 @@ def test_every_subscriber_refuses_hostile_payloads_and_changes_nothing(device_co
     while any(got()[n] < want[n] for n in d) and time.monotonic() < deadline:
         time.sleep(0.002)
     assert got() == want, "every hostile payload is refused once per matching subscription"
+    # the one thing a refusal may do: the pump answers (refused) each command whose sender it can read
+    cmd_key, answer_key, alarm_key = (keys.pump_command(ROOM2, "pump1"), keys.pump_answer(ROOM2, "pump1"),
+                                      keys.alarm(ROOM2, "pump", "pump1"))
+    answerable = sum(1 for key, p in batch if key == cmd_key and command_identity(p) is not None)
+    answers = lambda o: o["published"]["pump"].get(answer_key, 0)  # noqa: E731
+    wait_for(lambda: answers(observable(d)) - answers(before) >= answerable, timeout_s=10.0, what="the answers")
     for n, x in d.items():
         assert not x.node.stop.is_set(), f"{n}: a handler raised"
-    assert observable(d) == before
+    after = observable(d)
+    assert answers(after) - answers(before) == answerable
+    if answerable:
+        assert "pump1.command-malformed" in after["alarms"]["pump"]
+    for o in (before, after):  # beyond those answers and their latched alarm, nothing changed
+        o["published"]["pump"] = {k: v for k, v in o["published"]["pump"].items() if k not in (answer_key, alarm_key)}
+        o["alarms"]["pump"] = {k: v for k, v in o["alarms"]["pump"].items() if k != "pump1.command-malformed"}
+    assert after == before
 
 
 # ----------------------------------------------------------------------------------------------

@@ -77,7 +77,7 @@ def networked_once(duration_min: float, record: bool, tmp: Path, profile: Path |
     if hist is None or not hist.step or hist.step[-1] != steps:
         raise RuntimeError(f"case ended at step {hist.step[-1] if hist and hist.step else None}, expected {steps}")
     # the controller's first and last decisions, by its own clock (the stamps of those ControllerStates)
-    res = dict(first_to_last_s=(hist.last_stamp_ns - hist.first_stamp_ns) / 1e9, total_wall_s=t_wall, steps=steps)
+    res = dict(first_to_last_s=(hist.last_stamp_us - hist.first_stamp_us) / 1e6, total_wall_s=t_wall, steps=steps)
     if spies:
         res["profile"] = {name: str(out) for name, out, _ in spies}
     return res

@@ -6,7 +6,7 @@ Loop: a wall-clock case (`--clock wall`, patient and pump `--speed RATE`, so BIS
 RATE Hz) with monitor, pump, controller and patient each its own process, started like
 tests/conftest.py's Procs (start_new_session, stopped with SIGINT to the group) around a Zenoh
 peer this process listens with. This process subscribes to the controller's ControllerState and
-collects `loop_latency_us`: BIS stamp_ns (monitor send time) -> controller receives it, computes,
+collects `loop_latency_us`: BIS stamp_us (monitor send time) -> controller receives it, computes,
 commands the pump -> the pump's PumpAnswer for that command arrives at the controller, i.e. three
 Zenoh hops plus the work of controller and pump (the value is the previous cycle's).
 
@@ -69,7 +69,7 @@ def run_raw_publisher(port: int, rate: float, count: int, cpus: str | None) -> N
             w = due - time.monotonic()
             if w > 0:
                 time.sleep(w)
-            pub.put(enc.encode({"schema": "bench.RawHop/1", "source": "rawpub1", "seq": n, "stamp_ns": time.time_ns(),
+            pub.put(enc.encode({"schema": "bench.RawHop/1", "source": "rawpub1", "seq": n, "sent_ns": time.time_ns(),
                                 "t_s": n * period, "step": n, "pad": pad}))
         time.sleep(0.3)
     finally:
@@ -85,7 +85,7 @@ def raw_hop(session, port: int, rate: float, count: int, tmp: Path, cpus: str | 
     def cb(s) -> None:
         now = time.time_ns()
         m = dec.decode(s.payload.to_bytes())
-        lat.append(now - m["stamp_ns"])
+        lat.append(now - m["sent_ns"])
         if len(lat) >= count:
             done.set()
     sub = session.declare_subscriber(RAW_KEY, cb)
@@ -99,7 +99,7 @@ def raw_hop(session, port: int, rate: float, count: int, tmp: Path, cpus: str | 
         sub.undeclare()
     if len(lat) < count:
         raise RuntimeError(f"raw hop: only {len(lat)}/{count} samples (see {tmp / 'rawpub.log'})")
-    size = len(msgspec.json.encode({"schema": "bench.RawHop/1", "source": "rawpub1", "seq": 1, "stamp_ns": time.time_ns(),
+    size = len(msgspec.json.encode({"schema": "bench.RawHop/1", "source": "rawpub1", "seq": 1, "sent_ns": time.time_ns(),
                                     "t_s": 1.0, "step": 1, "pad": "x" * 96}))
     print(f"  raw hop: {len(lat)} messages of {size} B at {rate:g} Hz")
     return np.array(lat[:count], dtype=float) / 1000.0
@@ -167,17 +167,17 @@ def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp
     if breakdown:  # extra subscribers: the monitor, controller and pump then also send to this process
         def on_bis(s) -> None:
             m = decode(s.payload.to_bytes(), BisMeasurement)
-            stamps["bis"][m.step] = m.stamp_ns
+            stamps["bis"][m.step] = m.stamp_us
 
         def on_cmd(s) -> None:
             m = decode(s.payload.to_bytes(), PumpCommand)
-            stamps["cmd"][m.step] = m.stamp_ns
+            stamps["cmd"][m.step] = m.stamp_us
             cmd_step[m.seq] = m.step
 
         def on_ans(s) -> None:
             m = decode(s.payload.to_bytes(), PumpAnswer)
             if m.command_seq in cmd_step:
-                stamps["ans"][cmd_step[m.command_seq]] = m.stamp_ns
+                stamps["ans"][cmd_step[m.command_seq]] = m.stamp_us
         subs += [session.declare_subscriber(keys.any_of(ROOM, "monitor", "bis"), on_bis),
                  session.declare_subscriber(keys.any_of(ROOM, "pump", "command"), on_cmd),
                  session.declare_subscriber(keys.any_of(ROOM, "pump", "answer"), on_ans)]
@@ -219,7 +219,7 @@ def loop_latency(session, port: int, rate: float, samples: int, warmup: int, tmp
             b, c, n = stamps["bis"].get(k), stamps["cmd"].get(k), stamps["ans"].get(k)
             if b is None or c is None or n is None:
                 continue
-            vals = ((c - b) / 1000, (n - c) / 1000, loop_us - (n - b) / 1000)
+            vals = (c - b, n - c, loop_us - (n - b))  # stamps in us
             for name, v in zip(parts, vals):
                 parts[name].append(v)
         print(f"  breakdown over {len(next(iter(parts.values())))} cycles (stamps of BIS, PumpCommand, PumpAnswer):")

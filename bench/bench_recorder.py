@@ -37,6 +37,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from mcps.core.messages import now_us
+
 REPO = Path(__file__).resolve().parents[1]
 ROOM = "bench"
 
@@ -53,7 +55,7 @@ def bench_key(i: int) -> str:
 
 def payload(i: int, seq: int) -> bytes:
     from mcps.core.messages import BisMeasurement, encode
-    return encode(BisMeasurement(source=f"bench{i}", seq=seq, stamp_ns=time.time_ns(), t_s=seq * 0.01, step=seq,
+    return encode(BisMeasurement(source=f"bench{i}", seq=seq, stamp_us=now_us(), t_s=seq * 0.01, step=seq,
                                  bis=50.0 + (seq % 37) * 0.5, signal_quality_pct=98.0, valid=True))
 
 
@@ -89,7 +91,7 @@ def run_publisher(port: int, idx: int, express: bool) -> None:
             n = int(cmd[1])
             t0 = time.perf_counter()
             for s in range(seq, seq + n):
-                put(enc(BisMeasurement(source=src, seq=s, stamp_ns=time.time_ns(), t_s=s * 0.01, step=s,
+                put(enc(BisMeasurement(source=src, seq=s, stamp_us=now_us(), t_s=s * 0.01, step=s,
                                        bis=50.0 + (s % 37) * 0.5, signal_quality_pct=98.0, valid=True)))
             seq += n
             print(f"done {time.perf_counter() - t0:.6f}", flush=True)

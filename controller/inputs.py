@@ -14,9 +14,9 @@ refused for ever; a lone spoofer gains at most 1 + `lead_slack_periods` steps pe
 
 No single sample can take the gate's references (last stamp, last case time, lead) where genuine
 samples cannot follow. A sample stamped more than one sample period plus `clock_skew_s` ahead of its
-receive time (the node's `received_ns`) is refused (AHEAD) before anything else: a sender's stamp is
+receive time (the node's `received_us`) is refused (AHEAD) before anything else: a sender's stamp is
 taken before it is sent, so only a clock error can put it ahead, and 0.5 s is far more than
-NTP-synchronised hosts differ by (milliseconds) while 2**63 - 1 is caught. When the lead is taken
+NTP-synchronised hosts differ by (milliseconds) while 2**53 - 1 is caught. When the lead is taken
 afresh, the case time is taken afresh with it (the last step's case time no longer refuses a sample
 as backwards or too fast; its stamp still must be newer, so an old sample replayed is refused), but
 the new lead may not exceed the lead first taken (on this pump clock) by more than
@@ -122,7 +122,7 @@ class SampleGate:
 
     limits: InputLimits = field(default_factory=InputLimits)
     last_t_s: float | None = None  # case time of the last control step
-    last_stamp_ns: int = -1
+    last_stamp_us: int = -1
     pump_t_s: float | None = None  # the pump's latest case time
     lead_s: float | None = None  # the lead of the monitor's case time over the pump's, taken at a step
     first_lead_s: float | None = None  # the lead first taken on this pump clock: a lead taken afresh is bounded by it
@@ -147,23 +147,23 @@ class SampleGate:
 
     def reset(self) -> None:
         """Forget the stream (the monitor or patient left or came back: its case time may start afresh)."""
-        self.last_t_s, self.last_stamp_ns, self.pump_t_s = None, -1, None
+        self.last_t_s, self.last_stamp_us, self.pump_t_s = None, -1, None
         self.lead_s, self.first_lead_s, self.step_pump_t_s = None, None, -math.inf
         self.ref_bis = None
         self.candidate.clear()
         self._implausible_now = False
 
-    def judge(self, m: BisMeasurement, received_ns: int | None = None) -> Judgement:
-        """The verdict on one sample (`received_ns`: when it arrived, wall clock; None: not checked); a sample
+    def judge(self, m: BisMeasurement, received_us: int | None = None) -> Judgement:
+        """The verdict on one sample (`received_us`: when it arrived, wall clock; None: not checked); a sample
         that steps becomes the last step. Every refusal comes before any reference moves."""
         lim = self.limits
-        if received_ns is not None and m.stamp_ns > received_ns + int((lim.dt_s + lim.clock_skew_s) * 1e9):
-            return self._refuse_ahead(f"stamped {(m.stamp_ns - received_ns) / 1e9:.3g} s ahead of its receipt "
+        if received_us is not None and m.stamp_us > received_us + int((lim.dt_s + lim.clock_skew_s) * 1e6):
+            return self._refuse_ahead(f"stamped {(m.stamp_us - received_us) / 1e6:.3g} s ahead of its receipt "
                                       f"(at most {lim.dt_s + lim.clock_skew_s:g} s)")
         reanchor = self.pump_t_s is not None and (
             self.lead_s is None or self.pump_t_s - self.step_pump_t_s > lim.reanchor_periods * lim.dt_s)
         if self.last_t_s is not None:
-            if (m.t_s < self.last_t_s and not reanchor) or m.stamp_ns <= self.last_stamp_ns:
+            if (m.t_s < self.last_t_s and not reanchor) or m.stamp_us <= self.last_stamp_us:
                 self.backwards += 1
                 self._implausible_now = True
                 what = "case time" if m.t_s < self.last_t_s and not reanchor else "stamp"
@@ -182,7 +182,7 @@ class SampleGate:
                 if self.first_lead_s is None:
                     self.first_lead_s = lead
             self.step_pump_t_s = self.pump_t_s
-        self.last_t_s, self.last_stamp_ns = m.t_s, m.stamp_ns
+        self.last_t_s, self.last_stamp_us = m.t_s, m.stamp_us
         self._count_step()
         reason = self.plausibility(m)
         return Judgement(Verdict.IMPLAUSIBLE, reason) if reason else Judgement(Verdict.ACCEPT)

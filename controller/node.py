@@ -71,6 +71,7 @@ from mcps.core.messages import (
     PumpCommand,
     PumpStatus,
     controller_history_chunks,
+    now_us,
 )
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.pkpd import DEFAULT_DRUG, PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
@@ -172,7 +173,7 @@ class ControllerNode:
         # every decision's inputs (t_s, step, BIS, delivered), answered to history queries: the case's series
         # for a runner that does not record, fetched at the end rather than watched step by step
         self.taken: list[tuple[float, int, float, float]] = []
-        self.taken_stamps_ns = [0, 0]
+        self.taken_stamps_us = [0, 0]
         self.last_state: ControllerState | None = None
         with self.node.closing_on_error():
             self.node.watch_presence(keys.any_alive(cfg.room), self._on_presence)
@@ -198,8 +199,8 @@ class ControllerNode:
                 and (self.cfg.clock == "sim" or self.lease.status_seen))
 
     def _history(self) -> list[Message]:
-        return [*controller_history_chunks(self.cfg.dev_id, list(self.taken), (self.taken_stamps_ns[0],
-                                         self.taken_stamps_ns[1]), time.time_ns())]
+        return [*controller_history_chunks(self.cfg.dev_id, list(self.taken), (self.taken_stamps_us[0],
+                                         self.taken_stamps_us[1]), now_us())]
 
     def _t(self) -> float:
         return float((self.last_cmd or {}).get("t_s", 0.0))
@@ -370,7 +371,7 @@ class ControllerNode:
             **({"warm_start": lp.warm_start} if lp.warm_start else {})}, replace=True)
         info = self.node.info()
         self.node.publish(keys.device_config(self.cfg.room, "controller", self.cfg.dev_id), DeviceInfo,
-                          **{f: getattr(info, f) for f in info.__struct_fields__ if f not in ("source", "seq", "stamp_ns")})
+                          **{f: getattr(info, f) for f in info.__struct_fields__ if f not in ("source", "seq", "stamp_us")})
 
     # -- inputs ---------------------------------------------------------------------------------
     def _on_status(self, key: str, st: PumpStatus) -> None:
@@ -389,7 +390,7 @@ class ControllerNode:
         self.status_since_bis += 1
         if self.ready and self.status_since_bis >= 3 and self.last_bis is not None:
             b = self.last_bis
-            self._control(BisMeasurement(source=b.source, seq=b.seq, stamp_ns=time.time_ns(), t_s=st.t_s, step=-1,
+            self._control(BisMeasurement(source=b.source, seq=b.seq, stamp_us=now_us(), t_s=st.t_s, step=-1,
                                          bis=b.bis, signal_quality_pct=0.0, valid=False), self.last_delivered)
 
     def _on_peer_state(self, key: str, st: ControllerState) -> None:
@@ -437,7 +438,7 @@ class ControllerNode:
             return
         sent = self.pending_ack.pop(a.command_seq, None)
         if sent is not None:  # BIS sample sent by the monitor -> the pump's answer here (before our lock)
-            self.loop_latency_us = (self.node.received_ns - sent) // 1000
+            self.loop_latency_us = self.node.received_us - sent
         if a.accepted:
             return
         pump = keys.parse(key)[2]
@@ -470,7 +471,7 @@ class ControllerNode:
             elif arrival is Arrival.NEW:
                 self._run_sim()
         else:
-            j = self.gate.judge(m, self.node.received_ns)
+            j = self.gate.judge(m, self.node.received_us)
             if j.verdict is not Verdict.ACCEPT:
                 self.say(f"bis {j.verdict.value}", logging.WARNING, "BIS sample of %s %s (seq %d): %s", m.source,
                          j.verdict.value, m.seq, j.reason)
@@ -552,7 +553,7 @@ class ControllerNode:
         if not self.lease.standby:
             self.last_cmd = fields
             sent = self._send(fields)
-            self.pending_ack = {sent.seq: m.stamp_ns}  # the answer to this command closes the loop
+            self.pending_ack = {sent.seq: m.stamp_us}  # the answer to this command closes the loop
         state, schema = None, ""
         if self.cfg.clock == "wall" and (exported := lp.ctrl.export_state()) is not None:
             state, schema = encode_state(exported)
@@ -569,9 +570,9 @@ class ControllerNode:
             internal_state=state, state_schema=schema)
         assert isinstance(published, ControllerState)
         self.last_state = published
-        if not self.taken_stamps_ns[0]:
-            self.taken_stamps_ns[0] = published.stamp_ns
-        self.taken_stamps_ns[1] = published.stamp_ns
+        if not self.taken_stamps_us[0]:
+            self.taken_stamps_us[0] = published.stamp_us
+        self.taken_stamps_us[1] = published.stamp_us
 
     def _send(self, fields: dict[str, Any]) -> PumpCommand:
         # put at once: the pump (and the loop) waits on it, not on the controller's state built after it

@@ -18,7 +18,7 @@ import zenoh
 
 from mcps.core import keys
 from mcps.core.errors import McpsError
-from mcps.core.messages import MESSAGE_TYPES, DeviceInfo, decode, encode, schema_name
+from mcps.core.messages import MESSAGE_TYPES, DeviceInfo, decode, encode, now_us, schema_name
 from mcps.core.net import ZenohOptions, open_session
 from recorder.reading import Recording
 
@@ -69,7 +69,7 @@ def _selected(rec: Recording, opts: ReplayOptions) -> list[tuple[float, str, byt
 def _device_info(meta: dict[str, str], room: str) -> DeviceInfo | None:
     """A device's recorded information (`device/...` metadata, flattened by the recorder) as the DeviceInfo
     it announced, validated by the one decoder; None (logged) when the metadata does not make one."""
-    fields: dict[str, object] = {"schema": schema_name(DeviceInfo), "seq": 0, "stamp_ns": time.time_ns(), "room": room,
+    fields: dict[str, object] = {"schema": schema_name(DeviceInfo), "seq": 0, "stamp_us": now_us(), "room": room,
                                  "detail": {k[7:]: v for k, v in meta.items() if k.startswith("detail.")}}
     try:
         fields.update({k: meta[k] for k in ("source", "kind", "software_version", "clock", "drug")})

@@ -401,10 +401,10 @@ class Recorder:
 
     def event(self, kind: EventKind, key: str, detail: str = "", missing_from: int = -1, missing: int = 0) -> None:
         now = time.time_ns()
-        ev = RecorderEvent(source=self.cfg.dev_id, seq=self.event_seq, stamp_ns=now, kind=kind, key=key[:512],
+        ev = RecorderEvent(source=self.cfg.dev_id, seq=self.event_seq, stamp_us=now // 1000, kind=kind, key=key[:512],
                            detail=detail[:2000], missing_from_seq=missing_from, missing_count=missing)
         self.event_seq += 1
-        self.mcap.write(self.event_key, "RecorderEvent", True, encode(ev), now, now, ev.seq)
+        self.mcap.write(self.event_key, "RecorderEvent", True, encode(ev), now, ev.stamp_us * 1000, ev.seq)
         self.counts["events"] += 1
 
     def _account(self) -> None:
@@ -460,7 +460,7 @@ class Recorder:
             return
         announced = self._announced(key)
         if not self.mcap.has_channel(key, True, announced):
-            self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, msg.seq, announced)
+            self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_us * 1000, msg.seq, announced)
             self.counts["catch-all"] += 1
             self.refusals("catch-all", logging.WARNING, "channel budget spent: messages on %r (and other keys no "
                           "device announced) kept on the catch-all channel", key[:200])
@@ -480,7 +480,7 @@ class Recorder:
                 else:
                     self.event("gap", key, f"publisher {msg.source} restarted: seq {seq} after {exp - 1}", -1, 0)
             self.next_seq[stream] = seq + 1
-        self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_ns, seq, announced)
+        self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_us * 1000, seq, announced)
         self._n_messages += 1
         if isinstance(msg, DeviceInfo):  # a configuration change (controller algorithm and parameters)
             self.mcap.add_metadata(f"config/{key}/{seq}", device_metadata(msg))

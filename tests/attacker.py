@@ -33,6 +33,7 @@ from typing import Any
 import zenoh
 
 from mcps.core import keys, messages
+from mcps.core.messages import now_us
 from mcps.core.net import ZenohOptions, open_session, replies
 from mcps.core.signing import SigningKey
 
@@ -85,7 +86,7 @@ class Agent:
         f = dict(fields)
         for name, step in vary.items():
             f[name] = f[name] + step * k
-        f["stamp_ns"] = time.time_ns()
+        f["stamp_us"] = now_us()
         msg = getattr(messages, type_name)(**f)
         return messages.encode(signer.sign(msg) if signer is not None else msg)
 

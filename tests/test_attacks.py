@@ -28,7 +28,7 @@ from netns_hosts import NETNS_OK, NETNS_WHY, Hosts, NsProcs
 
 from mcps.app import secure
 from mcps.core import keys
-from mcps.core.messages import BisMeasurement, Modes, PumpStatus
+from mcps.core.messages import BisMeasurement, Modes, PumpStatus, now_us
 from mcps.core.net import DEFAULT_INGRESS_LIMIT_HZ
 from recorder.reading import RecordingError, load
 from recorder.writer import CATCH_ALL_TOPIC, MAX_CHANNELS, split_catch_all
@@ -161,17 +161,17 @@ def provision(keys_dir: Path) -> None:
 
 
 def command_fields(controller: str, t_s: float, action: str = "rate", rate: float = 1200.0, seq: int = BIG_SEQ) -> dict:
-    return {"source": controller, "seq": seq, "stamp_ns": 0, "controller_id": controller, "t_s": t_s, "step": -1,
+    return {"source": controller, "seq": seq, "stamp_us": 0, "controller_id": controller, "t_s": t_s, "step": -1,
             "action": action, "rate_ml_per_h": rate, "ttl_s": 3.0}
 
 
 def bis_fields(t_s: float, bis: float, seq: int) -> dict:
-    return {"source": "monitor1", "seq": seq, "stamp_ns": 0, "t_s": t_s, "step": -1, "bis": bis,
+    return {"source": "monitor1", "seq": seq, "stamp_us": 0, "t_s": t_s, "step": -1, "bis": bis,
             "signal_quality_pct": 95.0, "valid": True}
 
 
 def op_fields(source: str, action: str, value: float) -> dict:
-    return {"source": source, "seq": time.time_ns(), "stamp_ns": 0, "action": action, "value": value}
+    return {"source": source, "seq": now_us(), "stamp_us": 0, "action": action, "value": value}
 
 
 def answers_to(loop: Loop, since: int, who: str, min_seq: int = 0) -> list[dict]:
@@ -297,8 +297,8 @@ class TestOpenNetwork:
 
     def test_d_one_bis_and_one_status_on_a_wildcard_key_stop_nothing(self, open_loop):
         from mcps.core.messages import encode
-        bis = encode(BisMeasurement(**{**bis_fields(1.0, 5.0, 1), "stamp_ns": time.time_ns()}))
-        status = encode(PumpStatus(source="pump1", seq=1, stamp_ns=time.time_ns(), t_s=1.0, step=-1, state="infusing",
+        bis = encode(BisMeasurement(**{**bis_fields(1.0, 5.0, 1), "stamp_us": now_us()}))
+        status = encode(PumpStatus(source="pump1", seq=1, stamp_us=now_us(), t_s=1.0, step=-1, state="infusing",
                                    rate_ml_per_h=1200.0, delivered_mg_per_s=3.3, infused_ml=1.0, infused_mg=10.0,
                                    remaining_ml=400.0, bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[]))
         for key in ("mcps/**", f"mcps/{ROOM}/**"):
@@ -338,7 +338,7 @@ class TestOpenNetwork:
         att, n = open_loop.att, open_loop.att.length("bis")
         att.call("token", key=keys.alive(ROOM, "patient", "patient2"))
         att.call("send", key=keys.patient_state(ROOM, "patient2"), type="PatientState", n=30, period_s=0.05,
-                 vary={"seq": 1, "t_s": 1.0}, fields={"source": "patient2", "seq": 0, "stamp_ns": 0, "t_s": 0.0,
+                 vary={"seq": 1, "t_s": 1.0}, fields={"source": "patient2", "seq": 0, "stamp_us": 0, "t_s": 0.0,
                                                       "step": -1, "cp_ug_per_ml": 9.0, "ce_ug_per_ml": 9.0,
                                                       "bis_true": 5.0})
         att.call("untoken", key=keys.alive(ROOM, "patient", "patient2"))
@@ -434,7 +434,7 @@ class TestOpenNetwork:
         os.killpg(holder.pid, signal.SIGSTOP)
         n0, n_ans = att.length("states"), att.length("answers")
         sender.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=3, period_s=0.2,
-                 vary={"seq": 1}, fields={"source": "controller1", "seq": BIG_SEQ, "stamp_ns": 0, "t_s": real["t_s"],
+                 vary={"seq": 1}, fields={"source": "controller1", "seq": BIG_SEQ, "stamp_us": 0, "t_s": real["t_s"],
                                           "step": -1, "algorithm": real["algorithm"], "mode": Modes.CLOSED_LOOP,
                                           "target_bis": 50.0, "requested_rate_mg_per_s": 0.0,
                                           "internal_state": poisoned, "state_schema": real["state_schema"]})

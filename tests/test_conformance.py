@@ -26,6 +26,7 @@ from mcps.core.messages import (
     PumpAnswer,
     PumpStatus,
     encode,
+    now_us,
     schema_versions,
 )
 from mcps.core.net import DEFAULT_DT_S
@@ -80,10 +81,10 @@ def test_foreign_devices_import_nothing_but_zenoh_and_the_standard_library():
 
 
 # -- the kit's rules, pure --------------------------------------------------------------------------------------------
-def bis_sample(seq: int, *, stamp_ns: int | None = None, step: int | None = None, t_s: float | None = None,
+def bis_sample(seq: int, *, stamp_us: int | None = None, step: int | None = None, t_s: float | None = None,
                source: str = "m1") -> Sample:
-    now = time.time_ns()
-    msg = BisMeasurement(source=source, seq=seq, stamp_ns=now if stamp_ns is None else stamp_ns,
+    now = now_us()
+    msg = BisMeasurement(source=source, seq=seq, stamp_us=now if stamp_us is None else stamp_us,
                          t_s=float(seq) if t_s is None else t_s, step=seq if step is None else step, bis=50.0, signal_quality_pct=90.0,
                          valid=True)
     return Sample(keys.bis(ROOM, "m1"), encode(msg), now)
@@ -105,9 +106,9 @@ def test_a_conforming_sample_passes_every_message_rule():
     ([bis_sample(0), bis_sample(2)], "sequence", "seq jumped from 0 to 2"),
     ([bis_sample(0), bis_sample(0)], "sequence", "seq 0 repeated"),
     ([bis_sample(1), bis_sample(0)], "sequence", "seq went back from 1 to 0"),
-    ([bis_sample(0, stamp_ns=time.time_ns() // 10**6)], "stamp", "is not nanoseconds since the Unix epoch"),
-    ([bis_sample(0, stamp_ns=time.time_ns() // 10**6)], "stamp", "milliseconds?"),
-    ([bis_sample(0, stamp_ns=time.time_ns() - 60 * 10**9)], "stamp", "-60."),
+    ([bis_sample(0, stamp_us=now_us() // 10**3)], "stamp", "is not microseconds since the Unix epoch"),
+    ([bis_sample(0, stamp_us=now_us() // 10**3)], "stamp", "milliseconds?"),
+    ([bis_sample(0, stamp_us=now_us() - 60 * 10**6)], "stamp", "-60."),
     ([bis_sample(0, step=-1)], "t_s and step", "a wall-clock monitor's messages carry the case's step"),
     ([bis_sample(0, step=4), bis_sample(1, step=3)], "t_s and step", "step went back from 4 to 3"),
     ([bis_sample(0, t_s=5.0), bis_sample(1, t_s=4.0)], "t_s and step", "t_s went back from 5 to 4"),
@@ -120,13 +121,22 @@ def test_each_broken_message_rule_fails_with_its_reason(samples, check, reason):
     assert status == "fail" and reason in why, why
 
 
-def test_a_wall_clock_pump_says_step_minus_one():
-    now = time.time_ns()
-    answer = PumpAnswer(source="pump1", seq=0, stamp_ns=now, command_source="c", command_seq=0, t_s=1.0, step=7,
-                        accepted=True, applied_rate_ml_per_h=1.0)
-    got = check_messages([Sample(keys.pump_answer(ROOM, "pump1"), encode(answer), now)], "pump1", "wall", 2.0)
-    status, why = {r.check: (r.status, r.reason) for r in got}["t_s and step"]
-    assert status == "fail" and "a wall-clock pump's statuses and answers carry step -1" in why
+def test_a_pump_numbers_its_statuses_in_both_clocks_and_its_answers_carry_the_commands_step():
+    now = now_us()
+
+    def status(seq: int, step: int) -> Sample:
+        st = PumpStatus(source="pump1", seq=seq, stamp_us=now, t_s=float(seq), step=step, state="idle",
+                        rate_ml_per_h=0.0, delivered_mg_per_s=0.0, infused_ml=0.0, infused_mg=0.0, remaining_ml=50.0,
+                        bolus_remaining_ml=0.0, lease_holder="", alarms=[])
+        return Sample(keys.pump_status(ROOM, "pump1"), encode(st), now)
+    answer = PumpAnswer(source="pump1", seq=0, stamp_us=now, command_source="c", command_seq=0, t_s=1.0, step=-1,
+                        accepted=True, applied_rate_ml_per_h=1.0)  # a wall-clock decision about no BIS sample
+    got = check_messages([status(0, 0), status(1, 1), Sample(keys.pump_answer(ROOM, "pump1"), encode(answer), now)],
+                         "pump1", "wall", 2.0)
+    assert {r.check: r.status for r in got}["t_s and step"] == "pass"
+    got = check_messages([status(0, -1)], "pump1", "wall", 2.0)
+    status_, why = {r.check: (r.status, r.reason) for r in got}["t_s and step"]
+    assert status_ == "fail" and "a pump's statuses carry the step of the delivery period" in why
 
 
 def test_sim_clock_steps_count_from_zero_and_never_go_back():
@@ -138,7 +148,7 @@ def test_sim_clock_steps_count_from_zero_and_never_go_back():
 
 def test_info_rules_name_what_a_controller_would_refuse():
     from controller.discovery import LoopNeeds
-    good = DeviceInfo(source="m1", seq=0, stamp_ns=time.time_ns(), kind="monitor", room=ROOM, software_version="x",
+    good = DeviceInfo(source="m1", seq=0, stamp_us=now_us(), kind="monitor", room=ROOM, software_version="x",
                       clock="wall", dt_s=1.0, schema_versions={"BisMeasurement": 1}, detail={"patient": "p1"})
     assert all(r.status == "pass" for r in check_info(good, ROOM, "monitor", "m1", LoopNeeds())), \
         check_info(good, ROOM, "monitor", "m1", LoopNeeds())
@@ -160,8 +170,8 @@ def test_info_rules_name_what_a_controller_would_refuse():
                        | {"schema_versions": {"BisMeasurement": 1, "Frobnication": 1}})
     advice = {r.check: r.status for r in check_info(newer, ROOM, "monitor", "m1", LoopNeeds())}
     assert advice["info message types known"] == "warn" and advice["info schema versions"] == "pass"
-    assert check_stamp(time.time_ns(), time.time_ns(), 1.0) == ""
-    assert "seconds?" in check_stamp(int(time.time()), time.time_ns(), 1.0)
+    assert check_stamp(now_us(), now_us(), 1.0) == ""
+    assert "seconds?" in check_stamp(int(time.time()), now_us(), 1.0)
     assert set(schema_versions()) >= {"BisMeasurement"} and DEFAULT_DT_S == 1.0
 
 
@@ -234,7 +244,7 @@ def test_check_pump_refuses_to_drive_a_pump_another_controller_holds(procs, hub)
         wait_alive(hub[1], keys.alive(ROOM, "controller", "holder"), proc=holder)
 
         def take(seq: int) -> bool:
-            cmd = {"schema": "mcps.PumpCommand/1", "source": "holder", "seq": seq, "stamp_ns": time.time_ns(),
+            cmd = {"schema": "mcps.PumpCommand/1", "source": "holder", "seq": seq, "stamp_us": now_us(),
                    "controller_id": "holder", "t_s": 0.0, "step": -1, "action": "stop"}
             n = len(answers)
             hub[1].put(keys.pump_command(ROOM, "pump1"), json.dumps(cmd))
@@ -276,7 +286,7 @@ def test_the_broken_monitor_fails_check_device_with_every_reason(procs, hub):
                           ("info schema versions", "schema_versions is empty"),
                           ("source is the device id", "'someone-else'"),
                           ("sequence", "seq jumped from "),
-                          ("stamp", "is not nanoseconds since the Unix epoch"),
+                          ("stamp", "is not microseconds since the Unix epoch"),
                           ("t_s and step", "step went back from ")):
         assert table[check][0] == "FAIL" and reason in table[check][1], (check, table.get(check), out)
     jump = re.search(r"seq jumped from (\d+) to (\d+)", table["sequence"][1])
@@ -361,17 +371,17 @@ def test_the_projects_controller_binds_the_foreign_monitor_and_closes_the_loop(p
 
 def test_a_controller_must_list_the_state_it_publishes():
     from controller.discovery import LoopNeeds
-    info = DeviceInfo(source="c1", seq=0, stamp_ns=time.time_ns(), kind="controller", room=ROOM, software_version="x",
+    info = DeviceInfo(source="c1", seq=0, stamp_us=now_us(), kind="controller", room=ROOM, software_version="x",
                       clock="wall", dt_s=1.0, schema_versions={"PumpCommand": 1})
     got = {r.check: (r.status, r.reason) for r in check_info(info, ROOM, "controller", "c1", LoopNeeds())}
     assert got["info schema versions"] == ("fail", "does not list what it publishes: ControllerState")
 
 
 def test_a_lockstep_pumps_answers_carry_the_commands_step():
-    now = time.time_ns()
+    now = now_us()
 
     def answer(seq: int, step: int, reason: str = "") -> Sample:
-        a = PumpAnswer(source="pump1", seq=seq, stamp_ns=now, command_source="c", command_seq=seq, t_s=3.0, step=step,
+        a = PumpAnswer(source="pump1", seq=seq, stamp_us=now, command_source="c", command_seq=seq, t_s=3.0, step=step,
                        accepted=not reason, applied_rate_ml_per_h=1.0, reason=reason)
         return Sample(keys.pump_answer(ROOM, "pump1"), encode(a), now)
 

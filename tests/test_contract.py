@@ -212,12 +212,12 @@ def session(name: str = "model-based", params: dict | None = None, pause: tuple[
               "max_rate_mg_per_s": repr(SETUP.max_rate_mg_per_s), "concentration_mg_per_ml": "10.0",
               "pump": "pump1", "monitor": "monitor1", **(detail_override or {})}
     out = [rec(keys.device_config(ROOM, "controller", CID), DeviceInfo(
-        source=CID, seq=0, stamp_ns=1, kind="controller", room=ROOM, software_version="t", clock="sim", dt_s=1.0,
+        source=CID, seq=0, stamp_us=1, kind="controller", room=ROOM, software_version="t", clock="sim", dt_s=1.0,
         schema_versions=schema_versions(), detail=detail), 1)]
     held = None
     for k, o in enumerate(observations(120)):
         t = 10 + 10 * k
-        b = BisMeasurement(source="monitor1", seq=k, stamp_ns=t, t_s=o.t_s, step=k, bis=float(o.bis[0]),
+        b = BisMeasurement(source="monitor1", seq=k, stamp_us=t, t_s=o.t_s, step=k, bis=float(o.bis[0]),
                            signal_quality_pct=90.0, valid=bool(o.bis_valid[0]))
         cmd = ctrl.step(o)
         rate = float(cmd.rate_mg_per_s[0])
@@ -230,14 +230,14 @@ def session(name: str = "model-based", params: dict | None = None, pause: tuple[
         mode = Modes.PAUSED if paused else cmd.mode
         out += [rec(keys.bis(ROOM, "monitor1"), b, t),
                 rec(keys.controller_state(ROOM, CID), ControllerState(
-                    source=CID, seq=k, stamp_ns=t + 1, t_s=o.t_s, step=k, algorithm=name, mode=mode,
+                    source=CID, seq=k, stamp_us=t + 1, t_s=o.t_s, step=k, algorithm=name, mode=mode,
                     target_bis=ctrl.target_bis, requested_rate_mg_per_s=sent, input_bis=b.bis, input_bis_valid=b.valid,
                     input_bis_seq=k, input_delivered_mg_per_s=float(o.delivered_mg_per_s[0])), t + 1),
                 rec(keys.pump_command(ROOM, "pump1"), PumpCommand(
-                    source=CID, seq=k, stamp_ns=t + 1, controller_id=CID, t_s=o.t_s, step=k, action="rate",
+                    source=CID, seq=k, stamp_us=t + 1, controller_id=CID, t_s=o.t_s, step=k, action="rate",
                     rate_ml_per_h=float(mg_per_s_to_ml_per_h(sent, 10.0))), t + 1),
                 rec(keys.pump_status(ROOM, "pump1"), PumpStatus(
-                    source="pump1", seq=k, stamp_ns=t + 2, t_s=o.t_s, step=k, state="infusing", rate_ml_per_h=0.0,
+                    source="pump1", seq=k, stamp_us=t + 2, t_s=o.t_s, step=k, state="infusing", rate_ml_per_h=0.0,
                     delivered_mg_per_s=1.0 if k < 60 else 0.15, infused_ml=0.0, infused_mg=0.0,
                     remaining_ml=50.0, bolus_remaining_ml=0.0, lease_holder=CID, alarms=[]), t + 2)]
     return Recording(path=Path("synthetic.mcap"), messages=out, metadata=[], attachments=[],

@@ -17,7 +17,7 @@ PATIENT_DETAIL = {"age_yr": "38", "height_cm": "169", "weight_kg": "65", "sex": 
 
 
 def info(kind: str, dev: str, **kw: Any) -> DeviceInfo:
-    base: dict[str, Any] = dict(source=dev, seq=0, stamp_ns=0, kind=kind, room="or1", software_version="t", clock="wall", dt_s=1.0,
+    base: dict[str, Any] = dict(source=dev, seq=0, stamp_us=0, kind=kind, room="or1", software_version="t", clock="wall", dt_s=1.0,
                 schema_versions=schema_versions())
     if kind == "pump":
         base.update(drug="propofol", concentration_mg_per_ml=10.0, max_rate_ml_per_h=1200.0)
@@ -28,7 +28,7 @@ def info(kind: str, dev: str, **kw: Any) -> DeviceInfo:
 
 
 def bis(step: int, value: float = 60.0, valid: bool = True) -> BisMeasurement:
-    return BisMeasurement(source="monitor1", seq=step, stamp_ns=0, t_s=float(step), step=step, bis=value,
+    return BisMeasurement(source="monitor1", seq=step, stamp_us=0, t_s=float(step), step=step, bis=value,
                           signal_quality_pct=90.0, valid=valid)
 
 
@@ -162,7 +162,7 @@ SIT = ops.Situation(built=True, ready=True, standby=False, concentration_mg_per_
 
 
 def op(action: Any, value: float = 0.0, algorithm: str = "") -> OperatorCommand:
-    return OperatorCommand(source="operator1", seq=0, stamp_ns=0, action=action, value=value, algorithm=algorithm)
+    return OperatorCommand(source="operator1", seq=0, stamp_us=0, action=action, value=value, algorithm=algorithm)
 
 
 def test_operator_commands_become_actions():

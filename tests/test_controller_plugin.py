@@ -4,7 +4,6 @@ to the in-process run; and the controller process refusing an incompatible pump.
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import example_controller  # noqa: F401  (registers "proportional" in this process too)
@@ -14,7 +13,7 @@ from conftest import wait_for
 from mcps.app.audit import audit
 from mcps.app.sim import CaseConfig, run_case
 from mcps.core import keys
-from mcps.core.messages import Modes, OperatorCommand, encode
+from mcps.core.messages import Modes, OperatorCommand, encode, now_us
 from recorder.reading import load
 
 PLUGIN = str(Path(__file__).with_name("example_controller.py"))
@@ -43,7 +42,7 @@ class Watch:
     def operator(self, action: str, value: float = 0.0, room: str = "or1") -> None:
         self.seq += 1
         self.session.put(keys.operator_command(room, "optest"), encode(OperatorCommand(
-            source="optest", seq=self.seq, stamp_ns=time.time_ns(), action=action, value=value)))
+            source="optest", seq=self.seq, stamp_us=now_us(), action=action, value=value)))
 
     def close(self) -> None:
         for s in self.subs:

@@ -7,7 +7,6 @@ stepped in process, bit for bit.
 """
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
@@ -16,18 +15,18 @@ from conftest import Inbox, wait_alive
 from devices.monitor.model import BandLimitedNoise, BisMonitor, disturbance_by_name, noise_rng
 from devices.patient.model import PatientBatch, patient_by_id
 from mcps.core import keys
-from mcps.core.messages import BisMeasurement, Message, PatientState, PumpStatus, encode
+from mcps.core.messages import BisMeasurement, Message, PatientState, PumpStatus, encode, now_us
 
 ROOM = "or1"
 
 
 def _fields(m: Message) -> dict[str, Any]:
     """A message's content apart from its numbering and stamp (what a re-send may change)."""
-    return {f: getattr(m, f) for f in m.__struct_fields__ if f not in ("seq", "stamp_ns")}
+    return {f: getattr(m, f) for f in m.__struct_fields__ if f not in ("seq", "stamp_us")}
 
 
 def _pump_status(step: int, delivered_mg_per_s: float, seq: int) -> bytes:
-    return encode(PumpStatus(source="pump1", seq=seq, stamp_ns=time.time_ns(), t_s=float(step), step=step,
+    return encode(PumpStatus(source="pump1", seq=seq, stamp_us=now_us(), t_s=float(step), step=step,
                              state="infusing", rate_ml_per_h=delivered_mg_per_s * 360.0,
                              delivered_mg_per_s=delivered_mg_per_s, infused_ml=0.0, infused_mg=0.0, remaining_ml=500.0,
                              bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[]))
@@ -83,7 +82,7 @@ def test_monitor_answers_a_re_sent_state_with_the_same_measurement(procs, hub):
 
     def state(step: int, bis_true: float, end: bool = False) -> None:
         session.put(keys.patient_state(ROOM, "patient1"), encode(PatientState(
-            source="patient1", seq=next(seq), stamp_ns=time.time_ns(), t_s=float(step), step=step, cp_ug_per_ml=1.0,
+            source="patient1", seq=next(seq), stamp_us=now_us(), t_s=float(step), step=step, cp_ug_per_ml=1.0,
             ce_ug_per_ml=1.0, bis_true=bis_true, end_of_case=end)))
 
     def expect(step: int, bis_true: float) -> dict[str, Any]:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import time
 from typing import Any, Literal
 
 import msgspec
@@ -16,7 +15,7 @@ import pytest
 from conftest import Inbox, wait_alive
 
 from mcps.core import keys
-from mcps.core.messages import Alarm, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, encode
+from mcps.core.messages import Alarm, FaultInjection, PumpAnswer, PumpCommand, PumpStatus, encode, now_us
 
 ROOM, PUMP, CTL = "or1", "pump1", "ctl1"
 Action = Literal["rate", "bolus", "stop", "release"]
@@ -42,7 +41,7 @@ class PumpDriver:
         """Put a command (for the current step unless `step`); returns its sequence number."""
         seq = next(self.seq) if seq is None else seq
         step = self.k if step is None else step
-        msg = PumpCommand(source=CTL, seq=seq, stamp_ns=time.time_ns(), controller_id=CTL, t_s=float(step), step=step,
+        msg = PumpCommand(source=CTL, seq=seq, stamp_us=now_us(), controller_id=CTL, t_s=float(step), step=step,
                           action=action, **fields)
         self.session.put(keys.pump_command(ROOM, PUMP), encode(msg))
         return seq
@@ -58,7 +57,7 @@ class PumpDriver:
 
     def fault(self, fault: Fault, active: bool) -> None:
         self.session.put(keys.fault(ROOM, "pump", PUMP),
-                         encode(FaultInjection(source="test", seq=0, stamp_ns=time.time_ns(), fault=fault, active=active)))
+                         encode(FaultInjection(source="test", seq=0, stamp_us=now_us(), fault=fault, active=active)))
 
     def alarm(self, condition: str, active: bool = True, since: int = 0) -> Alarm:
         return self.alarms.wait(lambda a: a.condition == condition and a.active == active, since=since,
@@ -83,8 +82,8 @@ def pump_factory(procs, hub):
 
 
 def _same_but_stamp(a: PumpStatus, b: PumpStatus) -> bool:
-    fa = {f: getattr(a, f) for f in a.__struct_fields__ if f not in ("seq", "stamp_ns")}
-    fb = {f: getattr(b, f) for f in b.__struct_fields__ if f not in ("seq", "stamp_ns")}
+    fa = {f: getattr(a, f) for f in a.__struct_fields__ if f not in ("seq", "stamp_us")}
+    fb = {f: getattr(b, f) for f in b.__struct_fields__ if f not in ("seq", "stamp_us")}
     return fa == fb
 
 
@@ -122,11 +121,11 @@ def test_a_command_that_fails_to_decode_is_answered_with_the_reason_and_changes_
     p = pump_factory()
     a0, s0 = p.step(rate_ml_per_h=600.0)
     n_a, n_s = len(p.answers), len(p.status)
-    good = msgspec.to_builtins(PumpCommand(source=CTL, seq=50, stamp_ns=time.time_ns(), controller_id=CTL, t_s=1.0,
+    good = msgspec.to_builtins(PumpCommand(source=CTL, seq=50, stamp_us=now_us(), controller_id=CTL, t_s=1.0,
                                            step=1, action="rate", rate_ml_per_h=1200.0))
     bad = {
         50: {**good, "schema": "PumpCommand/v99"},  # a schema version this pump does not speak
-        51: {**good, "seq": 51, "stamp_ns": float(good["stamp_ns"])},  # a float stamp
+        51: {**good, "seq": 51, "stamp_us": float(good["stamp_us"])},  # a float stamp
         52: {**good, "seq": 52, "rate_ml_per_h": -5.0},  # out of range
         53: {**good, "seq": 53, "colour": "red"},  # an unknown field
     }
@@ -137,7 +136,7 @@ def test_a_command_that_fails_to_decode_is_answered_with_the_reason_and_changes_
                for seq in bad]
     assert all(not a.accepted and a.command_source == CTL and a.reason.startswith("undecodable command: ")
                for a in answers)
-    assert "PumpCommand/v99" in answers[0].reason and "stamp_ns" in answers[1].reason
+    assert "PumpCommand/v99" in answers[0].reason and "stamp_us" in answers[1].reason
     assert "rate_ml_per_h" in answers[2].reason and "colour" in answers[3].reason
     assert p.alarm("command-malformed").priority == "medium"
     a1, s1 = p.step(rate_ml_per_h=300.0)  # the pump went on at the holder's rate: nothing refused was acted on

@@ -9,7 +9,6 @@ import functools
 import json
 import subprocess
 import sys
-import time
 from typing import Any
 
 import numpy as np
@@ -17,7 +16,7 @@ import pytest
 from conftest import wait_for
 
 from mcps.core import keys
-from mcps.core.messages import PumpCommand, encode
+from mcps.core.messages import PumpCommand, encode, now_us
 from recorder.reading import load
 
 pytestmark = pytest.mark.faults
@@ -225,8 +224,7 @@ def test_recorder_killed_and_restarted_marks_its_gap(stack, tmp_path):
 
 
 def _rogue_command(session, **over: Any) -> None:
-    now = time.time_ns()
-    fields: dict[str, Any] = dict(seq=10**9, stamp_ns=now, controller_id="controller1", t_s=0.0, step=-1, action="rate",
+    fields: dict[str, Any] = dict(seq=10**9, stamp_us=now_us(), controller_id="controller1", t_s=0.0, step=-1, action="rate",
                   rate_ml_per_h=100.0, ttl_s=5.0)
     fields.update(over)
     fields["source"] = fields["controller_id"]  # the pump refuses a source that is not its controller_id
@@ -242,7 +240,7 @@ def test_out_of_limit_stale_and_unleased_commands_are_refused(stack):
              what="the intruder's token")
     _rogue_command(s, controller_id="intruder", rate_ml_per_h=100.0)                # no lease
     _rogue_command(s, rate_ml_per_h=5000.0, seq=2 * 10**9)                           # above the drug library
-    _rogue_command(s, stamp_ns=time.time_ns() - 60 * 10**9, seq=3 * 10**9)         # stale
+    _rogue_command(s, stamp_us=now_us() - 60 * 10**6, seq=3 * 10**9)         # stale
     wait_for(lambda: sum(1 for a in stack.answers[n:] if not a["accepted"]) >= 3, what="three refusals", timeout_s=20)
     refused = [a for a in stack.answers[n:] if not a["accepted"]]
     reasons = " | ".join(a["reason"] for a in refused)

@@ -433,7 +433,7 @@ def test_history_travels_in_chunks_under_the_payload_limit():
     cj = join_controller_history(list(reversed(cback)))
     assert cj is not None and list(zip(cj.t_s, cj.step, cj.input_bis, cj.input_delivered_mg_per_s)) == rows
     assert join_controller_history(cback[:-1]) is None and join_controller_history(cback[1:]) is None
-    too_long = DeliveryHistory(source="p", seq=0, stamp_ns=0, dt_s=1.0, first_step=0,
+    too_long = DeliveryHistory(source="p", seq=0, stamp_us=0, dt_s=1.0, first_step=0,
                                delivered_mg_per_s=[0.125] * (HISTORY_CHUNK_STEPS + 1))
     assert try_decode(encode(too_long), DeliveryHistory, "h") is None
 
@@ -473,7 +473,7 @@ def test_valid_messages_round_trip(t):
 
 
 def test_typed_decoder_requires_the_schema_tag():
-    d = msgspec.to_builtins(FaultInjection(source="m", seq=0, stamp_ns=0, fault="artefact", active=True))
+    d = msgspec.to_builtins(FaultInjection(source="m", seq=0, stamp_us=0, fault="artefact", active=True))
     del d["schema"]
     assert try_decode(json.dumps(d).encode(), FaultInjection, "k") is None
 

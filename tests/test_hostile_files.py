@@ -53,7 +53,7 @@ def run_tool(*args: str) -> tuple[int, str, str, float]:
 
 
 def _bis(i: int, bis: float = 50.0) -> bytes:
-    return encode(BisMeasurement(source="monitor1", seq=i, stamp_ns=1_000_000_000 + i, t_s=float(i), step=i, bis=bis,
+    return encode(BisMeasurement(source="monitor1", seq=i, stamp_us=1_000_000_000 + i, t_s=float(i), step=i, bis=bis,
                                  signal_quality_pct=95.0, valid=True))
 
 

@@ -35,6 +35,7 @@ from mcps.core.messages import (
     OperatorCommand,
     PatientState,
     encode,
+    now_us,
     schema_versions,
 )
 from mcps.core.net import replies
@@ -43,13 +44,13 @@ from mcps.core.signing import SigningKey
 PATIENT_DETAIL = {"age_yr": "38", "height_cm": "169", "weight_kg": "65", "sex": "F", "patient": "13"}
 
 
-def bis(t_s: float, value: float = 50.0, valid: bool = True, stamp_ns: int | None = None) -> BisMeasurement:
-    return BisMeasurement(source="monitor1", seq=int(t_s), stamp_ns=int(t_s * 1e9) + 1 if stamp_ns is None else stamp_ns,
+def bis(t_s: float, value: float = 50.0, valid: bool = True, stamp_us: int | None = None) -> BisMeasurement:
+    return BisMeasurement(source="monitor1", seq=int(t_s), stamp_us=int(t_s * 1e6) + 1 if stamp_us is None else stamp_us,
                           t_s=t_s, step=-1, bis=value, signal_quality_pct=95.0, valid=valid)
 
 
 def info(kind: str, dev: str, **detail: str) -> DeviceInfo:
-    base: dict[str, Any] = dict(source=dev, seq=0, stamp_ns=0, kind=kind, room="or1", software_version="t",
+    base: dict[str, Any] = dict(source=dev, seq=0, stamp_us=0, kind=kind, room="or1", software_version="t",
                                 clock="wall", dt_s=1.0, schema_versions=schema_versions())
     if kind == "pump":
         base.update(drug="propofol", concentration_mg_per_ml=10.0, max_rate_ml_per_h=1200.0)
@@ -95,7 +96,7 @@ def test_time_going_backwards_is_not_acted_on_and_raises_the_implausible_alarm()
     j = g.judge(bis(5.0))
     assert j.verdict is Verdict.BACKWARDS and not j.verdict.steps and "case time goes backwards" in j.reason
     assert g.alarms.implausible
-    replayed = g.judge(bis(11.0, stamp_ns=1))  # a later t_s with an old stamp: a replayed or forged sample
+    replayed = g.judge(bis(11.0, stamp_us=1))  # a later t_s with an old stamp: a replayed or forged sample
     assert replayed.verdict is Verdict.BACKWARDS and "stamp" in replayed.reason
     assert g.judge(bis(11.0)).verdict is Verdict.ACCEPT and not g.alarms.implausible
 
@@ -200,7 +201,7 @@ SIT = ops.Situation(built=True, ready=True, standby=False, concentration_mg_per_
 
 
 def op(action: Any, value: float = 0.0, source: str = "operator1") -> OperatorCommand:
-    return OperatorCommand(source=source, seq=3, stamp_ns=0, action=action, value=value)
+    return OperatorCommand(source=source, seq=3, stamp_us=0, action=action, value=value)
 
 
 def test_operator_commands_need_the_operator_role_on_its_own_key():
@@ -295,7 +296,7 @@ def test_spoofed_bis_at_10_hz_and_a_flood_are_refused_and_operator_commands_stay
     t0 = max(b["t_s"] for b in w.bis)
     n_states, n_alarms = len(w.states), len(w.alarms)
     for k in range(40):  # 4 s at 10 Hz, each spoofed sample one period later in case time, BIS 100
-        pub.put(encode(BisMeasurement(source="monitor1", seq=10_000 + k, stamp_ns=time.time_ns(), t_s=t0 + 1.0 + k,
+        pub.put(encode(BisMeasurement(source="monitor1", seq=10_000 + k, stamp_us=now_us(), t_s=t0 + 1.0 + k,
                                       step=-1, bis=100.0, signal_quality_pct=95.0, valid=True)))
         time.sleep(0.1)
     wait_for(lambda: w.alarm("bis-too-fast") or w.alarm("bis-implausible"), what="an input alarm")
@@ -309,7 +310,7 @@ def test_spoofed_bis_at_10_hz_and_a_flood_are_refused_and_operator_commands_stay
     t, k, deadline = t0 + 100.0, 0, time.monotonic() + 2.0
     while time.monotonic() < deadline:
         k += 1
-        pub.put(encode(BisMeasurement(source="monitor1", seq=20_000 + k, stamp_ns=time.time_ns(), t_s=t + k, step=-1,
+        pub.put(encode(BisMeasurement(source="monitor1", seq=20_000 + k, stamp_us=now_us(), t_s=t + k, step=-1,
                                       bis=50.0, signal_quality_pct=95.0, valid=True)))
     time.sleep(0.5)  # let the deliveries in flight arrive before counting (the assertion is on counts, not time)
     case_elapsed = max(s["t_s"] for s in w.status) - case_t0
@@ -378,7 +379,7 @@ def test_a_monitor_ignores_a_fake_patient2(procs, hub):
     pub = session.declare_publisher(keys.patient_state(room, "patient2"))
     n = len(w.bis)
     for k in range(30):
-        pub.put(encode(PatientState(source="patient2", seq=k, stamp_ns=time.time_ns(), t_s=float(k), step=k,
+        pub.put(encode(PatientState(source="patient2", seq=k, stamp_us=now_us(), t_s=float(k), step=k,
                                     cp_ug_per_ml=9.0, ce_ug_per_ml=9.0, bis_true=5.0)))
         time.sleep(0.05)
     wait_for(lambda: len(w.bis) >= n + 3, what="more BIS")
@@ -404,7 +405,7 @@ def test_a_poisoned_controller_state_is_rejected_against_the_pump_history_at_tak
     pub = session.declare_publisher(keys.controller_state(room, "controller1"))
 
     def put_poison(k: int) -> None:
-        st = ControllerState(source="controller1", seq=50_000 + k, stamp_ns=time.time_ns(), t_s=real["t_s"], step=-1,
+        st = ControllerState(source="controller1", seq=50_000 + k, stamp_us=now_us(), t_s=real["t_s"], step=-1,
                              algorithm="model-based", mode=Modes.CLOSED_LOOP, target_bis=50.0,
                              requested_rate_mg_per_s=0.0, internal_state=poisoned, state_schema=real["state_schema"])
         pub.put(encode(st))

@@ -33,7 +33,7 @@ def test_schema_files_are_generated_from_the_code_and_current():
 def test_schema_files_validate_what_the_code_encodes_and_refuse_what_it_refuses():
     schema = json.loads((ROOT / "schemas" / "BisMeasurement.json").read_text())
     v = jsonschema.Draft202012Validator(schema)
-    msg = BisMeasurement(source="monitor1", seq=3, stamp_ns=1, t_s=2.0, step=2, bis=47.5, signal_quality_pct=95.0, valid=True)
+    msg = BisMeasurement(source="monitor1", seq=3, stamp_us=1, t_s=2.0, step=2, bis=47.5, signal_quality_pct=95.0, valid=True)
     v.validate(json.loads(encode(msg)))
     bad = json.loads(encode(msg)) | {"bis": 120.0}
     assert not v.is_valid(bad)
@@ -50,7 +50,7 @@ def test_every_message_carries_its_schema_name_and_version():
 
 
 def test_a_message_of_another_type_is_refused_on_a_typed_key():
-    cmd = PumpCommand(source="c", seq=0, stamp_ns=0, controller_id="c", t_s=0.0, step=0, action="rate")
+    cmd = PumpCommand(source="c", seq=0, stamp_us=0, controller_id="c", t_s=0.0, step=0, action="rate")
     with pytest.raises(ValueError, match="expected mcps.BisMeasurement/1"):
         decode(encode(cmd), BisMeasurement, "k")
 

@@ -89,7 +89,7 @@ def test_case_without_recording_gets_whole_histories_over_zenoh(tmp_path):
     assert all(c == 0 for c in codes), f"exit codes {codes}"
     steps = int(minutes * 60)
     assert r.history is not None and r.history.step == list(range(steps + 1))
-    assert r.history.last_stamp_ns > r.history.first_stamp_ns > 0
+    assert r.history.last_stamp_us > r.history.first_stamp_us > 0
     assert pump is not None and len(pump.delivered_mg_per_s) >= steps
     ref = run_case(CaseConfig(patient_ids=(13,), duration_s=minutes * 60))
     t, bis, rate = r.series()
@@ -153,9 +153,9 @@ def test_malformed_messages_are_refused_and_change_nothing(tmp_path):
     spec = CaseSpec(out_dir=tmp_path, patient=13, duration_min=4.0)
     r = CaseRunner(spec)
     bad_payloads = [b"not json", b'{"schema":"mcps.BisMeasurement/1","bis":"x"}', b"{}", b"\xff" * 100,
-                    encode(BisMeasurement(source="m", seq=0, stamp_ns=0, t_s=0, step=0, bis=50, signal_quality_pct=90,
+                    encode(BisMeasurement(source="m", seq=0, stamp_us=0, t_s=0, step=0, bis=50, signal_quality_pct=90,
                                           valid=True)).replace(b"/1", b"/9"),
-                    b'{"schema":"mcps.PumpCommand/1","source":"x","seq":0,"stamp_ns":0,"controller_id":"x","t_s":0,'
+                    b'{"schema":"mcps.PumpCommand/1","source":"x","seq":0,"stamp_us":0,"controller_id":"x","t_s":0,'
                     b'"step":0,"action":"rate","rate_ml_per_h":1e999}']
     try:
         r.start()

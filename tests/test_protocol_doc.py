@@ -177,8 +177,8 @@ def test_numbers_stated_in_the_prose_are_the_codes(text: str) -> None:
 
 def test_min_stamp_in_the_prose_is_the_gates() -> None:
     from devices.pump import safety
-    min_stamp = getattr(safety, "MIN_STAMP_NS", 10**18)
-    assert min_stamp == 10**18, "PROTOCOL.md states 10^18 ns as the least stamp_ns a pump takes"
+    min_stamp = getattr(safety, "MIN_STAMP_US", 10**15)
+    assert min_stamp == 10**15, "PROTOCOL.md states 10^15 us as the least stamp_us a pump takes"
 
 
 def test_canonical_encoding_rules_stated_hold() -> None:
@@ -193,7 +193,7 @@ def test_the_gate_rules_are_listed_in_the_order_the_pump_applies_them(text: str)
     from devices.pump.safety import CommandGate
     code = inspect.getsource(CommandGate.check_command) + inspect.getsource(CommandGate._check)
     section = text[text.index("3. **Form**"):text.index("## 8.")]
-    reasons = ["is not the command's controller_id", "is not nanoseconds since the Unix epoch",
+    reasons = ["is not the command's controller_id", "is not microseconds since the Unix epoch",
                "command identity refused", "has no liveliness token", "unknown action", "control lease held by",
                "only the lease holder can release the lease", "s in the future", "stale command",
                "exceeds the drug library maximum", "not after", "maximum dose per hour reached"]

@@ -29,7 +29,7 @@ def gate(signed: bool = True, cfg: SafetyConfig = CFG) -> CommandGate:
 
 def cmd(controller: str = "controller1", seq: int = 0, action: str = "rate", rate: float = 100.0, *,
         sign: bool = True, **over) -> PumpCommand:
-    fields: dict = dict(source=controller, seq=seq, stamp_ns=1_700_000_000_000_000_000, controller_id=controller,
+    fields: dict = dict(source=controller, seq=seq, stamp_us=1_700_000_000_000_000, controller_id=controller,
                         t_s=0.0, step=-1, action=action, rate_ml_per_h=rate, ttl_s=3.0)
     fields.update(over)
     c = PumpCommand(**fields)
@@ -335,13 +335,13 @@ def test_a_command_whose_source_is_not_its_controller_is_refused_without_any_sta
     assert state(g) == before
 
 
-@pytest.mark.parametrize("stamp_ns", [1_700_000_000, 1_700_000_000_000, 10**18 - 1])
-def test_a_stamp_in_seconds_or_milliseconds_is_refused_with_a_hint(stamp_ns):
+@pytest.mark.parametrize("stamp_us", [1_700_000_000, 1_700_000_000_000, 10**15 - 1])
+def test_a_stamp_in_seconds_or_milliseconds_is_refused_with_a_hint(stamp_us):
     g = gate(signed=False)
-    d = send(g, cmd(stamp_ns=stamp_ns), 0.0)
+    d = send(g, cmd(stamp_us=stamp_us), 0.0)
     assert not d.accepted and d.alarm == "command-malformed" and "seconds or milliseconds" in d.reason
     assert g.lease_holder == ""
-    assert send(g, cmd(stamp_ns=10**18), 0.0).accepted  # the first stamp in ns that passes
+    assert send(g, cmd(stamp_us=10**15), 0.0).accepted  # the first stamp in us that passes
 
 
 def test_a_controller_without_a_liveliness_token_is_refused_and_takes_no_lease():

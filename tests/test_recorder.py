@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -20,7 +21,7 @@ from mcps.core import keys
 from mcps.core.messages import BisMeasurement, PumpAnswer, RecorderEvent
 from mcps.core.net import ZenohOptions
 from recorder.reading import RecordingError, load, rewrite
-from recorder.replay import ReplayOptions, replay
+from recorder.replay import ReplayOptions, _selected, replay
 
 
 @pytest.fixture(scope="module")
@@ -50,13 +51,20 @@ def test_whole_case_recorded_without_gaps_and_every_message_valid(lockstep_recor
                 v = validators[schema.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
             payload = json.loads(msg.data)
             v.validate(payload)  # raises on any message that does not match its channel's schema
-            assert msg.publish_time == payload["stamp_ns"] and msg.sequence == payload["seq"] & 0xFFFFFFFF
+            # a lockstep file's times are case time: the message's own t_s, else the latest case time so far
+            assert msg.publish_time == msg.log_time and msg.sequence == payload["seq"] & 0xFFFFFFFF
+            if isinstance(payload.get("t_s"), float):
+                assert msg.log_time == round(payload["t_s"] * 1e9), (channel.topic, payload)
             seqs.setdefault(channel.topic, []).append(payload["seq"])
     assert summary is not None and summary.statistics is not None
     assert summary.statistics.message_count > 6 * 300
     for topic, s in seqs.items():
         assert sorted(s) == list(range(len(s))), f"{topic}: sequence numbers not complete"
     rec = load(lockstep_recording)
+    # many messages share one case-time step: the reader keeps each publisher's recorded order among them
+    for topic in seqs:
+        got = [m.sequence for m in rec.messages if m.topic == topic]
+        assert got == sorted(got), f"{topic}: not in recorded order"
     events = [d.msg for d in rec.typed(RecorderEvent)]
     assert not [e for e in events if e.kind == "gap"]
     joined = {keys.parse(e.key)[1] for e in events if e.kind == "device-joined"}
@@ -93,6 +101,51 @@ def test_info_reports_channels_gaps_devices_and_metrics(lockstep_recording):
     assert p.returncode == 0, p.stderr
     for text in ("mcps/or1/monitor/monitor1/bis", "gaps: 0", "TT<55", "device-joined", "or1/pump/pump1"):
         assert text in p.stdout
+
+
+def test_a_lockstep_case_spans_its_case_time_on_the_mcap_timeline_and_in_info(lockstep_recording):
+    """`mcps up --clock sim` of 5 minutes: the file's log times run from 0 to 300 s (its summary statistics, as
+    any MCAP tool reads them), and `mcps info` gives that duration and ~1 Hz rates, saying it is case time."""
+    with open(lockstep_recording, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    st = summary.statistics
+    assert st.message_start_time == 0 and st.message_end_time == 300 * 10**9, (st.message_start_time,
+                                                                                st.message_end_time)
+    rec = load(lockstep_recording)
+    assert rec.time_base == "case" and rec.meta("session")["time_base"] == "case"
+    assert rec.meta("session")["clock"] == "sim" and rec.meta("recorder")["clock_conflicts"] == "0"
+    bis = rec.typed(BisMeasurement)
+    assert [d.rec.log_time for d in bis] == [round(d.msg.t_s * 1e9) for d in bis]
+    p = subprocess.run([sys.executable, "-m", "mcps", "info", str(lockstep_recording)], capture_output=True, text=True,
+                       env={**os.environ, "COLUMNS": "200"})
+    assert p.returncode == 0, p.stderr
+    assert "duration 300.0 s (case time 0.0-300.0 s)" in p.stdout and "channels (rates in case time)" in p.stdout
+    rates: dict[str, float] = {}  # topic -> rate, from the channels table's rows
+    for line in p.stdout.splitlines():
+        cells = [c.strip() for c in line.split("│")]
+        if len(cells) >= 5 and cells[1].startswith("mcps/"):
+            rates[cells[1]] = float(cells[4])
+    for key in (keys.bis("or1", "monitor1"), keys.patient_state("or1", "patient1"), keys.pump_status("or1", "pump1")):
+        assert 0.98 <= rates[key] <= 1.02, (key, rates)
+    assert "clock conflict" not in p.stdout
+
+
+def test_replay_start_and_end_select_case_seconds_of_a_lockstep_recording(lockstep_recording, procs, hub):
+    """`mcps replay --start 100 --end 110` of a lockstep file sends the BIS samples of case seconds 100 to 110."""
+    got = Inbox(hub[1], keys.bis("replay2", "monitor1"), BisMeasurement)
+    procs.start("replay", "replay", str(lockstep_recording), "--start", "100", "--end", "110", "--speed", "20",
+                "--room", "replay2", "--key", keys.bis("or1", "monitor1"), "--no-announce")
+    wait_for(lambda: procs.procs["replay"].poll() is not None, what="the replay to end", timeout_s=60)
+    assert procs.stop("replay") == 0, procs.log("replay")
+    assert "replayed 11 messages" in procs.log("replay")
+    got.wait(lambda m: m.t_s == 110.0, what="the last sample of the window", timeout_s=10)
+    assert [m.t_s for m in got.items] == [float(t) for t in range(100, 111)]
+    got.close()
+    rec = load(lockstep_recording)
+    sel = _selected(rec, ReplayOptions(start_s=250.0, end_s=251.5))
+    assert sel and all(250.0 <= t <= 251.5 for t, _, _ in sel)
+    assert {t for t, k, _ in sel if k == keys.bis("or1", "monitor1")} == {250.0, 251.0}
 
 
 def recorders_visible(session, room: str = "or1") -> int:
@@ -144,8 +197,13 @@ def test_recorder_killed_keeps_everything_older_than_one_second(procs, hub, tmp_
 
 
 def test_replay_into_another_room_keeps_payloads_order_and_timing(procs, hub, tmp_path):
-    src = tmp_path / "wall.mcap"
+    """A wall-clock recording (receive times, senders' stamps) replayed with its timing; a recorder told the
+    wrong clock records what each device said (clock-conflict), and its file is on that clock's time base."""
+    src, sim = tmp_path / "wall.mcap", tmp_path / "told-sim.mcap"
+    started_ns = time.time_ns()
     procs.start("rec", "record", "--out", str(src))
+    procs.start("simrec", "record", "--clock", "sim", "--id", "simrec", "--out", str(sim))
+    wait_for(lambda: recorders_visible(hub[1]) == 2, what="both recorders", timeout_s=60)
     wall = ["--clock", "wall", "--await-recorder"]
     for name, args in (("monitor", ["monitor", *wall]), ("pump", ["pump", *wall, "--speed", "4"]),
                        ("controller", ["controller", *wall]),
@@ -159,11 +217,27 @@ def test_replay_into_another_room_keeps_payloads_order_and_timing(procs, hub, tm
         except RecordingError:
             return 0
     wait_for(lambda: src.exists() and recorded_bis() >= 20, what="20 BIS samples recorded", timeout_s=90)
-    for name in ("patient", "controller", "monitor", "pump", "rec"):
+    for name in ("patient", "controller", "monitor", "pump", "rec", "simrec"):
         procs.stop(name)
+    stopped_ns = time.time_ns()
     rec = load(src)
     recorded = [m for m in rec.messages if m.topic == bis_key]
     assert len(recorded) >= 15
+    # wall clock: log time = received (after it was sent: its stamp), publish time = the sender's stamp
+    assert rec.time_base == "wall" and rec.meta("session")["time_base"] == "wall"
+    valid = [m for m in rec.messages if m.encoding == "json"]
+    assert valid and all(started_ns <= m.log_time <= stopped_ns for m in valid)
+    assert all(m.publish_time == json.loads(m.data)["stamp_us"] * 1000 <= m.log_time for m in valid)
+    told = load(sim)
+    assert told.time_base == "case" and all(m.log_time < 3600 * 10**9 for m in told.messages)
+    conflicts = {d["key"]: d["device_clock"] for n, d in told.metadata if n.startswith("clock-conflict/")}
+    for kind, dev in (("patient", "patient1"), ("monitor", "monitor1"), ("pump", "pump1")):
+        assert conflicts[keys.alive("or1", kind, dev)] == "wall", conflicts
+    assert int(told.meta("recorder")["clock_conflicts"]) == len(conflicts)
+    assert "on the wall clock" in procs.log("simrec")
+    p = subprocess.run([sys.executable, "-m", "mcps", "info", str(sim)], capture_output=True, text=True,
+                       env={**os.environ, "COLUMNS": "300"})
+    assert p.returncode == 0 and "clock conflict: " in p.stdout and "runs on the wall clock" in p.stdout, p.stdout
     _, session = hub
     got = []
     sub = session.declare_subscriber(keys.bis("replay1", "monitor1"),
@@ -213,7 +287,7 @@ def test_split_by_size_writes_a_series_of_complete_files(tmp_path):
     key = keys.bis("or1", "monitor1")
     n = 3000
     for i in range(n):
-        data = encode(BisMeasurement(source="monitor1", seq=i, stamp_ns=i + 1, t_s=float(i), step=i, bis=50.0,
+        data = encode(BisMeasurement(source="monitor1", seq=i, stamp_us=i + 1, t_s=float(i), step=i, bis=50.0,
                                      signal_quality_pct=95.0, valid=True))
         s.write(key, "BisMeasurement", True, data, i + 1, i + 1, i)
     s.finish()
@@ -228,26 +302,42 @@ def test_split_by_size_writes_a_series_of_complete_files(tmp_path):
     assert seqs == list(range(n))
 
 
+def test_a_lockstep_series_splits_every_n_case_seconds(tmp_path):
+    """--split-min in a lockstep session counts case time (the file's time base), not the wall clock."""
+    from mcps.core.messages import BisMeasurement, encode
+    from recorder.writer import McapSession, RecorderConfig
+    s = McapSession(RecorderConfig(out=tmp_path / "s.mcap", clock="sim", split_s=60.0))
+    key = keys.bis("or1", "monitor1")
+    for i in range(300):
+        data = encode(BisMeasurement(source="monitor1", seq=i, stamp_us=i + 1, t_s=float(i), step=i, bis=50.0,
+                                     signal_quality_pct=95.0, valid=True))
+        s.write(key, "BisMeasurement", True, data, i * 10**9, i * 10**9, i)
+    s.finish()
+    parts = [load(p) for p in s.paths]
+    assert [(p.messages[0].log_time // 10**9, p.messages[-1].log_time // 10**9) for p in parts] == \
+        [(0, 60), (61, 120), (121, 180), (181, 240), (241, 299)]
+    assert all(p.time_base == "case" and p.complete for p in parts)
+
+
 def test_typed_reading_skips_what_does_not_validate_and_info_and_replay_leave_it_out(tmp_path):
     """A payload on a valid channel that no longer validates (a damaged or altered file) is skipped by
     Recording.typed, listed by invalid(), counted by info and never replayed."""
     from mcps.core.messages import Alarm, encode
     from recorder.info import summarise
-    from recorder.replay import _selected
     from recorder.writer import McapSession, RecorderConfig
     s = McapSession(RecorderConfig(out=tmp_path / "s.mcap"))
     key = keys.bis("or1", "monitor1")
     for i in range(5):
-        data = encode(BisMeasurement(source="monitor1", seq=i, stamp_ns=i + 1, t_s=float(i), step=i, bis=60.0 - i,
+        data = encode(BisMeasurement(source="monitor1", seq=i, stamp_us=i + 1, t_s=float(i), step=i, bis=60.0 - i,
                                      signal_quality_pct=95.0, valid=True))
         if i == 3:
             data = data.replace(b'"bis":57.0', b'"bis":300.0')  # out of range: not a BIS
         s.write(key, "BisMeasurement", True, data, 1000 + i, i + 1, i)
     s.write(keys.alarm("or1", "monitor", "monitor1"), "Alarm", True, encode(Alarm(
-        source="monitor1", seq=0, stamp_ns=9, t_s=4.0, alarm_id="a1", priority="high", condition="electrode-off",
+        source="monitor1", seq=0, stamp_us=9, t_s=4.0, alarm_id="a1", priority="high", condition="electrode-off",
         text="check electrodes")), 1005, 9, 0)
     s.write(keys.recorder_event("or1", "recorder1"), "RecorderEvent", True, encode(RecorderEvent(
-        source="recorder1", seq=0, stamp_ns=10, kind="gap", key=key, detail="2 missing", missing_from_seq=5,
+        source="recorder1", seq=0, stamp_us=10, kind="gap", key=key, detail="2 missing", missing_from_seq=5,
         missing_count=2)), 1006, 10, 0)
     s.finish()
     rec = load(s.paths[0])
@@ -269,7 +359,7 @@ def test_replay_announces_a_recorded_device_as_the_device_info_it_gave():
     from mcps.core.messages import DeviceInfo, schema_versions
     from recorder.replay import _device_info
     from recorder.writer import device_metadata
-    info = DeviceInfo(source="pump1", seq=3, stamp_ns=5, kind="pump", room="or1", software_version="1.0", clock="sim",
+    info = DeviceInfo(source="pump1", seq=3, stamp_us=5, kind="pump", room="or1", software_version="1.0", clock="sim",
                       dt_s=1.0, schema_versions=schema_versions(), drug="propofol", concentration_mg_per_ml=10.0,
                       max_rate_ml_per_h=1200.0, max_bolus_ml=20.0, detail={"library": "adult"})
     got = _device_info(device_metadata(info), "replay1")

@@ -5,7 +5,6 @@ catch-all channel with its key, the file's `recorder` metadata accounts for it, 
 from __future__ import annotations
 
 import json
-import time
 from typing import Any
 
 import zenoh
@@ -13,7 +12,7 @@ from conftest import wait_alive, wait_for
 from mcap.reader import make_reader
 
 from mcps.core import keys
-from mcps.core.messages import BisMeasurement, PumpStatus, encode
+from mcps.core.messages import BisMeasurement, PumpStatus, encode, now_us
 from mcps.core.net import ZenohOptions, open_session
 from recorder.reading import load
 from recorder.writer import CATCH_ALL_TOPIC, MAX_CHANNELS, split_catch_all
@@ -24,12 +23,12 @@ N_LEGIT = 300
 
 
 def bis(src: str, seq: int) -> bytes:
-    return encode(BisMeasurement(source=src, seq=seq, stamp_ns=time.time_ns(), t_s=float(seq), step=-1, bis=50.0,
+    return encode(BisMeasurement(source=src, seq=seq, stamp_us=now_us(), t_s=float(seq), step=-1, bis=50.0,
                                  signal_quality_pct=99.0, valid=True))
 
 
 def status(seq: int) -> bytes:
-    return encode(PumpStatus(source="pump1", seq=seq, stamp_ns=time.time_ns(), t_s=float(seq), step=-1,
+    return encode(PumpStatus(source="pump1", seq=seq, stamp_us=now_us(), t_s=float(seq), step=-1,
                              state="infusing", rate_ml_per_h=100.0, delivered_mg_per_s=0.3, infused_ml=1.0,
                              infused_mg=10.0, remaining_ml=400.0, bolus_remaining_ml=0.0, lease_holder="c1",
                              alarms=[]))

@@ -19,7 +19,7 @@ from controller.node import ControllerNode, ControllerNodeConfig
 from controller.pairing import WINDOW_STEPS, Arrival, LockstepPairing
 from mcps.core import keys
 from mcps.core.errors import McpsError
-from mcps.core.messages import BisMeasurement, ControllerState, DeviceInfo, OperatorCommand, encode, schema_versions
+from mcps.core.messages import BisMeasurement, ControllerState, DeviceInfo, OperatorCommand, encode, now_us, schema_versions
 from mcps.core.net import Node, ZenohOptions, open_session
 from mcps.core.signing import SigningKey, Verifier
 
@@ -27,7 +27,7 @@ PATIENT = {"age_yr": "38", "height_cm": "169", "weight_kg": "65", "sex": "F"}
 
 
 def info(kind: str, dev: str = "", **kw: Any) -> DeviceInfo:
-    base: dict[str, Any] = dict(source=dev or f"{kind}1", seq=0, stamp_ns=0, kind=kind, room="or1",
+    base: dict[str, Any] = dict(source=dev or f"{kind}1", seq=0, stamp_us=0, kind=kind, room="or1",
                                 software_version="t", clock="wall", dt_s=1.0, schema_versions=schema_versions())
     if kind == "pump":
         base.update(drug="propofol", concentration_mg_per_ml=10.0, max_rate_ml_per_h=1200.0)
@@ -63,23 +63,23 @@ def test_well_formed_information_is_compatible():
 
 
 # -- 2: no single sample can take the gate's references ------------------------------------------------------------
-def bis(t_s: float, stamp_ns: int, value: float = 50.0) -> BisMeasurement:
-    return BisMeasurement(source="monitor1", seq=int(t_s), stamp_ns=stamp_ns, t_s=t_s, step=-1, bis=value,
+def bis(t_s: float, stamp_us: int, value: float = 50.0) -> BisMeasurement:
+    return BisMeasurement(source="monitor1", seq=int(t_s), stamp_us=stamp_us, t_s=t_s, step=-1, bis=value,
                           signal_quality_pct=95.0, valid=True)
 
 
 def test_a_sample_stamped_far_ahead_of_its_receipt_is_refused_and_moves_nothing():
-    g, now = SampleGate(InputLimits()), 1_000_000_000_000
+    g, now = SampleGate(InputLimits()), 1_000_000_000
     g.on_pump_clock(10.0)
     assert g.judge(bis(10.0, now), now).verdict is Verdict.ACCEPT
     g.on_pump_clock(11.0)
-    j = g.judge(bis(11.0, (1 << 63) - 1), now + 10**9)
+    j = g.judge(bis(11.0, (1 << 53) - 1), now + 10**6)
     assert j.verdict is Verdict.AHEAD and not j.verdict.steps and g.alarms.implausible
-    assert g.last_stamp_ns == now and g.last_t_s == 10.0
-    assert g.judge(bis(11.0, now + 10**9), now + 10**9).verdict is Verdict.ACCEPT  # the genuine one is taken
+    assert g.last_stamp_us == now and g.last_t_s == 10.0
+    assert g.judge(bis(11.0, now + 10**6), now + 10**6).verdict is Verdict.ACCEPT  # the genuine one is taken
     # a stamp within one period plus the clock-skew allowance is not refused
     g.on_pump_clock(12.0)
-    assert g.judge(bis(12.0, now + 3 * 10**9 + 4 * 10**8), now + 2 * 10**9).verdict is Verdict.ACCEPT
+    assert g.judge(bis(12.0, now + 3 * 10**6 + 4 * 10**5), now + 2 * 10**6).verdict is Verdict.ACCEPT
 
 
 def test_a_huge_case_time_is_refused_also_while_the_lead_is_taken_afresh():
@@ -108,7 +108,7 @@ def test_a_huge_case_time_taken_as_the_first_anchor_holds_genuine_samples_off_on
 # -- 5: lockstep pairing keeps a window of steps -------------------------------------------------------------------
 def test_pairing_keeps_only_steps_within_its_window():
     p = LockstepPairing()
-    far = BisMeasurement(source="monitor1", seq=1, stamp_ns=1, t_s=0.0, step=1 << 40, bis=50.0,
+    far = BisMeasurement(source="monitor1", seq=1, stamp_us=1, t_s=0.0, step=1 << 40, bis=50.0,
                          signal_quality_pct=95.0, valid=True)
     assert p.on_bis(far) is Arrival.AHEAD and p.bis_wait == {}
     assert p.on_delivery(1 << 40, 0.1) is Arrival.AHEAD and p.delivered == {}
@@ -164,7 +164,7 @@ def raise_until_seen(node: Node, got: list[dict], alarm_id: str) -> None:
 
 
 def ack(source: str, alarm_id: str, seq: int, signer: SigningKey | None = None) -> bytes:
-    op = OperatorCommand(source=source, seq=seq, stamp_ns=time.time_ns(), action="ack-alarm", alarm_id=alarm_id)
+    op = OperatorCommand(source=source, seq=seq, stamp_us=now_us(), action="ack-alarm", alarm_id=alarm_id)
     return encode(signer.sign(op) if signer is not None else op)
 
 
@@ -226,7 +226,7 @@ def test_operator_refusals_are_latched_and_cleared_after_a_quiet_period(net):
     try:
         wait_for(lambda: list(hub.liveliness().get(keys.any_alive(room), timeout=1.0)), what="controller up")
         for k in range(200):  # a flood of commands from a non-operator
-            op = OperatorCommand(source="mallory", seq=k, stamp_ns=time.time_ns(), action="set-target-bis", value=45.0)
+            op = OperatorCommand(source="mallory", seq=k, stamp_us=now_us(), action="set-target-bis", value=45.0)
             hub.put(keys.operator_command(room, "mallory"), encode(op))
         wait_for(lambda: cn.refused_ops.count == 200, what="every refusal counted")
         raised = [a for a in got if a["condition"] == "operator-command-refused"]
@@ -283,7 +283,7 @@ def test_a_standby_does_not_take_the_holders_target_outside_the_clinical_range(n
 
         def put(target: float, seq: int) -> None:
             hub.put(keys.controller_state(room, "controller2"), encode(ControllerState(
-                source="controller2", seq=seq, stamp_ns=time.time_ns(), t_s=float(seq), step=-1,
+                source="controller2", seq=seq, stamp_us=now_us(), t_s=float(seq), step=-1,
                 algorithm="model-based", mode="closed-loop", target_bis=target, requested_rate_mg_per_s=0.0,
                 internal_state=state, state_schema=schema)))
         for k in range(20):

@@ -10,7 +10,6 @@ what its reader accepts (channels, metadata records), and its per-stream state i
 from __future__ import annotations
 
 import itertools
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -32,6 +31,7 @@ from mcps.core.messages import (
     PumpCommand,
     PumpStatus,
     encode,
+    now_us,
 )
 from mcps.core.net import ZenohOptions
 from mcps.core.signing import SigningKey
@@ -45,7 +45,7 @@ CFG = SafetyConfig(lease_s=5.0, watchdog_s=3.0, hold_s=10.0, standby_controllers
 
 
 def _cmd(seq: int, controller: str = CTL, step: int = -1, rate: float = 100.0, action: str = "rate") -> PumpCommand:
-    return PumpCommand(source=controller, seq=seq, stamp_ns=time.time_ns(), controller_id=controller, t_s=0.0,
+    return PumpCommand(source=controller, seq=seq, stamp_us=now_us(), controller_id=controller, t_s=0.0,
                        step=step, action=action, rate_ml_per_h=rate)  # type: ignore[arg-type]
 
 
@@ -162,7 +162,7 @@ def test_gate_and_watchdog_share_one_latch_built_from_the_configuration():
 
 # -- 4. the patient follows one pump, within a window -----------------------------------------------
 def _status(pump: str, step: int, mg_per_s: float, seq: int, source: str | None = None) -> bytes:
-    return encode(PumpStatus(source=source or pump, seq=seq, stamp_ns=time.time_ns(), t_s=float(step), step=step,
+    return encode(PumpStatus(source=source or pump, seq=seq, stamp_us=now_us(), t_s=float(step), step=step,
                              state="infusing", rate_ml_per_h=mg_per_s * 360.0, delivered_mg_per_s=mg_per_s,
                              infused_ml=0.0, infused_mg=0.0, remaining_ml=500.0, bolus_remaining_ml=0.0,
                              lease_holder=CTL, alarms=[]))
@@ -212,7 +212,7 @@ def test_the_monitor_ignores_a_forged_or_out_of_sequence_end_of_case(procs, hub)
 
     def state(step: int, end: bool = False, source: str = "patient1", dev: str = "patient1") -> None:
         session.put(keys.patient_state(ROOM, dev), encode(PatientState(
-            source=source, seq=next(seq), stamp_ns=time.time_ns(), t_s=float(step), step=step, cp_ug_per_ml=1.0,
+            source=source, seq=next(seq), stamp_us=now_us(), t_s=float(step), step=step, cp_ug_per_ml=1.0,
             ce_ug_per_ml=1.0, bis_true=80.0, end_of_case=end)))
 
     state(0)
@@ -239,7 +239,7 @@ def test_a_file_with_more_announced_keys_than_the_reader_accepts_is_kept_readabl
     out = tmp_path / "many.mcap"
     m = McapSession(RecorderConfig(out, compression="none"))
     n_keys = MAX_RECORDING_CHANNELS + 500  # e.g. thousands of valid fake tokens, each with its keys
-    data = encode(BisMeasurement(source="m", seq=0, stamp_ns=1, t_s=0.0, step=-1, bis=50.0,
+    data = encode(BisMeasurement(source="m", seq=0, stamp_us=1, t_s=0.0, step=-1, bis=50.0,
                                  signal_quality_pct=99.0, valid=True))
     own = sum(m.write(f"mcps/{ROOM}/monitor/m{i}/bis", "BisMeasurement", True, data, i + 1, i + 1, 0, announced=True)
               for i in range(n_keys))
@@ -272,7 +272,7 @@ def test_sequence_tracking_is_bounded_and_what_it_does_not_track_is_counted(hub,
     with Recorder(RecorderConfig(out, room=ROOM, net=_net(hub[0]))) as r:
         key = keys.bis(ROOM, "m1")
         for i in range(200):  # one key, a new source in every message
-            r._handle_msg(key, encode(BisMeasurement(source=f"src{i}", seq=0, stamp_ns=1, t_s=0.0, step=-1,
+            r._handle_msg(key, encode(BisMeasurement(source=f"src{i}", seq=0, stamp_us=1, t_s=0.0, step=-1,
                                                      bis=50.0, signal_quality_pct=99.0, valid=True)), i + 1)
         assert len(r.next_seq) == 50  # before the fix: 200, one entry per source for ever
         assert r.counts["seq-streams-untracked"] == 150

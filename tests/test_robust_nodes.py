@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import functools
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +29,7 @@ from mcps.core.messages import (
     PumpStatus,
     decode,
     encode,
+    now_us,
 )
 from mcps.core.net import ZenohOptions, open_session
 from recorder.reading import load
@@ -46,12 +46,12 @@ BAD_TOKENS = (f"mcps/{ROOM}/monitor/bad:id/alive", f"mcps/{ROOM}/pump/bad:id/ali
 
 
 def bis_payload(seq: int) -> bytes:
-    return encode(BisMeasurement(source="monitor1", seq=seq, stamp_ns=time.time_ns(), t_s=1.0, step=-1, bis=5.0,
+    return encode(BisMeasurement(source="monitor1", seq=seq, stamp_us=now_us(), t_s=1.0, step=-1, bis=5.0,
                                  signal_quality_pct=99.0, valid=True))
 
 
 def status_payload(seq: int) -> bytes:
-    return encode(PumpStatus(source="pump1", seq=seq, stamp_ns=time.time_ns(), t_s=1.0, step=-1, state="infusing",
+    return encode(PumpStatus(source="pump1", seq=seq, stamp_us=now_us(), t_s=1.0, step=-1, state="infusing",
                              rate_ml_per_h=1200.0, delivered_mg_per_s=3.3, infused_ml=1.0, infused_mg=10.0,
                              remaining_ml=400.0, bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[]))
 
@@ -185,7 +185,7 @@ def test_a_512_mb_message_leaves_the_pump_memory_and_status_as_they_were(procs, 
 
 
 def command(seq: int, rate_ml_per_h: float) -> bytes:
-    return encode(PumpCommand(source="intruder", seq=seq, stamp_ns=time.time_ns(), controller_id="intruder", t_s=0.0,
+    return encode(PumpCommand(source="intruder", seq=seq, stamp_us=now_us(), controller_id="intruder", t_s=0.0,
                               step=-1, action="rate", rate_ml_per_h=rate_ml_per_h, ttl_s=5.0))
 
 

@@ -268,12 +268,12 @@ def integer_bounds(schema: dict[str, Any], name: str) -> dict[str, tuple[Any, An
 
 
 # Integers that JavaScript's JSON.parse may round (Foxglove reads JSON messages with it): a declared bound
-# beyond +-2^53, or no bound at all. stamp_ns (and the other ns stamps) are the known case: their
+# beyond +-2^53, or no bound at all. stamp_us (and the other ns stamps) are the known case: their
 # representation changes in a later task. The message counters (seq, command_seq, Alarm.count) are
 # declared up to 2^62, and a few counters and indices carry no upper bound; none of these reach 2^53 in a
 # case, but their declared ranges exceed it. The exact sets are asserted so any NEW such field fails.
-STAMPS = {f"{t.__name__}.stamp_ns" for t in MESSAGE_TYPES} | {
-    "ControllerHistory.first_stamp_ns", "ControllerHistory.last_stamp_ns"}
+STAMPS = {f"{t.__name__}.stamp_us" for t in MESSAGE_TYPES} | {
+    "ControllerHistory.first_stamp_us", "ControllerHistory.last_stamp_us"}
 COUNTERS_TO_2_62 = {f"{t.__name__}.seq" for t in MESSAGE_TYPES} | {"PumpAnswer.command_seq", "Alarm.count"}
 UNBOUNDED = {"DeviceInfo.schema_versions[]", "ControllerState.input_bis_seq", "ControllerState.loop_latency_us",
              "DeliveryHistory.first_step", "DeliveryHistory.total_steps", "ControllerHistory.first_index",

@@ -35,6 +35,7 @@ from mcps.core.messages import (
     RecorderEvent,
     decode,
     encode,
+    now_us,
 )
 from mcps.core.net import NetError, ZenohOptions, open_session, replies
 
@@ -156,12 +157,12 @@ class Inbox:
 
 
 def command(controller: str, seq: int, rate: float = 60.0, action: str = "rate") -> bytes:
-    return encode(PumpCommand(source=controller, seq=seq, stamp_ns=time.time_ns(), controller_id=controller,
+    return encode(PumpCommand(source=controller, seq=seq, stamp_us=now_us(), controller_id=controller,
                               t_s=0.0, step=-1, action=action, rate_ml_per_h=rate, ttl_s=30.0))
 
 
 def bis_msg(dev: str, seq: int, bis: float = 50.0) -> bytes:
-    return encode(BisMeasurement(source=dev, seq=seq, stamp_ns=time.time_ns(), t_s=float(seq), step=-1, bis=bis,
+    return encode(BisMeasurement(source=dev, seq=seq, stamp_us=now_us(), t_s=float(seq), step=-1, bis=bis,
                                  signal_quality_pct=90.0, valid=True))
 
 
@@ -296,12 +297,12 @@ def test_recorder_receives_everything_but_cannot_publish(net):
     put_until_received(ctl, CMD_KEY, command("controller1", 0), rec_in)
     pump.wait(lambda k, p: True, what="the controller's command at the pump")
     answer_key = keys.pump_answer(ROOM, "pump1")
-    answer = encode(PumpAnswer(source="pump1", seq=0, stamp_ns=time.time_ns(), command_source="controller1",
+    answer = encode(PumpAnswer(source="pump1", seq=0, stamp_us=now_us(), command_source="controller1",
                                command_seq=0, t_s=0.0, step=-1, accepted=True, applied_rate_ml_per_h=60.0))
     put_until_received(pump_session, answer_key, answer, rec_in)
     # the recorder's puts: a forged command, a forged BIS, even an event on its own key
     event_key = keys.recorder_event(ROOM, "rec1")
-    event = encode(RecorderEvent(source="rec1", seq=0, stamp_ns=time.time_ns(), kind="gap", key=CMD_KEY))
+    event = encode(RecorderEvent(source="rec1", seq=0, stamp_us=now_us(), kind="gap", key=CMD_KEY))
     n_before = len(pump.payloads(CMD_KEY))
     rec.put(CMD_KEY, command("rec1", 0))
     rec.put(keys.bis(ROOM, "monitor1"), bis_msg("monitor1", 99, bis=10.0))
@@ -319,8 +320,8 @@ def test_operator_commands_only_on_operator_keys(net):
     ctl_in = Inbox(net.session("controller1"), keys.operator_command(ROOM, "*"))
     pump = Inbox(net.session("pump1"), CMD_KEY)
     op = net.session("op1")
-    now = time.time_ns()
-    msg = encode(OperatorCommand(source="op1", seq=now, stamp_ns=now, action="set-target-bis", value=45.0))
+    now = now_us()
+    msg = encode(OperatorCommand(source="op1", seq=now, stamp_us=now, action="set-target-bis", value=45.0))
     put_until_received(op, op_key, msg, ctl_in)
     op.put(CMD_KEY, command("op1", 0))
     op.put(keys.operator_command(ROOM, "op2"), msg)  # another operator's key

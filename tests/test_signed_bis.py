@@ -18,7 +18,7 @@ from test_input_checks import Watch, closed_loop
 from devices.monitor.node import MonitorKeyError, MonitorNode, MonitorNodeConfig
 from mcps.core import keys
 from mcps.core.errors import McpsError
-from mcps.core.messages import BisMeasurement, decode, encode
+from mcps.core.messages import BisMeasurement, decode, encode, now_us
 from mcps.core.signing import IDENTITY, SigningKey, Verifier, WrongSignerError, identity
 
 MON = SigningKey.generate("monitor1")
@@ -26,7 +26,7 @@ TRUST = Verifier({"monitor1": MON.public})
 
 
 def bis(**over: Any) -> BisMeasurement:
-    fields: dict[str, Any] = dict(source="monitor1", seq=7, stamp_ns=1_700_000_000_000_000_000, t_s=7.0, step=-1,
+    fields: dict[str, Any] = dict(source="monitor1", seq=7, stamp_us=1_700_000_000_000_000, t_s=7.0, step=-1,
                                   bis=48.5, signal_quality_pct=95.0, valid=True)
     return BisMeasurement(**{**fields, **over})
 
@@ -98,7 +98,7 @@ def test_spoofed_bis_on_the_monitors_key_is_ignored_under_an_alarm_that_genuine_
     t0 = max(b["t_s"] for b in w.bis)
     n_states, n_alarms = len(w.states), len(w.alarms)
     for k in range(20):  # one case period apart (speed 5), each one period later in case time: BIS 100
-        fake = bis(seq=10_000 + k, stamp_ns=time.time_ns(), t_s=t0 + 1.0 + k, bis=100.0)
+        fake = bis(seq=10_000 + k, stamp_us=now_us(), t_s=t0 + 1.0 + k, bis=100.0)
         pub.put(encode(impostor.sign(fake) if k % 2 else fake))
         time.sleep(0.2)
     raised = wait_for(lambda: [a for a in w.alarms[n_alarms:] if a["condition"] == "bis-unauthenticated"],

@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ from mcps.core.messages import (
     PumpCommand,
     decode,
     encode,
+    now_us,
 )
 from mcps.core.signing import (
     IDENTITY,
@@ -62,7 +62,7 @@ STATE, SCHEMA = internal_state()
 
 
 def state(**over: Any) -> ControllerState:
-    fields: dict[str, Any] = dict(source="controller1", seq=41, stamp_ns=1_700_000_000_000_000_000, t_s=41.0, step=-1,
+    fields: dict[str, Any] = dict(source="controller1", seq=41, stamp_us=1_700_000_000_000_000, t_s=41.0, step=-1,
                                   algorithm="model-based", mode=Modes.CLOSED_LOOP, target_bis=50.0,
                                   requested_rate_mg_per_s=1.25, target_ce_ug_per_ml=3.1, model_ce_ug_per_ml=2.9,
                                   innovation_ug_per_ml=0.01, input_bis=61.5, input_bis_seq=40,
@@ -73,14 +73,14 @@ def state(**over: Any) -> ControllerState:
 
 
 def operator(**over: Any) -> OperatorCommand:
-    fields: dict[str, Any] = dict(source="operator1", seq=0, stamp_ns=1_700_000_000_000_000_000,
+    fields: dict[str, Any] = dict(source="operator1", seq=0, stamp_us=1_700_000_000_000_000,
                                   action="set-target-bis", value=45.0)
     fields.update(over)
     return OperatorCommand(**fields)
 
 
 def command(**over: Any) -> PumpCommand:
-    fields: dict[str, Any] = dict(source="controller1", seq=7, stamp_ns=1, controller_id="controller1", t_s=1.0,
+    fields: dict[str, Any] = dict(source="controller1", seq=7, stamp_us=1, controller_id="controller1", t_s=1.0,
                                   step=-1, action="rate", rate_ml_per_h=100.0)
     fields.update(over)
     return PumpCommand(**fields)
@@ -106,12 +106,12 @@ def test_every_kind_signs_and_verifies_over_the_wire(kind):
 
 
 TAMPER: dict[str, dict[str, Any]] = {
-    "state": {"source": "controller2", "seq": 42, "stamp_ns": 2, "t_s": 42.0, "step": 3, "algorithm": "pid",
+    "state": {"source": "controller2", "seq": 42, "stamp_us": 2, "t_s": 42.0, "step": 3, "algorithm": "pid",
               "mode": Modes.FALLBACK, "target_bis": 1.0, "requested_rate_mg_per_s": 3.0, "target_ce_ug_per_ml": 9.0,
               "model_ce_ug_per_ml": 0.0, "innovation_ug_per_ml": 1.0, "input_bis": 99.0, "input_bis_valid": False,
               "input_bis_seq": 1, "input_delivered_mg_per_s": 0.0, "loop_latency_us": 1,
               "internal_state": {**STATE, "model_x_ug_per_ml": [0.0, 0.0, 0.0, 0.0]}, "state_schema": "pid/1"},
-    "operator": {"source": "operator2", "seq": 1, "stamp_ns": 2, "action": "bolus", "value": 20.0,
+    "operator": {"source": "operator2", "seq": 1, "stamp_us": 2, "action": "bolus", "value": 20.0,
                  "algorithm": "pid", "alarm_id": "x"},
 }
 
@@ -154,7 +154,7 @@ def test_a_key_signs_only_its_own_identity_and_only_signed_kinds():
         C2.sign(state())
     with pytest.raises(WrongSignerError, match="operator commands of 'operator1'"):
         C1.sign(operator())
-    info = DeviceInfo(source="controller1", seq=0, stamp_ns=0, kind="controller", room="or1", software_version="t",
+    info = DeviceInfo(source="controller1", seq=0, stamp_us=0, kind="controller", room="or1", software_version="t",
                       clock="wall", dt_s=1.0, schema_versions={})
     with pytest.raises(UnsignableError, match="DeviceInfo is not signed"):
         C1.sign(info)  # type: ignore[type-var]
@@ -218,7 +218,7 @@ def test_a_keyed_standby_imports_only_the_authenticated_holders_state(procs, hub
     impostor = SigningKey.generate("controller1")  # the holder's name, a key nobody trusts
 
     def poison(k: int) -> ControllerState:
-        return ControllerState(source="controller1", seq=50_000 + k, stamp_ns=time.time_ns(), t_s=real["t_s"], step=-1,
+        return ControllerState(source="controller1", seq=50_000 + k, stamp_us=now_us(), t_s=real["t_s"], step=-1,
                                algorithm="model-based", mode=Modes.CLOSED_LOOP, target_bis=50.0,
                                requested_rate_mg_per_s=0.0, internal_state=poisoned, state_schema=real["state_schema"])
     os.killpg(procs.procs["controller"].pid, signal.SIGSTOP)  # hung: still the holder, publishing nothing more

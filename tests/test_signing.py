@@ -6,7 +6,6 @@ import os
 import stat
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import msgspec
@@ -15,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mcps.core.errors import McpsError
-from mcps.core.messages import PumpCommand, decode, encode
+from mcps.core.messages import PumpCommand, decode, encode, now_us
 from mcps.core.signing import (
     KeyFileError,
     SigningError,
@@ -39,7 +38,7 @@ def received(c: PumpCommand) -> PumpCommand:
 
 
 def command(**over) -> PumpCommand:
-    fields: dict = dict(source="controller1", seq=7, stamp_ns=1_700_000_000_000_000_000, controller_id="controller1",
+    fields: dict = dict(source="controller1", seq=7, stamp_us=1_700_000_000_000_000, controller_id="controller1",
                         t_s=12.5, step=-1, action="rate", rate_ml_per_h=123.456, bolus_ml=0.0, ttl_s=5.0)
     fields.update(over)
     return PumpCommand(**fields)
@@ -60,7 +59,7 @@ def test_signature_is_not_part_of_what_it_signs():
 
 
 TAMPER = {
-    "source": "controller2", "seq": 8, "stamp_ns": 1_700_000_000_000_000_001, "controller_id": "controller2",
+    "source": "controller2", "seq": 8, "stamp_us": 1_700_000_000_000_001, "controller_id": "controller2",
     "t_s": 12.6, "step": 3, "action": "bolus", "rate_ml_per_h": 1200.0, "bolus_ml": 5.0, "ttl_s": 3600.0,
 }
 
@@ -75,10 +74,10 @@ def test_tampering_with_any_field_is_refused(name):
 
 
 @settings(max_examples=200, deadline=None)
-@given(seq=st.integers(0, 1 << 62), rate=st.floats(0.0, 100000.0), stamp=st.integers(0, (1 << 63) - 1),
+@given(seq=st.integers(0, 1 << 62), rate=st.floats(0.0, 100000.0), stamp=st.integers(0, (1 << 53) - 1),
        new_rate=st.floats(0.0, 100000.0))
 def test_property_a_changed_rate_never_verifies(seq, rate, stamp, new_rate):
-    signed = KEY1.sign(command(seq=seq, rate_ml_per_h=rate, stamp_ns=stamp))
+    signed = KEY1.sign(command(seq=seq, rate_ml_per_h=rate, stamp_us=stamp))
     assert VERIFIER.verify(received(signed)) is None
     forged = msgspec.structs.replace(signed, rate_ml_per_h=new_rate)
     assert (VERIFIER.verify(forged) is None) == (new_rate == rate)
@@ -164,7 +163,7 @@ def test_mcps_keygen_writes_a_usable_pair(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "controller1.key" in run.stdout and "controller1.pub" in run.stdout
     key = SigningKey.load(out / "controller1.key")
-    assert Verifier.load_dir(out).verify(key.sign(command(stamp_ns=time.time_ns()))) is None
+    assert Verifier.load_dir(out).verify(key.sign(command(stamp_us=now_us()))) is None
     again = subprocess.run([sys.executable, "-m", "mcps", "keygen", "--id", "controller1", "--out", str(out)],
                            capture_output=True, text=True, timeout=120)
     assert again.returncode != 0 and "exists already" in again.stdout + again.stderr

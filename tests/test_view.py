@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections import Counter, defaultdict
 from pathlib import Path
 
@@ -19,7 +18,7 @@ from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
 from mcps.core import keys
-from mcps.core.messages import Alarm, BisMeasurement, encode
+from mcps.core.messages import Alarm, BisMeasurement, encode, now_us
 from mcps.core.net import ZenohOptions, open_session
 from recorder.view import APP_ID, CASE, WALL
 
@@ -178,9 +177,9 @@ def test_live_view_records_a_room_as_it_happens(tmp_path):
                  20, "view-live's subscriber to match")
         token = session.liveliness().declare_token(keys.alive(room, "monitor", "m1"))
         for i in range(25):
-            bis_pub.put(encode(BisMeasurement(source="m1", seq=i, stamp_ns=time.time_ns(), t_s=float(i), step=i,
+            bis_pub.put(encode(BisMeasurement(source="m1", seq=i, stamp_us=now_us(), t_s=float(i), step=i,
                                               bis=90.0 - i, signal_quality_pct=95.0, valid=i % 5 != 0)))
-        alarm_pub.put(encode(Alarm(source="m1", seq=0, stamp_ns=time.time_ns(), t_s=24.0, alarm_id="a1",
+        alarm_pub.put(encode(Alarm(source="m1", seq=0, stamp_us=now_us(), t_s=24.0, alarm_id="a1",
                                    priority="high", condition="electrode-off", text="check electrodes")))
         bis_pub.put(b'{"schema": "mcps.BisMeasurement/1", "bis": 300}')  # refused, never plotted
         token.undeclare()

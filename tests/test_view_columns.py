@@ -33,7 +33,7 @@ STEP_NS = 10_000_000  # lockstep: 1 s of case time in 10 ms
 
 
 def pump_status(t: int, rate: float) -> PumpStatus:
-    return PumpStatus(source="pump1", seq=t, stamp_ns=T0_NS + t * STEP_NS, t_s=float(t), step=t, state="infusing",
+    return PumpStatus(source="pump1", seq=t, stamp_us=(T0_NS + t * STEP_NS) // 1000, t_s=float(t), step=t, state="infusing",
                       rate_ml_per_h=rate, delivered_mg_per_s=rate / 360.0, infused_ml=t * rate / 3600.0,
                       infused_mg=t * rate / 360.0, remaining_ml=50.0, bolus_remaining_ml=0.0, lease_holder="controller1",
                       alarms=[])
@@ -46,22 +46,22 @@ def case(room: str, rate0: float, n: int = 6) -> list[tuple[str, Message, int]]:
     for t in range(n):
         recv = T0_NS + t * STEP_NS
         out.append((keys.patient_state(room, "patient1"), PatientState(
-            source="patient1", seq=t, stamp_ns=recv, t_s=float(t), step=t, cp_ug_per_ml=0.5 * t, ce_ug_per_ml=0.2 * t,
+            source="patient1", seq=t, stamp_us=recv // 1000, t_s=float(t), step=t, cp_ug_per_ml=0.5 * t, ce_ug_per_ml=0.2 * t,
             bis_true=95.0 - t), recv))
         out.append((keys.bis(room, "monitor1"), BisMeasurement(
-            source="monitor1", seq=t, stamp_ns=recv, t_s=float(t), step=t, bis=94.0 - t, signal_quality_pct=95.0,
+            source="monitor1", seq=t, stamp_us=recv // 1000, t_s=float(t), step=t, bis=94.0 - t, signal_quality_pct=95.0,
             valid=t != 2), recv + 1000))
         out.append((keys.pump_status(room, "pump1"), pump_status(t, rate0 + t), recv + 2000))
         mode = cast(Mode, Modes.FALLBACK if t == 3 else Modes.CLOSED_LOOP)
         out.append((keys.controller_state(room, "controller1"), ControllerState(
-            source="controller1", seq=t, stamp_ns=recv, t_s=float(t), step=t, algorithm="model-based", mode=mode,
+            source="controller1", seq=t, stamp_us=recv // 1000, t_s=float(t), step=t, algorithm="model-based", mode=mode,
             target_bis=50.0, requested_rate_mg_per_s=1.0, target_ce_ug_per_ml=3.0, model_ce_ug_per_ml=0.2 * t,
             innovation_ug_per_ml=0.0), recv + 3000))
     out.append((keys.pump_answer(room, "pump1"), PumpAnswer(
-        source="pump1", seq=0, stamp_ns=T0_NS, command_source="controller1", command_seq=7, t_s=4.0, step=4,
+        source="pump1", seq=0, stamp_us=T0_NS // 1000, command_source="controller1", command_seq=7, t_s=4.0, step=4,
         accepted=False, applied_rate_ml_per_h=0.0, reason="rate above the drug library's limit"), T0_NS + 4 * STEP_NS + 4000))
     out.append((keys.alarm(room, "monitor", "monitor1"), Alarm(
-        source="monitor1", seq=0, stamp_ns=T0_NS, t_s=2.0, alarm_id="a1", priority="medium", condition="bis-invalid",
+        source="monitor1", seq=0, stamp_us=T0_NS // 1000, t_s=2.0, alarm_id="a1", priority="medium", condition="bis-invalid",
         text="BIS invalid"), T0_NS + 2 * STEP_NS + 5000))
     return out
 
@@ -80,11 +80,11 @@ def write_mcap(path: Path, messages: list[tuple[str, Message, int]], changes: li
     items: list[tuple[str, Message, int]] = list(messages)
     for i, (key, alive, ns) in enumerate(changes):
         items.append((keys.recorder_event(rec_room, "recorder1"), RecorderEvent(
-            source="recorder1", seq=i, stamp_ns=ns, kind="device-joined" if alive else "device-left", key=key), ns))
+            source="recorder1", seq=i, stamp_us=ns // 1000, kind="device-joined" if alive else "device-left", key=key), ns))
     seqs: dict[str, int] = {}
     for key, msg, recv in sorted(items, key=lambda x: x[2]):
         seq = seqs[key] = seqs.get(key, -1) + 1
-        s.write(key, type(msg).__name__, True, encode(msg), recv, msg.stamp_ns, seq)
+        s.write(key, type(msg).__name__, True, encode(msg), recv, msg.stamp_us * 1000, seq)
     s.finish()
     return s.paths[0]
 

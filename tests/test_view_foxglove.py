@@ -25,6 +25,7 @@ from mcps.core.messages import (
     PumpStatus,
     encode,
     json_schema,
+    now_us,
     schema_name,
     schema_versions,
 )
@@ -36,18 +37,18 @@ NS = 1_000_000_000
 
 
 def info(dev: str, kind: str, clock: str) -> bytes:
-    return encode(DeviceInfo(source=dev, seq=0, stamp_ns=time.time_ns(), kind=kind, room=ROOM,  # type: ignore[arg-type]
+    return encode(DeviceInfo(source=dev, seq=0, stamp_us=now_us(), kind=kind, room=ROOM,  # type: ignore[arg-type]
                              software_version="test", clock=clock, dt_s=1.0,  # type: ignore[arg-type]
                              schema_versions=schema_versions()))
 
 
 def bis(seq: int, t_s: float) -> bytes:
-    return encode(BisMeasurement(source="monitor1", seq=seq, stamp_ns=time.time_ns(), t_s=t_s, step=seq, bis=50.0,
+    return encode(BisMeasurement(source="monitor1", seq=seq, stamp_us=now_us(), t_s=t_s, step=seq, bis=50.0,
                                  signal_quality_pct=90.0, valid=True))
 
 
 def operator(seq: int) -> bytes:
-    return encode(OperatorCommand(source="op1", seq=seq, stamp_ns=time.time_ns(), action="pause", value=0.0))
+    return encode(OperatorCommand(source="op1", seq=seq, stamp_us=now_us(), action="pause", value=0.0))
 
 
 BIS_KEY = keys.bis(ROOM, "monitor1")
@@ -319,6 +320,6 @@ def test_view_live_foxglove_stamps_a_wall_clock_room_with_receive_times(procs, h
     for (_, log_ns, payload), had_ns in zip(client.data, had):
         msg = json.loads(payload)
         assert not list(validator.iter_errors(msg))
-        assert msg["stamp_ns"] <= log_ns <= had_ns  # received after it was sent, before the client had it
+        assert msg["stamp_us"] * 1000 <= log_ns <= had_ns  # received after it was sent, before the client had it
     assert procs.stop("view") == 0
     assert re.search(r"room fw: wall clock \(told by mcps/fw/pump/pump1/info\)", procs.log("view"))

@@ -2,7 +2,6 @@
 converter keeps them; the stream is saved to an .rrd and read back with Rerun's own reader."""
 from __future__ import annotations
 
-import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -11,13 +10,13 @@ from conftest import free_port, wait_for
 from rerun.chunk import RrdReader
 
 from mcps.core import keys
-from mcps.core.messages import PumpStatus, encode
+from mcps.core.messages import PumpStatus, encode, now_us
 from mcps.core.net import ZenohOptions, open_session
 from recorder.view import CASE, LiveView, LiveViewConfig
 
 
 def status(seq: int, rate: float) -> bytes:
-    return encode(PumpStatus(source="pump1", seq=seq, stamp_ns=time.time_ns(), t_s=float(seq), step=seq,
+    return encode(PumpStatus(source="pump1", seq=seq, stamp_us=now_us(), t_s=float(seq), step=seq,
                              state="infusing", rate_ml_per_h=rate, delivered_mg_per_s=rate / 360.0, infused_ml=0.0,
                              infused_mg=0.0, remaining_ml=50.0, bolus_remaining_ml=0.0, lease_holder="controller1",
                              alarms=[]))

@@ -30,6 +30,7 @@ from mcps.core.messages import (
     PumpStatus,
     command_identity,
     history_chunks,
+    now_us,
 )
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.ratelimit import RateLimitedLog
@@ -113,7 +114,7 @@ class PumpNode:
     # -- inputs ---------------------------------------------------------------------------------
     def _history(self) -> list[DeliveryHistory]:
         return history_chunks(self.cfg.dev_id, self.cfg.dt_s, list(self.history), self.cfg.clock, self.now_s(),
-                              time.time_ns())
+                              now_us())
 
     def _on_controller(self, key: str, alive: bool) -> None:
         dev = keys.parse(key)[2]
@@ -151,7 +152,7 @@ class PumpNode:
                               t_s=now, step=cmd.step, accepted=False,
                               applied_rate_ml_per_h=float(self.core.rate_ml_per_h[0]), reason=why)
             return
-        age = (time.time_ns() - cmd.stamp_ns) / 1e9  # negative: stamped in the future (refused beyond 1 s)
+        age = (now_us() - cmd.stamp_us) / 1e6  # negative: stamped in the future (refused beyond 1 s)
         dec = self.gate.check_command(cmd, age_s=0.0 if self.cfg.clock == "sim" else age, now_s=now,
                                       step_ok=self.cfg.clock != "sim" or cmd.step == self.k,
                                       pending_bolus_ml=float(self.core.bolus_remaining_ml[0]),

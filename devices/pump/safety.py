@@ -54,7 +54,7 @@ Priority = Literal["low", "medium", "high"]
 RANK: dict[str, int] = {"": 0, "low": 1, "medium": 2, "high": 3}
 
 # the priority of each condition the gate and the watchdog raise (the node adds its own device faults)
-MIN_STAMP_NS = 10**18  # 2001-09-09 in ns since the epoch: a smaller stamp is seconds or milliseconds
+MIN_STAMP_US = 10**15  # 2001-09-09 in us since the epoch: a smaller stamp is seconds or milliseconds
 
 PRIORITY: dict[str, Priority] = {
     "command-identity": "medium",           # high when it claims the lease holder's identity
@@ -278,8 +278,8 @@ class CommandGate:
         if cmd.source != cmd.controller_id:
             return self._refuse(now_s, f"source {cmd.source} is not the command's controller_id {cmd.controller_id}",
                                 "command-malformed")
-        if cmd.stamp_ns < MIN_STAMP_NS:
-            return self._refuse(now_s, f"stamp_ns {cmd.stamp_ns} is not nanoseconds since the Unix epoch (before "
+        if cmd.stamp_us < MIN_STAMP_US:
+            return self._refuse(now_s, f"stamp_us {cmd.stamp_us} is not microseconds since the Unix epoch (before "
                                        f"2001-09-09; seconds or milliseconds?)", "command-malformed")
         if self.verifier is not None:
             why = self.verifier.verify(cmd)

@@ -4,8 +4,8 @@
 token, its DeviceInfo (decoded with the project's decoder; identity, schema versions and the controller's
 compatibility rules of `controller.discovery`), then a sample of the messages it publishes, each decoded
 with `mcps.core.messages.decode` and held to the protocol's rules: the sender's own id as `source`; `seq`
-per key increasing by exactly 1 (from 0 when the kit saw the first one), never repeated; `stamp_ns` in
-nanoseconds since the Unix epoch and near the kit's own clock; `t_s` and `step` never going back, `step`
+per key increasing by exactly 1 (from 0 when the kit saw the first one), never repeated; `stamp_us` in
+microseconds since the Unix epoch and near the kit's own clock; `t_s` and `step` never going back, `step`
 as PROTOCOL.md's section 4 says each kind fills it in on its clock (`step_rule`).
 
 `check pump --room R --id P` acts as a controller (liveliness tokens of its own ids) and drives a pump
@@ -51,6 +51,7 @@ from mcps.core.messages import (
     PumpStatus,
     decode,
     encode,
+    now_us,
     schema_versions,
 )
 from mcps.core.net import DEFAULT_DT_S, ZenohOptions, open_session
@@ -70,7 +71,7 @@ PUBLISHES: dict[str, tuple[str, ...]] = {
 PRIMARY = {"patient": "state", "monitor": "bis", "pump": "status", "controller": "state", "recorder": "event"}
 DATA_SIGNALS = {"state", "bis", "status", "answer"}  # messages with the t_s/step rules (alarms may re-publish
 # an acknowledgement at t_s 0; DeviceInfo has no case time)
-STAMP_EPOCH_MIN_NS = 10**18  # 2001-09-09 in ns since the epoch: an earlier stamp is in another unit
+STAMP_EPOCH_MIN_US = 10**15  # 2001-09-09 in us since the epoch: an earlier stamp is in another unit
 _TYPES: dict[str, type[Message]] = {t.__name__: t for t in MESSAGE_TYPES}
 
 
@@ -120,21 +121,21 @@ class Table:
 
 
 # -- pure checks --------------------------------------------------------------------------------
-def stamp_unit(stamp_ns: int) -> str:
-    """What unit a stamp that is not ns since the epoch is probably in."""
-    for unit, scale in (("seconds", 10**9), ("milliseconds", 10**6), ("microseconds", 10**3)):
-        if abs(stamp_ns * scale - time.time_ns()) < 10**9 * 86400 * 365 * 30:
+def stamp_unit(stamp_us: int) -> str:
+    """What unit a stamp that is not us since the epoch is probably in."""
+    for unit, scale in (("seconds", 10**6), ("milliseconds", 10**3)):
+        if abs(stamp_us * scale - now_us()) < 10**6 * 86400 * 365 * 30:
             return unit
     return "an unknown unit"
 
 
-def check_stamp(stamp_ns: int, received_ns: int, tolerance_s: float) -> str:
-    """'' when `stamp_ns` is ns since the Unix epoch within `tolerance_s` of when it arrived, else why not."""
-    if stamp_ns < STAMP_EPOCH_MIN_NS:
-        return f"stamp_ns {stamp_ns} is not nanoseconds since the Unix epoch (before 2001-09-09: {stamp_unit(stamp_ns)}?)"
-    off_s = (stamp_ns - received_ns) / 1e9
+def check_stamp(stamp_us: int, received_us: int, tolerance_s: float) -> str:
+    """'' when `stamp_us` is us since the Unix epoch within `tolerance_s` of when it arrived, else why not."""
+    if stamp_us < STAMP_EPOCH_MIN_US:
+        return f"stamp_us {stamp_us} is not microseconds since the Unix epoch (before 2001-09-09: {stamp_unit(stamp_us)}?)"
+    off_s = (stamp_us - received_us) / 1e6
     if abs(off_s) > tolerance_s:
-        return f"stamp_ns {stamp_ns} is {off_s:+.3f} s from the kit's clock at arrival (tolerance {tolerance_s:g} s)"
+        return f"stamp_us {stamp_us} is {off_s:+.3f} s from the kit's clock at arrival (tolerance {tolerance_s:g} s)"
     return ""
 
 
@@ -202,7 +203,7 @@ class Sample:
 
     key: str
     payload: bytes
-    received_ns: int
+    received_us: int
 
 
 def _first(problems: list[str]) -> str:
@@ -242,8 +243,8 @@ def check_messages(samples: list[Sample], dev: str, clock: str, tolerance_s: flo
         last[s.key] = m.seq if prev is None else max(prev, m.seq)
     t.add("sequence", not seq_problems, _first(seq_problems) if seq_problems else
           "+1 per message per key (" + ", ".join(starts) + ")")
-    stamps = [f"{why} on {s.key}" for s, m in decoded if (why := check_stamp(m.stamp_ns, s.received_ns, tolerance_s))]
-    t.add("stamp", not stamps, _first(stamps) if stamps else "ns since the Unix epoch, near the kit's clock")
+    stamps = [f"{why} on {s.key}" for s, m in decoded if (why := check_stamp(m.stamp_us, s.received_us, tolerance_s))]
+    t.add("stamp", not stamps, _first(stamps) if stamps else "us since the Unix epoch, near the kit's clock")
     times: list[str] = []
     last_t: dict[str, tuple[float, int]] = {}
     kinds = {keys.parse(s.key)[1] for s, _ in decoded}
@@ -280,7 +281,7 @@ class Collector:
         self._sub = session.declare_subscriber(key_expr, self._on)
 
     def _on(self, sample: zenoh.Sample) -> None:
-        s = Sample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        s = Sample(str(sample.key_expr), sample.payload.to_bytes(), now_us())
         with self._cv:
             self.items.append(s)
             self._cv.notify_all()
@@ -328,10 +329,10 @@ def fetch_info(session: zenoh.Session, table: Table, room: str, kind: str, dev: 
     """Query the device's info queryable: rows for the reply and its decoding; the info, or None."""
     key = keys.info(room, kind, dev)
     payload: bytes | None = None
-    received_ns = 0
+    received_us = 0
     for r in session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
         if r.ok is not None and payload is None:
-            payload, received_ns = r.ok.payload.to_bytes(), time.time_ns()
+            payload, received_us = r.ok.payload.to_bytes(), now_us()
     if not table.add("info queryable", payload is not None, f"reply on {key}" if payload is not None else
                      f"no reply on {key} within {timeout_s:g} s"):
         return None
@@ -343,8 +344,8 @@ def fetch_info(session: zenoh.Session, table: Table, room: str, kind: str, dev: 
         return None
     assert isinstance(info, DeviceInfo)
     table.add("info decodes", True, str(json.loads(payload).get("schema", "")))
-    why = check_stamp(info.stamp_ns, received_ns, stamp_tolerance_s)
-    table.add("info stamp", not why, why or "ns since the Unix epoch, near the kit's clock")
+    why = check_stamp(info.stamp_us, received_us, stamp_tolerance_s)
+    table.add("info stamp", not why, why or "us since the Unix epoch, near the kit's clock")
     return info
 
 
@@ -452,7 +453,7 @@ class PumpDriver:
         step = self.step() if step is None else step
         fields: dict[str, Any] = dict(schema="mcps.PumpCommand/1", source=controller,
                                       seq=self.next_seq(controller) if seq is None else seq,
-                                      stamp_ns=time.time_ns(), controller_id=controller,
+                                      stamp_us=now_us(), controller_id=controller,
                                       t_s=max(step, 0) * self.dt_s, step=step, action=action)
         fields.update(over)
         return fields
@@ -600,12 +601,12 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
     table.add("sequence: jump refused", *_verdict(d.send(d.command(a, seq=last_ok + 5000, rate_ml_per_h=rate)),
                                                   False, "sequence", applied=rate))
     renew()
-    now = time.time_ns()
+    now = now_us()
     if d.clock == "wall":
-        table.add("staleness: old stamp refused", *_verdict(d.send(d.command(a, stamp_ns=now - 60 * 10**9,
+        table.add("staleness: old stamp refused", *_verdict(d.send(d.command(a, stamp_us=now - 60 * 10**6,
                                                                              rate_ml_per_h=rate)), False, "stale",
                                                             applied=rate))
-        table.add("staleness: future stamp refused", *_verdict(d.send(d.command(a, stamp_ns=now + 60 * 10**9,
+        table.add("staleness: future stamp refused", *_verdict(d.send(d.command(a, stamp_us=now + 60 * 10**6,
                                                                                 rate_ml_per_h=rate)), False,
                                                                "future", applied=rate))
     else:  # lockstep: a command is current only for the pump's step
@@ -619,7 +620,7 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
         again = d.send(resend)  # the command that delivered the step just finished, sent again
         table.add("re-sent command answered again", *_verdict(again, True, applied=rate))
     table.add("staleness: millisecond stamp refused", *_verdict(
-        d.send(d.command(a, stamp_ns=now // 10**6, rate_ml_per_h=rate)), False, "not nanoseconds", applied=rate))
+        d.send(d.command(a, stamp_us=now // 10**3, rate_ml_per_h=rate)), False, "not microseconds", applied=rate))
     renew()
     over = info.max_rate_ml_per_h + 100.0
     table.add("limits: rate above the maximum refused", *_verdict(d.send(d.command(a, rate_ml_per_h=over)), False,
@@ -628,7 +629,7 @@ def _drive(d: PumpDriver, table: Table, info: DeviceInfo, a: str, b: str, c: str
         d.send(d.command(a, "bolus", bolus_ml=info.max_bolus_ml + 1.0)), False, "exceeds", applied=rate))
     renew()
     for case, over_fields in (("negative rate", {"rate_ml_per_h": -5.0}),
-                              ("stamp as a float", {"stamp_ns": float(time.time_ns())}),
+                              ("stamp as a float", {"stamp_us": float(now_us())}),
                               ("unknown field", {"dose_mg": 1.0}),
                               ("unknown schema version", {"schema": "mcps.PumpCommand/99"})):
         fields = d.command(a, **({"rate_ml_per_h": rate} | over_fields))

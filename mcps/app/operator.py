@@ -13,7 +13,7 @@ import zenoh
 
 from mcps.core import keys
 from mcps.core.errors import McpsError
-from mcps.core.messages import FaultInjection, Message, OperatorCommand, encode
+from mcps.core.messages import FaultInjection, Message, OperatorCommand, encode, now_us
 from mcps.core.net import ZenohOptions, open_session
 from mcps.core.signing import SigningKey
 
@@ -28,7 +28,7 @@ class OperatorError(McpsError, ValueError):
 
 def build(action: str, args: list[str], dev_id: str) -> tuple[str, Message]:
     """(signal kind, message) for an action and its arguments; OperatorError on bad input."""
-    now = time.time_ns()
+    now = now_us()
     if action not in ACTIONS:
         raise OperatorError(f"unknown action {action!r}; use one of {', '.join(ACTIONS)}")
     if action == "fault":
@@ -36,7 +36,7 @@ def build(action: str, args: list[str], dev_id: str) -> tuple[str, Message]:
             raise OperatorError("usage: mcps cmd fault KIND/ID FAULT on|off (e.g. monitor/monitor1 electrode-off on)")
         if args[1] not in ("electrode-off", "artefact", "occlusion", "syringe-empty"):
             raise OperatorError(f"unknown fault {args[1]!r}")
-        return args[0], FaultInjection(source=dev_id, seq=0, stamp_ns=now, fault=cast(Any, args[1]),
+        return args[0], FaultInjection(source=dev_id, seq=0, stamp_us=now, fault=cast(Any, args[1]),
                                        active=args[2] == "on")  # fault and action: checked against their lists above
     fields: dict = {}
     if action in ("set-target-bis", "set-target-ce", "bolus"):
@@ -60,7 +60,7 @@ def build(action: str, args: list[str], dev_id: str) -> tuple[str, Message]:
             raise OperatorError("ack-alarm needs an alarm id")
         fields["alarm_id"] = args[0]
     # one message per invocation: a publisher of its own, numbered from 0 like every publisher
-    return "operator", OperatorCommand(source=dev_id, seq=0, stamp_ns=now, action=cast(Any, action), **fields)
+    return "operator", OperatorCommand(source=dev_id, seq=0, stamp_us=now, action=cast(Any, action), **fields)
 
 
 def operator_id(dev_id: str | None, signer: SigningKey | None) -> str:

@@ -1,13 +1,15 @@
 """Typed messages of the device network; `schemas/*.json` are generated from these (`mcps schemas`).
 
 Every message carries its schema name and version in the `schema` tag, the sender's id, its own
-sequence number (per publisher, from 0, for gap detection) and the sender's wall-clock time in ns.
+sequence number (per publisher, from 0, for gap detection) and the sender's wall-clock time in integer
+microseconds since the Unix epoch (`now_us()`: below 2^53, so every JSON parser reads it exactly).
 Units are in the field names. Decoding validates types, ranges and unknown fields; a message that
 fails is refused with `MessageError` and never acted on.
 """
 from __future__ import annotations
 
 import json
+import time
 from typing import Annotated, Any, Final, Literal, Union, cast, get_args
 
 import msgspec
@@ -30,7 +32,7 @@ Dose = Annotated[float, Meta(ge=0.0, le=1.0e7, description="drug mass in mg")]
 TimeS = Annotated[float, Meta(ge=0.0, le=1.0e9, description="case time in seconds since the case started")]
 Step = Annotated[int, Meta(ge=-1, le=1 << 40, description="simulation step index (sim clock); -1 when not stepped")]
 Seq = Annotated[int, Meta(ge=0, le=1 << 62, description="the publisher's own message counter, from 0")]
-StampNs = Annotated[int, Meta(ge=0, le=(1 << 63) - 1, description="sender's wall-clock time, ns since the Unix epoch")]
+StampUs = Annotated[int, Meta(ge=0, le=(1 << 53) - 1, description="sender's wall-clock time, us since the Unix epoch")]
 Id = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+(?!\n)$", description="identifier")]
 Text = Annotated[str, Meta(max_length=2000)]
 Signed = Annotated[float, Meta(ge=-1000.0, le=1000.0)]
@@ -62,10 +64,15 @@ assert [v for k, v in vars(Modes).items() if k.isupper() and k != "ALL"] == list
     "Modes names every Mode, in order"
 
 
+def now_us() -> int:
+    """The wall clock as a message stamp: integer microseconds since the Unix epoch."""
+    return time.time_ns() // 1000
+
+
 class Message(msgspec.Struct, frozen=True, forbid_unknown_fields=True, tag_field="schema"):
     source: Id
     seq: Seq
-    stamp_ns: StampNs
+    stamp_us: StampUs
 
 
 def _tag(name: str, version: int = SCHEMA_VERSION) -> str:
@@ -239,8 +246,8 @@ class ControllerHistory(Message, frozen=True, tag=_tag("ControllerHistory")):
     """What the controller took in at each of its control decisions from entry `first_index` on: the case
     time and step, the measured BIS and the delivery over the step before (answers history queries, in
     chunks of at most 500 entries). The series of a case run without a recording, fetched once at the end
-    instead of watched step by step. `total_entries`: entries in the whole history; `first_stamp_ns`/
-    `last_stamp_ns`: when its first and last decisions were taken (the same in every chunk)."""
+    instead of watched step by step. `total_entries`: entries in the whole history; `first_stamp_us`/
+    `last_stamp_us`: when its first and last decisions were taken (the same in every chunk)."""
 
     first_index: Annotated[int, Meta(ge=0)]
     t_s: Annotated[list[TimeS], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
@@ -248,8 +255,8 @@ class ControllerHistory(Message, frozen=True, tag=_tag("ControllerHistory")):
     input_bis: Annotated[list[Bis], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
     input_delivered_mg_per_s: Annotated[list[RateMgS], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
     total_entries: Annotated[int, Meta(ge=0)] = 0
-    first_stamp_ns: StampNs = 0
-    last_stamp_ns: StampNs = 0
+    first_stamp_us: StampUs = 0
+    last_stamp_us: StampUs = 0
 
 
 class RecorderEvent(Message, frozen=True, tag=_tag("RecorderEvent")):
@@ -358,10 +365,10 @@ def decode_recorded(payload: bytes, expected: type[Message] | None = None, key: 
 
 
 def history_chunks(source: str, dt_s: float, delivered_mg_per_s: list[float], clock: str, t_s: float,
-                   stamp_ns: int) -> list[DeliveryHistory]:
+                   stamp_us: int) -> list[DeliveryHistory]:
     """A delivery history as the replies of one history query: consecutive chunks (at least one)."""
     n = HISTORY_CHUNK_STEPS
-    return [DeliveryHistory(source=source, seq=i // n, stamp_ns=stamp_ns, dt_s=dt_s, first_step=i,
+    return [DeliveryHistory(source=source, seq=i // n, stamp_us=stamp_us, dt_s=dt_s, first_step=i,
                             delivered_mg_per_s=delivered_mg_per_s[i:i + n], clock=cast(Clock, clock), t_s=t_s,
                             total_steps=len(delivered_mg_per_s))
             for i in range(0, max(len(delivered_mg_per_s), 1), n)]
@@ -394,7 +401,7 @@ def join_history(chunks: list[DeliveryHistory]) -> DeliveryHistory | None:
     if joined is None or any(c.dt_s != joined[0][0].dt_s for c in joined[0]):
         return None
     last = joined[0][-1]
-    return DeliveryHistory(source=last.source, seq=0, stamp_ns=last.stamp_ns, dt_s=last.dt_s, first_step=0,
+    return DeliveryHistory(source=last.source, seq=0, stamp_us=last.stamp_us, dt_s=last.dt_s, first_step=0,
                            delivered_mg_per_s=joined[1]["delivered_mg_per_s"], clock=last.clock, t_s=last.t_s,
                            total_steps=len(joined[1]["delivered_mg_per_s"]))
 
@@ -403,18 +410,18 @@ CONTROLLER_HISTORY_LISTS = ("t_s", "step", "input_bis", "input_delivered_mg_per_
 
 
 def controller_history_chunks(source: str, rows: list[tuple[float, int, float, float]],
-                              stamps_ns: tuple[int, int], stamp_ns: int) -> list[ControllerHistory]:
+                              stamps_us: tuple[int, int], stamp_us: int) -> list[ControllerHistory]:
     """A controller's history as the replies of one query: rows (t_s, step, BIS, delivered) in order, in
-    consecutive chunks (at least one); stamps_ns[i] of the first and last row of the whole history."""
+    consecutive chunks (at least one); stamps_us[i] of the first and last row of the whole history."""
     n = CONTROLLER_HISTORY_CHUNK_STEPS
     out = []
     for i in range(0, max(len(rows), 1), n):
         part = rows[i:i + n]
         cols = list(zip(*part)) if part else [(), (), (), ()]
         out.append(ControllerHistory(
-            source=source, seq=i // n, stamp_ns=stamp_ns, first_index=i,
+            source=source, seq=i // n, stamp_us=stamp_us, first_index=i,
             **{f: list(c) for f, c in zip(CONTROLLER_HISTORY_LISTS, cols)}, total_entries=len(rows),
-            first_stamp_ns=stamps_ns[0], last_stamp_ns=stamps_ns[1]))
+            first_stamp_us=stamps_us[0], last_stamp_us=stamps_us[1]))
     return out
 
 
@@ -424,9 +431,9 @@ def join_controller_history(chunks: list[ControllerHistory]) -> ControllerHistor
     if joined is None:
         return None
     last = joined[0][-1]
-    return ControllerHistory(source=last.source, seq=0, stamp_ns=last.stamp_ns, first_index=0,
-                             total_entries=last.total_entries, first_stamp_ns=last.first_stamp_ns,
-                             last_stamp_ns=last.last_stamp_ns, **joined[1])
+    return ControllerHistory(source=last.source, seq=0, stamp_us=last.stamp_us, first_index=0,
+                             total_entries=last.total_entries, first_stamp_us=last.first_stamp_us,
+                             last_stamp_us=last.last_stamp_us, **joined[1])
 
 
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"

@@ -40,6 +40,7 @@ from mcps.core.messages import (
     decode,
     encode,
     join_history,
+    now_us,
     schema_versions,
 )
 from mcps.core.ratelimit import RateLimitedLog
@@ -309,7 +310,7 @@ def install_stop_handlers(stop: StopEvent) -> None:
 
 
 # DeviceInfo fields a node fills in itself; a device adds others (a pump's drug and limits) through `fields`
-_MANAGED_INFO = frozenset({"source", "seq", "stamp_ns", "kind", "room", "software_version", "clock", "dt_s",
+_MANAGED_INFO = frozenset({"source", "seq", "stamp_us", "kind", "room", "software_version", "clock", "dt_s",
                            "schema_versions", "detail"})
 
 
@@ -432,7 +433,7 @@ class Node:
         fields: dict[str, Any] = dict(kind=self.kind, room=self.room, software_version=__version__, clock=self.clock,
                                       dt_s=self.dt_s, schema_versions=schema_versions(), detail=dict(self._detail),
                                       **self._fields)
-        return DeviceInfo(source=self.dev_id, seq=0, stamp_ns=time.time_ns(), **fields)
+        return DeviceInfo(source=self.dev_id, seq=0, stamp_us=now_us(), **fields)
 
     # -- publishing -----------------------------------------------------------------------------
     def publish(self, key: str, msg_type: type[Message], now: bool = False, **fields) -> Message:
@@ -442,7 +443,7 @@ class Node:
         with self.lock:
             seq = self._seq.get(key, 0)
             self._seq[key] = seq + 1
-            msg = msg_type(source=self.dev_id, seq=seq, stamp_ns=time.time_ns(), **fields)
+            msg = msg_type(source=self.dev_id, seq=seq, stamp_us=now_us(), **fields)
             if key not in self._pubs:
                 self._pubs[key] = self.session.declare_publisher(
                     key, reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK,
@@ -502,9 +503,10 @@ class Node:
                 self._send()
 
     @property
-    def received_ns(self) -> int:
-        """When the message being handled on this thread had arrived and passed validation (wall clock, ns)."""
-        return getattr(self._handling, "received_ns", 0)
+    def received_us(self) -> int:
+        """When the message being handled on this thread had arrived and passed validation (wall clock, us
+        since the Unix epoch, as a stamp)."""
+        return getattr(self._handling, "received_us", 0)
 
     def _handle(self, handler: Callable, *args) -> None:
         """`handler(*args)` as `handling()` runs it (without a generator: the per-sample path); a failing
@@ -595,7 +597,7 @@ class Node:
                 if on_refused is not None:
                     self._handle(on_refused, key, payload, e)
                 return
-            self._handling.received_ns = time.time_ns()  # arrived and valid (the handler may wait for the lock)
+            self._handling.received_us = now_us()  # arrived and valid (the handler may wait for the lock)
             self._handle(handler, key, msg)
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         self._subs.append(self.session.declare_subscriber(key_expr, cb, allowed_origin=origin))

@@ -112,8 +112,8 @@ FIELD_NOTES: dict[tuple[str, str], str] = {
     ("ControllerHistory", "input_bis"): "BIS acted on at each decision",
     ("ControllerHistory", "input_delivered_mg_per_s"): "delivery over the step before each decision",
     ("ControllerHistory", "total_entries"): "entries in the whole history",
-    ("ControllerHistory", "first_stamp_ns"): "wall-clock stamp of the first decision",
-    ("ControllerHistory", "last_stamp_ns"): "wall-clock stamp of the last decision",
+    ("ControllerHistory", "first_stamp_us"): "wall-clock stamp of the first decision",
+    ("ControllerHistory", "last_stamp_us"): "wall-clock stamp of the last decision",
     ("RecorderEvent", "kind"): "what the recorder saw",
     ("RecorderEvent", "key"): "the key it concerns",
     ("RecorderEvent", "detail"): "free text",
@@ -313,7 +313,7 @@ def constants_section() -> str:
     return "\n".join(lines) + "\n"
 
 
-EXAMPLE_STAMP_NS = 1_765_000_000_000_000_000  # 2025-12-06 05:46:40 UTC: a fixed stamp for the examples
+EXAMPLE_STAMP_US = 1_765_000_000_000_000  # 2025-12-06 05:46:40 UTC: a fixed stamp for the examples
 
 
 def _json(key: str, msg: Message) -> str:
@@ -322,23 +322,23 @@ def _json(key: str, msg: Message) -> str:
 
 def lockstep_messages(step: int = 12) -> list[tuple[str, Message]]:
     """(key, message) of one lockstep step, in the order they travel (room or1, dt 1 s, the default ids)."""
-    t, ns = float(step), EXAMPLE_STAMP_NS
+    t, us = float(step), EXAMPLE_STAMP_US
     return [
         (keys.patient_state("or1", "patient1"), messages.PatientState(
-            source="patient1", seq=step, stamp_ns=ns, t_s=t, step=step, cp_ug_per_ml=3.2, ce_ug_per_ml=2.9,
+            source="patient1", seq=step, stamp_us=us, t_s=t, step=step, cp_ug_per_ml=3.2, ce_ug_per_ml=2.9,
             bis_true=51.3)),
         (keys.bis("or1", "monitor1"), messages.BisMeasurement(
-            source="monitor1", seq=step, stamp_ns=ns + 150_000, t_s=t, step=step, bis=52.1, signal_quality_pct=95.0,
+            source="monitor1", seq=step, stamp_us=us + 150, t_s=t, step=step, bis=52.1, signal_quality_pct=95.0,
             valid=True)),
         (keys.pump_command("or1", "pump1"), messages.PumpCommand(
-            source="controller1", seq=step, stamp_ns=ns + 300_000, controller_id="controller1", t_s=t, step=step,
+            source="controller1", seq=step, stamp_us=us + 300, controller_id="controller1", t_s=t, step=step,
             action="rate", rate_ml_per_h=412.5, ttl_s=messages.DEFAULT_TTL_S)),
         (keys.pump_status("or1", "pump1"), messages.PumpStatus(
-            source="pump1", seq=step, stamp_ns=ns + 450_000, t_s=t, step=step, state="infusing", rate_ml_per_h=412.5,
+            source="pump1", seq=step, stamp_us=us + 450, t_s=t, step=step, state="infusing", rate_ml_per_h=412.5,
             delivered_mg_per_s=1.1458333333333333, infused_ml=61.0, infused_mg=610.0, remaining_ml=439.0,
             bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[])),
         (keys.pump_answer("or1", "pump1"), messages.PumpAnswer(
-            source="pump1", seq=step, stamp_ns=ns + 460_000, command_source="controller1", command_seq=step, t_s=t,
+            source="pump1", seq=step, stamp_us=us + 460, command_source="controller1", command_seq=step, t_s=t,
             step=step, accepted=True, applied_rate_ml_per_h=412.5)),
     ]
 
@@ -347,11 +347,11 @@ def foreign_monitor_messages() -> list[tuple[str, Message]]:
     """(key, message) a foreign wall-clock monitor `acme1` answers and puts as it joins room or1."""
     return [
         (keys.info("or1", "monitor", "acme1"), messages.DeviceInfo(
-            source="acme1", seq=0, stamp_ns=EXAMPLE_STAMP_NS, kind="monitor", room="or1",
+            source="acme1", seq=0, stamp_us=EXAMPLE_STAMP_US, kind="monitor", room="or1",
             software_version="acme-bis 2.1", clock="wall", dt_s=1.0, schema_versions=messages.schema_versions(),
             detail={"patient": "patient1", "bis_min": "0", "bis_max": "100"})),
         (keys.bis("or1", "acme1"), messages.BisMeasurement(
-            source="acme1", seq=0, stamp_ns=EXAMPLE_STAMP_NS + 1_000_000_000, t_s=0.0, step=0, bis=97.4,
+            source="acme1", seq=0, stamp_us=EXAMPLE_STAMP_US + 1_000_000, t_s=0.0, step=0, bis=97.4,
             signal_quality_pct=98.0, valid=True)),
     ]
 

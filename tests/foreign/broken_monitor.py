@@ -5,7 +5,7 @@ It publishes a BisMeasurement every --period-s wall seconds without any patient,
 by --faults (comma-separated, default all of them):
 
 - seq-jump: its sequence numbers go 0, 2, 4, ... (the protocol: +1 per message per key);
-- stamp-ms: stamp_ns carries milliseconds since the epoch (the protocol: nanoseconds);
+- stamp-ms: stamp_us carries milliseconds since the epoch (the protocol: microseconds);
 - step-back: its steps count down (the protocol: a monitor copies its patient's step, which never goes back);
 - empty-schemas: its DeviceInfo lists no schema versions;
 - kind-pump: its DeviceInfo says kind "pump" on a monitor's info key;
@@ -48,7 +48,7 @@ def main() -> None:
     source = "someone-else" if "other-source" in faults else args.id
 
     def on_info(query: zenoh.Query) -> None:
-        info = {"schema": "mcps.DeviceInfo/1", "source": args.id, "seq": 0, "stamp_ns": time.time_ns(),
+        info = {"schema": "mcps.DeviceInfo/1", "source": args.id, "seq": 0, "stamp_us": time.time_ns() // 1000,
                 "kind": "pump" if "kind-pump" in faults else "monitor", "room": args.room,
                 "software_version": "broken 0.0", "clock": "wall", "dt_s": 1.0,
                 "schema_versions": {} if "empty-schemas" in faults else {"BisMeasurement": 1, "DeviceInfo": 1},
@@ -65,9 +65,9 @@ def main() -> None:
     k = 0
     try:
         while not stopping:
-            stamp = time.time_ns() // 10**6 if "stamp-ms" in faults else time.time_ns()
+            stamp = time.time_ns() // 10**6 if "stamp-ms" in faults else time.time_ns() // 1000
             msg = {"schema": "mcps.BisMeasurement/1", "source": source, "seq": 2 * k if "seq-jump" in faults else k,
-                   "stamp_ns": stamp, "t_s": float(k), "step": 10**6 - k if "step-back" in faults else k, "bis": 90.0,
+                   "stamp_us": stamp, "t_s": float(k), "step": 10**6 - k if "step-back" in faults else k, "bis": 90.0,
                    "signal_quality_pct": 95.0, "valid": True}
             pub.put(json.dumps(msg))
             k += 1

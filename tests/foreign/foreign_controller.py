@@ -131,7 +131,7 @@ class Controller:
         return True
 
     def on_info(self, query: zenoh.Query) -> None:
-        info = {"schema": "mcps.DeviceInfo/1", "source": self.id, "seq": 0, "stamp_ns": time.time_ns(),
+        info = {"schema": "mcps.DeviceInfo/1", "source": self.id, "seq": 0, "stamp_us": time.time_ns() // 1000,
                 "kind": "controller", "room": self.room, "software_version": "vendor-ctl 0.1", "clock": "wall",
                 "dt_s": self.dt_s, "schema_versions": SPEAKS,
                 "detail": {"algorithm": "vendor-proportional"}}
@@ -141,7 +141,7 @@ class Controller:
         """Under the lock."""
         if self.pub is None:
             return
-        cmd = {"schema": "mcps.PumpCommand/1", "source": self.id, "seq": self.seq, "stamp_ns": time.time_ns(),
+        cmd = {"schema": "mcps.PumpCommand/1", "source": self.id, "seq": self.seq, "stamp_us": time.time_ns() // 1000,
                "controller_id": self.id, "t_s": t_s, "step": -1, "action": action, "rate_ml_per_h": rate_ml_per_h,
                "ttl_s": 5.0}
         self.seq += 1
@@ -168,7 +168,7 @@ class Controller:
             rate = min(float(pump["max_rate_ml_per_h"]), max(0.0, self.gain * (float(b["bis"]) - self.target)))
             self.command("rate", rate, float(b["t_s"]))
             state = {"schema": "mcps.ControllerState/2", "source": self.id, "seq": self.state_seq,
-                     "stamp_ns": time.time_ns(), "t_s": float(b["t_s"]), "step": b.get("step", -1),
+                     "stamp_us": time.time_ns() // 1000, "t_s": float(b["t_s"]), "step": b.get("step", -1),
                      "algorithm": "vendor-proportional", "mode": "closed-loop", "target_bis": self.target,
                      "requested_rate_mg_per_s": rate * float(pump["concentration_mg_per_ml"]) / 3600.0,
                      "input_bis": float(b["bis"]), "input_bis_valid": True, "input_bis_seq": b.get("seq", -1)}

@@ -65,7 +65,7 @@ class Monitor:
         with self.lock:
             if self.patient:
                 detail["patient"] = self.patient
-        info = {"schema": "mcps.DeviceInfo/1", "source": self.id, "seq": 0, "stamp_ns": time.time_ns(),
+        info = {"schema": "mcps.DeviceInfo/1", "source": self.id, "seq": 0, "stamp_us": time.time_ns() // 1000,
                 "kind": "monitor", "room": self.room, "software_version": "vendor-bis 0.1", "clock": self.clock,
                 "dt_s": self.dt_s, "schema_versions": SCHEMA_VERSIONS, "detail": detail}
         query.reply(f"mcps/{self.room}/monitor/{self.id}/info", json.dumps(info))
@@ -94,7 +94,7 @@ class Monitor:
                 fields = {"t_s": float(st["t_s"]), "step": st["step"], "bis": bis,
                           "signal_quality_pct": 95.0, "valid": True}
                 self.last = (st["step"], fields)
-            msg = {"schema": "mcps.BisMeasurement/1", "source": self.id, "seq": self.seq, "stamp_ns": time.time_ns(),
+            msg = {"schema": "mcps.BisMeasurement/1", "source": self.id, "seq": self.seq, "stamp_us": time.time_ns() // 1000,
                    **fields}
             self.seq += 1
             self.pub.put(json.dumps(msg))

@@ -1,22 +1,26 @@
 """`mcps info`: what a recording holds, in one screen. Every message is read through the project's one
-typed decoder (`Recording.typed`); a payload that does not validate is counted, never trusted."""
+typed decoder (`Recording.typed`); a payload that does not validate is counted, never trusted.
+
+Durations, rates and the times of gaps and presence changes are in the file's time base: case time in a
+lockstep recording (its MCAP log times are case time: a 60-minute 1 Hz case lasts 3600 s at 1 Hz, and
+times are case seconds), receive time (seconds from the first message) in a wall-clock one."""
 from __future__ import annotations
 
 import collections
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from mcps.core.messages import Alarm, BisMeasurement, PumpStatus, RecorderEvent
 from mcps.core.metrics import CaseMetrics, case_metrics
-from recorder.reading import Recording
+from recorder.reading import CLOCK_CONFLICT, Recording
 
 MIN_METRIC_SAMPLES = 60  # fewer BIS samples than this: no case metrics
 
 
 @dataclass(frozen=True)
 class Gap:
-    t_s: float     # seconds from the recording's first message (receive time)
+    t_s: float     # case seconds (lockstep), or seconds from the recording's first message (receive time)
     key: str
     detail: str
     missing: int   # messages missing by sequence number
@@ -24,7 +28,7 @@ class Gap:
 
 @dataclass(frozen=True)
 class Presence:
-    t_s: float     # seconds from the recording's first message (receive time)
+    t_s: float     # case seconds (lockstep), or seconds from the recording's first message (receive time)
     event: str     # device-joined | device-left
     key: str       # the device's liveliness key
 
@@ -43,6 +47,9 @@ class Summary:
     metrics: CaseMetrics | None
     session: dict
     problem: str = ""   # why the recording is partial (where it ends), "" when complete
+    time_base: str = "wall"  # "case": duration, rates and times in case time (a lockstep recording)
+    start_s: float = 0.0     # case time of the first message (case time base), else 0
+    clock_conflicts: list[str] = field(default_factory=list)  # devices that named another clock
 
 
 def case_series(rec: Recording) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -68,13 +75,15 @@ def summarise(rec: Recording) -> Summary:
     t0 = rec.messages[0].log_time if rec.messages else 0
     t1 = rec.messages[-1].log_time if rec.messages else 0
     dur = (t1 - t0) / 1e9
+    case = rec.time_base == "case"
+    origin = 0 if case else t0  # case time is absolute; receive time counts from the first message
     counts = collections.Counter((m.topic, m.channel_metadata.get("type", ""), m.encoding) for m in rec.messages)
     channels = [(topic + ("  (refused: raw bytes)" if enc != "json" else ""), typ, n, n / dur if dur > 0 else 0.0)
                 for (topic, typ, enc), n in sorted(counts.items())]
     gaps, presence = [], []
     invalid = 0
     for d in rec.typed(RecorderEvent):
-        ev, ts = d.msg, (d.rec.log_time - t0) / 1e9
+        ev, ts = d.msg, (d.rec.log_time - origin) / 1e9
         if ev.kind == "gap":
             gaps.append(Gap(ts, ev.key, ev.detail, ev.missing_count))
         elif ev.kind in ("device-joined", "device-left"):
@@ -84,5 +93,7 @@ def summarise(rec: Recording) -> Summary:
     devices = {name.split("/", 1)[1]: d for name, d in rec.metadata if name.startswith("device/")}
     t, bis, rate, dt = case_series(rec)
     metrics = case_metrics(t, bis, rate, dt) if len(t) > MIN_METRIC_SAMPLES else None
+    conflicts = [d.get("detail", "") for name, d in rec.metadata if name.startswith(CLOCK_CONFLICT + "/")]
     return Summary(dur, rec.complete, channels, gaps, [d.msg for d in rec.typed(Alarm)], presence, devices, invalid,
-                   len(rec.invalid()), metrics, rec.meta("session"), rec.problem)
+                   len(rec.invalid()), metrics, rec.meta("session"), rec.problem, rec.time_base,
+                   t0 / 1e9 if case else 0.0, conflicts)

@@ -9,6 +9,12 @@ malformed record) is refused with a `RecordingError` naming what and where, unle
 for what came before the damage (`partial_ok`, as `recover` does); a file beyond the limits (a
 decompression bomb, a flood of channels or messages) is always refused.
 
+Times: `Rec.log_time` and `publish_time` are as the recorder wrote them, in the file's time base
+(`Recording.time_base`, the `session` metadata's `time_base`): "case" (a lockstep session: both are the
+message's case time in ns from 0) or "wall" (receive time and sender's stamp, ns since the Unix epoch; also
+every file written before the time base was recorded). Messages are in log-time order, and in recorded
+order among equal times (many messages share one case-time step).
+
 `Recording.typed(MsgType)` is the one way the project reads recorded messages: every payload goes
 through `McpsDecoderFactory` (mcap's decoder-factory pattern), i.e. the validating decoder the devices
 use on the wire plus the reader's check for duplicate JSON keys (`decode_recorded`).
@@ -44,6 +50,8 @@ from mcps.core.messages import Message as McpsMessage
 
 MAGIC = b"\x89MCAP0\r\n"
 RECOVERED = "recovered"  # metadata of a file `recover` wrote from a partial one: {"source", "problem"}
+CLOCK_CONFLICT = "clock-conflict"  # metadata `clock-conflict/<key>` of a device that named another clock than
+#                                    the recorder's: {"key", "device_clock", "recorder_clock", "detail"}
 MIB = 1 << 20
 
 
@@ -170,6 +178,11 @@ class Recording:
             except MessageError:
                 bad.append(m)
         return bad
+
+    @property
+    def time_base(self) -> str:
+        """"case" (log and publish times are case time, ns from 0: a lockstep session) or "wall"."""
+        return "case" if self.meta("session").get("time_base") == "case" else "wall"
 
     def meta(self, name: str) -> dict:
         for n, d in self.metadata:
@@ -434,7 +447,7 @@ def load(path: str | Path, limits: ReadLimits = DEFAULT_LIMITS, partial_ok: bool
     if damaged and not partial_ok:
         raise RecordingError(path, f"{problem}; {len(walk.msgs)} messages before it are readable "
                                    "(`mcps recover` writes them to a new file)")
-    walk.msgs.sort(key=lambda m: m.log_time)
+    walk.msgs.sort(key=lambda m: m.log_time)  # stable: equal times (one case-time step) keep the recorded order
     return Recording(path, walk.msgs, walk.meta, walk.atts, complete=not problem, problem=problem, damaged=damaged,
                      schemas={s.name: s.data for s in walk.schemas.values()})
 

@@ -1,5 +1,9 @@
 """`mcps replay`: republish a recording on Zenoh with its original timing, scaled by `speed`.
 
+Timing and the `start_s`/`end_s` window follow the file's time base (`Recording.time_base`): in a lockstep
+recording case seconds (the window in case time, paced at case time / speed: the messages of one case step
+go out together), in a wall-clock recording receive time (the window in seconds from the first message).
+
 Payload bytes of every valid message go out exactly as recorded; `room` moves every key into another room so a replay
 never collides with a live case. The recorded devices are announced in the target room (liveliness
 token and an info queryable answering their recorded DeviceInfo) so a live controller or recorder
@@ -37,13 +41,14 @@ class ReplayOptions:
 
 
 def _selected(rec: Recording, opts: ReplayOptions) -> list[tuple[float, str, bytes]]:
-    """(seconds from the recording's first message, key to publish on, payload) of every message to
-    replay, in recorded order: the messages that decode as their channel's type (`Recording.typed`), in
-    the time window and key filter. Refused or damaged records are left out (logged)."""
+    """(seconds: case time in a lockstep recording, else from the recording's first message; key to publish
+    on; payload) of every message to replay, in recorded order: the messages that decode as their channel's
+    type (`Recording.typed`), in the time window and key filter. Refused or damaged records are left out
+    (logged)."""
     if not rec.messages:
         return []
     valid = {id(d.rec) for t in MESSAGE_TYPES for d in rec.typed(t)}
-    t0 = rec.messages[0].log_time
+    t0 = 0 if rec.time_base == "case" else rec.messages[0].log_time
     ke = zenoh.KeyExpr(opts.key_filter) if opts.key_filter else None
     out, skipped = [], 0
     for m in rec.messages:

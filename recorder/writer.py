@@ -2,8 +2,14 @@
 
 Modelled on mcap's own high-level writers: schema and channel registered lazily per key (JSON
 Schema of the key's message type, `json` message encoding), payload bytes exactly as they
-travelled, integer-ns `log_time` (received) beside `publish_time` (the sender's stamp), `sequence`
-= the publisher's own counter. Gaps in a publisher's sequence, devices joining and leaving, and
+travelled, `sequence` = the publisher's own counter. The time base follows the session's clock
+(`RecorderConfig.clock`, recorded as the `session` metadata's `time_base`): in a lockstep (`sim`) session
+`log_time` and `publish_time` are both case time, the message's `t_s` in ns (a timeline from 0, as rosbag2
+records with --use-sim-time, and as the Foxglove live view stamps), and a message without a `t_s` of its
+own gets the latest case time recorded so far (0 before any); in a wall-clock session `log_time` is the
+receive time and `publish_time` the sender's stamp (`stamp_us` * 1000), both ns since the Unix epoch. A
+device whose DeviceInfo names another clock than the recorder's is logged and recorded (a `clock-conflict`
+metadata record). Gaps in a publisher's sequence, devices joining and leaving, and
 messages that fail validation (raw bytes kept on an `application/octet-stream` channel marked
 invalid) are recorded as RecorderEvents. Chunks are flushed at least every `flush_s`, so a
 recorder killed with SIGKILL leaves a file whose older messages `mcps recover` reads back.
@@ -34,7 +40,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Literal, cast
+from typing import Literal, cast, get_args, get_type_hints
 
 import zenoh
 from mcap.records import MessageIndex
@@ -45,21 +51,32 @@ from mcps.core.messages import (
     MAX_PAYLOAD_BYTES,
     MAX_RECORDING_CHANNELS,
     MESSAGE_TYPES,
+    Clock,
     DeviceInfo,
     MessageError,
     RecorderEvent,
     decode,
     encode,
     json_schema,
+    now_us,
     schema_name,
 )
 from mcps.core.net import Node, ZenohOptions, install_stop_handlers
 from mcps.core.ratelimit import RateLimitedLog
+from recorder.reading import CLOCK_CONFLICT
 
 log = logging.getLogger("mcps.recorder")
 
 TYPES = {t.__name__: t for t in MESSAGE_TYPES}
 EventKind = Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started"]  # RecorderEvent.kind
+_EVENT_KINDS = frozenset(get_args(get_type_hints(RecorderEvent)["kind"]))  # what this version's RecorderEvent takes
+TIME_BASES: dict[str, str] = {"sim": "case", "wall": "wall"}  # session clock -> the file's time base
+
+
+def case_ns(t_s: float) -> int:
+    """A case time in seconds as an MCAP time of a lockstep recording (ns on a timeline from 0); the same as
+    the Foxglove live view's `recorder.view.foxglove.case_ns`."""
+    return round(t_s * 1_000_000_000)
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode 5, length, channel, sequence, log, publish
 
@@ -182,6 +199,7 @@ class RecorderConfig:
     split_s: float | None = None
     split_bytes: int | None = None
     case_config: str = "{}"
+    clock: Clock = "wall"  # the session's clock: "sim" (lockstep) records case time as MCAP log/publish time
     net: ZenohOptions = field(default_factory=ZenohOptions)
     max_channels: int = MAX_CHANNELS  # per file, for keys of no announced device (then the catch-all)
     max_queue: int = 1_000_000  # samples waiting for the writer; beyond: counted, not recorded
@@ -199,6 +217,8 @@ class McapSession:
         self.session_id = f"{cfg.room.replace('*', 'all')}-{time.strftime('%Y%m%d-%H%M%S')}-{time.time_ns() % 10**6:06d}"
         self.meta: list[tuple[str, dict[str, str]]] = []  # at most MAX_METADATA_RECORDS
         self.meta_not_kept = 0  # metadata records beyond MAX_METADATA_RECORDS: counted, not written
+        self.time_base = TIME_BASES[cfg.clock]  # "case": log/publish times are case time (ns from 0)
+        self._part_from_ns = 0  # log time this part began at: case time, or the wall clock at opening
         self._finished = True
         self._open()
 
@@ -222,11 +242,14 @@ class McapSession:
         self._add_message = _fast_add_message(self.w)  # (channel_id, log_time, data, publish_time, sequence)
         self._splits = bool(self.cfg.split_s or self.cfg.split_bytes)
         self.opened_ns = time.time_ns()
+        if self.time_base == "wall":
+            self._part_from_ns = self.opened_ns
         self.paths.append(path)
         self._finished = False
         self.w.add_metadata("session", {"session_id": self.session_id, "room": self.cfg.room, "part": str(self.part),
-                                        "software_version": __version__, "started_ns": str(self.opened_ns)})
-        self.w.add_attachment(create_time=self.opened_ns, log_time=self.opened_ns, name="case-config.json",
+                                        "software_version": __version__, "started_ns": str(self.opened_ns),
+                                        "clock": self.cfg.clock, "time_base": self.time_base})
+        self.w.add_attachment(create_time=self.opened_ns, log_time=self._part_from_ns, name="case-config.json",
                               media_type="application/json", data=self.cfg.case_config.encode())
         try:
             case = json.loads(self.cfg.case_config)
@@ -301,11 +324,13 @@ class McapSession:
         self.w.add_metadata(name, data)
         return True
 
-    def _maybe_split(self, now_ns: int) -> None:
+    def _maybe_split(self, log_ns: int) -> None:
+        """A new part every `split_s` of the file's time base (case seconds in a lockstep session) or `split_bytes`."""
         c = self.cfg
-        if (c.split_s and now_ns - self.opened_ns >= c.split_s * 1e9) or (c.split_bytes and self.f.tell() >= c.split_bytes):
+        if (c.split_s and log_ns - self._part_from_ns >= c.split_s * 1e9) or (c.split_bytes and self.f.tell() >= c.split_bytes):
             self.finish()
             self.part += 1
+            self._part_from_ns = log_ns
             self._open()
 
     def flush(self) -> None:
@@ -336,7 +361,7 @@ class Recorder:
         # the ordinary (batching) transport for the recorder's links: it takes every message of the room
         net = dataclasses.replace(cfg.net, low_latency=False)
         try:
-            self.node = Node("recorder", cfg.dev_id, cfg.room if cfg.room != "*" else "all", net)
+            self.node = Node("recorder", cfg.dev_id, cfg.room if cfg.room != "*" else "all", net, clock=cfg.clock)
         except BaseException:
             self.mcap.finish()
             raise
@@ -351,6 +376,9 @@ class Recorder:
         self.event_key = keys.recorder_event(self.node.room, cfg.dev_id)
         self.present[(self.node.room, "recorder", cfg.dev_id)] = 1  # its own events have their own channel
         self.event_seq = 0
+        self.case_time = self.mcap.time_base == "case"
+        self.case_ns = 0  # lockstep: the latest case time recorded (ns), the time of what carries no `t_s`
+        self.clock_told: set[str] = set()  # device keys whose clock was compared (bounded: MAX_CLOCK_DEVICES)
         self.refusals = RateLimitedLog(log)
         self._queued_bytes = [0]  # payload bytes in the queue (updated from zenoh's threads and the writer)
         s = self.node.session
@@ -400,12 +428,43 @@ class Recorder:
             self.node.close()
 
     def event(self, kind: EventKind, key: str, detail: str = "", missing_from: int = -1, missing: int = 0) -> None:
-        now = time.time_ns()
-        ev = RecorderEvent(source=self.cfg.dev_id, seq=self.event_seq, stamp_us=now // 1000, kind=kind, key=key[:512],
+        stamp_us = now_us()
+        ev = RecorderEvent(source=self.cfg.dev_id, seq=self.event_seq, stamp_us=stamp_us, kind=kind, key=key[:512],
                            detail=detail[:2000], missing_from_seq=missing_from, missing_count=missing)
         self.event_seq += 1
-        self.mcap.write(self.event_key, "RecorderEvent", True, encode(ev), now, ev.stamp_us * 1000, ev.seq)
+        t_ns = self.case_ns if self.case_time else stamp_us * 1000
+        self.mcap.write(self.event_key, "RecorderEvent", True, encode(ev), t_ns, t_ns, ev.seq)
         self.counts["events"] += 1
+
+    def _times(self, msg: object, stamp_us: int, recv_ns: int) -> tuple[int, int]:
+        """(log_time, publish_time) of a decoded message in the file's time base (see the module doc)."""
+        if not self.case_time:
+            return recv_ns, stamp_us * 1000
+        t_s = getattr(msg, "t_s", None)
+        if type(t_s) is not float:  # none of its own (a ControllerHistory's t_s is a list: no one time)
+            return self.case_ns, self.case_ns
+        t_ns = case_ns(t_s)
+        if t_ns > self.case_ns:
+            self.case_ns = t_ns
+        return t_ns, t_ns
+
+    MAX_CLOCK_DEVICES = 4096
+
+    def _compare_clock(self, key: str, info: DeviceInfo) -> None:
+        """A device that names another clock than the recorder's: logged and recorded, once per key."""
+        if key in self.clock_told or len(self.clock_told) >= self.MAX_CLOCK_DEVICES:
+            return
+        self.clock_told.add(key)
+        if info.clock == self.cfg.clock:
+            return
+        self.counts["clock-conflicts"] += 1
+        detail = (f"{info.kind} {info.source} runs on the {info.clock} clock; this recording's time base is "
+                  f"{self.mcap.time_base} time (mcps record --clock {self.cfg.clock})")
+        log.warning("%s: %s", key[:200], detail)
+        self.mcap.add_metadata(f"{CLOCK_CONFLICT}/{key}", {"key": key, "device_clock": info.clock,
+                                                            "recorder_clock": self.cfg.clock, "detail": detail})
+        if CLOCK_CONFLICT in _EVENT_KINDS:  # an event kind only once RecorderEvent's schema has it
+            self.event(cast(EventKind, CLOCK_CONFLICT), key, detail)
 
     def _account(self) -> None:
         """What was not recorded on a channel of its own, as `recorder` metadata of the file (once per file)."""
@@ -418,7 +477,7 @@ class Recorder:
             "catch_all": str(c["catch-all"]), "dropped_queue_full": str(c["dropped-queue-full"]), "not_recorded_at_stop": str(c["not-recorded-at-stop"]),
             "errors": str(c["errors"]), "channels_unannounced": str(self.mcap.unannounced),
             "max_channels": str(self.cfg.max_channels), "metadata_not_kept": str(self.mcap.meta_not_kept),
-            "seq_streams_untracked": str(c["seq-streams-untracked"])})
+            "seq_streams_untracked": str(c["seq-streams-untracked"]), "clock_conflicts": str(c["clock-conflicts"])})
 
     def _announced(self, key: str) -> bool:
         """Whether `key` belongs to a device whose valid liveliness token is alive in the room."""
@@ -439,7 +498,8 @@ class Recorder:
         """Keep a payload that is not a valid message of its key (raw bytes, invalid channel or catch-all); an
         event for each on a channel of its own, a count (and a rate-limited log line) for the catch-all's."""
         self.counts[count] += 1
-        if self.mcap.write(key, type_name, False, data, recv_ns, recv_ns, 0, self._announced(key)):
+        t_ns = self.case_ns if self.case_time else recv_ns
+        if self.mcap.write(key, type_name, False, data, t_ns, t_ns, 0, self._announced(key)):
             self.event("invalid-message", key, reason)
         else:
             self.counts["catch-all"] += 1
@@ -459,8 +519,9 @@ class Recorder:
             self._refuse(key, type_name, data, recv_ns, e.reason, "invalid")
             return
         announced = self._announced(key)
+        log_ns, pub_ns = self._times(msg, msg.stamp_us, recv_ns)
         if not self.mcap.has_channel(key, True, announced):
-            self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_us * 1000, msg.seq, announced)
+            self.mcap.write(key, type_name, True, data, log_ns, pub_ns, msg.seq, announced)
             self.counts["catch-all"] += 1
             self.refusals("catch-all", logging.WARNING, "channel budget spent: messages on %r (and other keys no "
                           "device announced) kept on the catch-all channel", key[:200])
@@ -480,10 +541,11 @@ class Recorder:
                 else:
                     self.event("gap", key, f"publisher {msg.source} restarted: seq {seq} after {exp - 1}", -1, 0)
             self.next_seq[stream] = seq + 1
-        self.mcap.write(key, type_name, True, data, recv_ns, msg.stamp_us * 1000, seq, announced)
+        self.mcap.write(key, type_name, True, data, log_ns, pub_ns, seq, announced)
         self._n_messages += 1
         if isinstance(msg, DeviceInfo):  # a configuration change (controller algorithm and parameters)
             self.mcap.add_metadata(f"config/{key}/{seq}", device_metadata(msg))
+            self._compare_clock(key, msg)
 
     def _handle_alive(self, key: str, alive: bool) -> None:
         d = keys.device_key(key)
@@ -515,6 +577,7 @@ class Recorder:
         if d is not None:
             room, kind, dev, _ = d
             self.mcap.add_metadata(f"device/{room}/{kind}/{dev}", device_metadata(info))
+            self._compare_clock(keys.alive(room, kind, dev), info)
 
     def drain(self, max_items: int | None = None) -> int:
         """Handle queued samples (at most max_items, so a sustained flood still lets run() flush on time)."""

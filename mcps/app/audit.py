@@ -31,6 +31,7 @@ from mcps.core.messages import (
     Modes,
     PumpCommand,
     PumpStatus,
+    none_if_unset,
 )
 from mcps.core.pkpd import PatientTraits, mg_per_s_to_ml_per_h
 from recorder.reading import RECOVERED, Decoded, Recording
@@ -142,7 +143,9 @@ class _Run:
 
     def replay(self, configs: list[Decoded[DeviceInfo]], states: list[Decoded[ControllerState]]) -> None:
         events: list[tuple[int, int, DeviceInfo | ControllerState]] = sorted(
-            [(d.rec.publish_time, 0, d.msg) for d in configs] + [(d.rec.publish_time, 1, d.msg) for d in states],
+            # in the controller's own order: its stamps (a lockstep file's publish times are case time, and a
+            # configuration carries no case time of its own)
+            [(d.msg.stamp_us, 0, d.msg) for d in configs] + [(d.msg.stamp_us, 1, d.msg) for d in states],
             key=lambda e: (e[0], e[1]))
         ctrl: Controller | None = None
         conc, algorithm, warm, pump_id, mon_id = 10.0, "", "", "", ""
@@ -206,9 +209,9 @@ class _Run:
         cmd = ctrl.step(Observation(d.t_s, np.array([d.input_bis]), np.array([d.input_bis_valid]),
                                     np.array([d.input_delivered_mg_per_s])))
         if d.mode == Modes.STANDBY:  # it tracked the active controller: go on from the state it published
-            if d.internal_state is not None:
+            if (internal := none_if_unset(d.internal_state)) is not None:
                 try:
-                    ctrl.import_state(ctrl.decode_state(d.state_schema, d.internal_state))
+                    ctrl.import_state(ctrl.decode_state(d.state_schema, internal))
                 except ControllerError as e:
                     raise _Divergence(f"{where}: the standby's recorded state is refused: {e}") from None
             self._count(d)

@@ -4,11 +4,12 @@ A RecordingError (an McpsError) ends a command with its message and exit code 2 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Optional, cast
 
 import typer
 
 from mcps.app.cli_options import VerboseOpt, fail, setup_logging, zenoh_options
+from mcps.core.messages import Clock
 from mcps.core.net import ZenohOptions
 from recorder.writer import RecorderConfig
 
@@ -21,10 +22,14 @@ def record(
     flush_s: float = typer.Option(RecorderConfig.flush_s, "--flush-s",
                                   help="Write a chunk at least this often (crash safety)."),
     compression: str = typer.Option(RecorderConfig.compression, "--compression", help="zstd, lz4 or none."),
-    split_min: Optional[float] = typer.Option(None, "--split-min", help="Start a new file every N minutes."),
+    split_min: Optional[float] = typer.Option(None, "--split-min",
+                                              help="Start a new file every N minutes (of case time in a lockstep session)."),
     split_mb: Optional[float] = typer.Option(None, "--split-mb", help="Start a new file every N MB."),
     case_config: str = typer.Option(RecorderConfig.case_config, "--case-config",
                                     help="Run configuration (JSON) to store in the file."),
+    clock: str = typer.Option(RecorderConfig.clock, "--clock",
+                              help="The session's clock: sim (lockstep; MCAP log and publish times are case time, "
+                                   "from 0) or wall (receive time and the sender's stamp)."),
     verbose: bool = VerboseOpt, *, net: ZenohOptions,
 ) -> None:
     """Record every key of a room into one MCAP file per session."""
@@ -34,7 +39,10 @@ def record(
         fail("--compression must be zstd, lz4 or none")
     if not flush_s > 0:
         fail("--flush-s must be positive")
+    if clock not in ("sim", "wall"):
+        fail("--clock must be sim or wall")
     main(RecorderConfig(out, room=room, dev_id=dev_id, flush_s=flush_s, compression=compression,
+                        clock=cast(Clock, clock),
                         split_s=split_min * 60 if split_min else None,
                         split_bytes=int(split_mb * 1e6) if split_mb else None, case_config=case_config, net=net))
 
@@ -50,11 +58,15 @@ def info(file: Path = typer.Argument(..., help="MCAP recording.")) -> None:
     from recorder.reading import load
     s = summarise(load(file))
     c = Console()
+    case = s.time_base == "case"
+    when = f"case time {s.start_s:.1f}-{s.start_s + s.duration_s:.1f} s" if case else "receive time"
     c.print(f"[bold]{file}[/bold]  session {s.session.get('session_id', '?')}  room {s.session.get('room', '?')}  "
-            f"duration {s.duration_s:.1f} s  {'complete' if s.complete else '[yellow]PARTIAL[/yellow]'}")
+            f"duration {s.duration_s:.1f} s ({when})  {'complete' if s.complete else '[yellow]PARTIAL[/yellow]'}")
     if not s.complete:
         c.print(f"[yellow]partial recording:[/yellow] {rich_escape(s.problem)}; what came before it is shown")
-    t = Table(title="channels")
+    for conflict in s.clock_conflicts:
+        c.print(f"[yellow]clock conflict:[/yellow] {rich_escape(conflict)}")
+    t = Table(title="channels (rates in case time)" if case else "channels")
     for col in ("topic", "type", "messages", "rate Hz"):
         t.add_column(col, justify="right" if col in ("messages", "rate Hz") else "left")
     for topic, typ, n, hz in s.channels:
@@ -86,15 +98,16 @@ def recover(file: Path = typer.Argument(...), out: Optional[Path] = typer.Option
 def replay(
     file: Path = typer.Argument(...),
     speed: float = typer.Option(1.0, "--speed"),
-    start: float = typer.Option(0.0, "--start", help="Offset in seconds from the first message."),
-    end: Optional[float] = typer.Option(None, "--end"),
+    start: float = typer.Option(0.0, "--start", help="Case seconds in a lockstep recording; in a wall-clock one, "
+                                                    "seconds from the first message."),
+    end: Optional[float] = typer.Option(None, "--end", help="As --start: the last second to replay."),
     key: Optional[str] = typer.Option(None, "--key", help="Only keys intersecting this key expression."),
     room: Optional[str] = typer.Option(None, "--room", help="Replay into another room."),
     loop: bool = typer.Option(False, "--loop"),
     announce: bool = typer.Option(True, "--announce/--no-announce", help="Announce the recorded devices."),
     *, net: ZenohOptions,
 ) -> None:
-    """Republish a recording on Zenoh with its original timing."""
+    """Republish a recording on Zenoh with its original timing (case time / --speed for a lockstep recording)."""
 
     from mcps.core.net import StopEvent, install_stop_handlers
     from recorder.reading import load

@@ -201,7 +201,8 @@ class CaseRunner:
         s = self.spec
         clock = ["--clock", s.clock]
         if s.record:
-            self.spawn("recorder", ["record", "--out", str(self.mcap_path), "--case-config", self.case_config_json()])
+            self.spawn("recorder", ["record", *clock, "--out", str(self.mcap_path), "--case-config",
+                                    self.case_config_json()])
             self.wait_alive("recorder", RecorderConfig.dev_id)
         if s.rerun:
             self.spawn("viewer", ["view-live"])

@@ -3,6 +3,10 @@
 Every message comes through the project's one typed decoder (`Recording.typed`); each channel goes
 through its type's column function (`columns.py`, shared with the live view) and the whole case is
 sent with `send_columns`, so a 2-hour case converts in about the time mcap takes to read it.
+
+The wall-clock timeline is the receive time (the MCAP log time) of a wall-clock recording; a lockstep
+recording's log times are case time, so there it is each message's own stamp (its sender's wall clock;
+the recorder's for its events).
 """
 from __future__ import annotations
 
@@ -40,12 +44,21 @@ def _by_topic(items: list[Decoded]) -> dict[str, list[Decoded]]:
     return out
 
 
-def _channel(topic: str, items: list[Decoded]) -> Channel | None:
+def _wall_ns(d: Decoded, case: bool) -> int:
+    """A recorded message's wall-clock time: its receive time, or in a lockstep (case-time) file its stamp."""
+    return d.msg.stamp_us * 1000 if case else d.rec.log_time
+
+
+def _walls(items: list[Decoded], case: bool) -> np.ndarray:
+    return np.fromiter((_wall_ns(d, case) for d in items), np.int64, len(items))
+
+
+def _channel(topic: str, items: list[Decoded], case: bool) -> Channel | None:
     device = Device.of_key(topic)
     if device is None:
         log.warning("skipping %d messages on %s: not a key of this system", len(items), topic)
         return None
-    return Channel(device, [d.msg for d in items], np.fromiter((d.rec.log_time for d in items), np.int64, len(items)))
+    return Channel(device, [d.msg for d in items], _walls(items, case))
 
 
 def several_rooms(rec: Recording) -> bool:
@@ -56,21 +69,25 @@ def several_rooms(rec: Recording) -> bool:
 
 def build(rec: Recording) -> Batch:
     """Every column of a recording (no rerun I/O)."""
-    w_lo = rec.messages[0].log_time if rec.messages else 0
-    w_hi = rec.messages[-1].log_time if rec.messages else 0
+    case = rec.time_base == "case"
     decoded = {t: _by_topic(rec.typed(t)) for t in COLUMNS}
+    if case:
+        walls = [w for ds in decoded.values() for items in ds.values() for w in _walls(items, case)]
+        w_lo, w_hi = (int(min(walls)), int(max(walls))) if walls else (0, 0)
+    else:
+        w_lo = rec.messages[0].log_time if rec.messages else 0
+        w_hi = rec.messages[-1].log_time if rec.messages else 0
     patients = sorted(decoded[PatientState])
     if patients:
         first = decoded[PatientState][patients[0]]
-        clock = CaseClock(np.fromiter((d.rec.log_time for d in first), np.int64, len(first)),
-                          np.fromiter((d.msg.t_s for d in first), np.float64, len(first)), w_lo)
+        clock = CaseClock(_walls(first, case), np.fromiter((d.msg.t_s for d in first), np.float64, len(first)), w_lo)
     else:
         clock = CaseClock(np.zeros(0, np.int64), np.zeros(0), w_lo)
     ctx = Context(several_rooms(rec), clock)
     batch = Batch()
     for msg_type, topics in decoded.items():
         for topic in sorted(topics):
-            ch = _channel(topic, topics[topic])
+            ch = _channel(topic, topics[topic], case)
             if ch is not None:
                 add_channel(batch, msg_type, ch, ctx)
     band_columns(batch)
@@ -78,7 +95,7 @@ def build(rec: Recording) -> Batch:
     for d in (d for ds in decoded[RecorderEvent].values() for d in ds):
         device = Device.of_key(d.msg.key)
         if d.msg.kind in PRESENCE_CHANGES and device is not None:
-            changes.append(PresenceChange(d.msg.key, device, d.msg.kind == PRESENCE_CHANGES[0], d.rec.log_time))
+            changes.append(PresenceChange(d.msg.key, device, d.msg.kind == PRESENCE_CHANGES[0], _wall_ns(d, case)))
     changes.sort(key=lambda c: (c.key, c.wall_ns))
     presence_columns(batch, changes, ctx, close_ns=w_hi)
     return batch

@@ -127,6 +127,19 @@ def genuine(tmp_path_factory) -> Path:
     return Path(r.mcap_path)
 
 
+def _chunks(data: bytes) -> list[tuple[int, int]]:
+    """(offset, length) of every chunk record of a file's data section."""
+    pos, out = 8, []
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            out.append((pos, length))
+        if op == 0x0F:
+            break
+        pos += 9 + length
+    return out
+
+
 def _flip_in_a_chunk(src: Path, dst: Path) -> int:
     """Flip one bit in the middle of the genuine file's largest chunk's compressed data; its offset."""
     data = bytearray(src.read_bytes())
@@ -214,8 +227,11 @@ def test_chunk_crc_is_checked(tmp_path):
 def test_a_file_cut_anywhere_in_its_last_chunk_is_read_as_partial(genuine, tmp_path):
     data = genuine.read_bytes()
     whole = load(genuine)
+    chunks = _chunks(data)
+    assert len(chunks) >= 2, "the genuine recording has several chunks (flushed every 0.5 s)"
+    start, length = chunks[-1]
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) * 2 // 3])
+    cut.write_bytes(data[: start + 9 + length // 2])
     part = load(cut)
     assert not part.complete and not part.damaged and "runs past the end of the file" in part.problem
     assert 0 < len(part.messages) < len(whole.messages)

@@ -131,6 +131,22 @@ def test_a_lockstep_case_spans_its_case_time_on_the_mcap_timeline_and_in_info(lo
     assert "clock conflict" not in p.stdout
 
 
+def test_the_rerun_view_of_a_lockstep_recording_keeps_both_timelines(lockstep_recording):
+    """`mcps view` of a case-time file: the case timeline from the messages' t_s, the wall-clock timeline
+    from their stamps (the senders' wall clock), and events without a t_s of their own on the case's span."""
+    from recorder.view.convert import build
+    rec = load(lockstep_recording)
+    batch = build(rec)
+    bis = rec.typed(BisMeasurement)
+    col = batch.scalars["bis/measured/monitor1"]
+    assert list(col.case_s) == [d.msg.t_s for d in bis]
+    assert list(col.wall_ns) == [d.msg.stamp_us * 1000 for d in bis]
+    events = batch.texts["events/recorder"]
+    stamps = [d.msg.stamp_us * 1000 for d in rec.typed(RecorderEvent)]
+    assert events.wall_ns and min(stamps) <= min(events.wall_ns) and max(events.wall_ns) <= max(stamps)
+    assert max(events.case_s) >= 0.95 * 300.0  # devices left at the end of the case, not seconds into it
+
+
 def test_replay_start_and_end_select_case_seconds_of_a_lockstep_recording(lockstep_recording, procs, hub):
     """`mcps replay --start 100 --end 110` of a lockstep file sends the BIS samples of case seconds 100 to 110."""
     got = Inbox(hub[1], keys.bis("replay2", "monitor1"), BisMeasurement)

@@ -246,7 +246,7 @@ def raw_writer_rate(payloads: list[bytes], compression: str, tmp: Path) -> float
     with open(tmp / "raw.mcap", "wb") as f:
         w = Writer(f, chunk_size=1 << 20, compression=comp)
         w.start()
-        sid = w.register_schema(name="mcps.BisMeasurement/1", encoding="jsonschema", data=b"{}")
+        sid = w.register_schema(name="mcps.BisMeasurement/2", encoding="jsonschema", data=b"{}")
         cids = [w.register_channel(topic=bench_key(i), message_encoding="json", schema_id=sid) for i in range(2)]
         t0 = time.perf_counter()
         now = time.time_ns()

@@ -30,6 +30,7 @@ from typing import Any, cast
 
 import msgspec
 import numpy as np
+from msgspec import UNSET, UnsetType
 
 from controller import modes
 from controller import operator as ops
@@ -71,7 +72,9 @@ from mcps.core.messages import (
     PumpCommand,
     PumpStatus,
     controller_history_chunks,
+    none_if_unset,
     now_us,
+    unset_if_none,
 )
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.pkpd import DEFAULT_DRUG, PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
@@ -232,9 +235,13 @@ class ControllerNode:
     def _discover(self) -> None:
         asked: dict[str, list[DeviceInfo]] = {}
         for kind, dev in self.discovery.candidates():
-            info = self.node.query_info(self.cfg.room, kind, dev, timeout_s=1.0)
+            refused: list[str] = []
+            info = self.node.query_info(self.cfg.room, kind, dev, timeout_s=1.0, refused=refused)
             key = keys.info(self.cfg.room, kind, dev)
-            if info is None:
+            if info is None and refused:  # e.g. an older schema version: the decoder's reason names it
+                self._info_problem(kind, dev, f"device token without valid information: the DeviceInfo on {key} "
+                                              f"is refused: {refused[0]}")
+            elif info is None:
                 self._info_problem(kind, dev, f"device token without valid information: no valid DeviceInfo "
                                               f"on {key} within 1 s")
             elif (info.kind, info.source) != (kind, dev):
@@ -397,7 +404,8 @@ class ControllerNode:
         """Standing by: track the active controller's internal state and BIS target, so a takeover is bumpless.
         A state of another schema or version is refused (logged, rate-limited) and not imported."""
         ctrl = self.ctrl
-        if ctrl is None or st.internal_state is None or not self.lease.tracks(st.source, st.algorithm, self.algorithm):
+        internal = none_if_unset(st.internal_state)
+        if ctrl is None or internal is None or not self.lease.tracks(st.source, st.algorithm, self.algorithm):
             return
         if self.verifier is not None and (why := self.verifier.verify(st)):
             # keyed mode: not the authenticated holder's; at a takeover the model is checked against (and if
@@ -406,9 +414,10 @@ class ControllerNode:
                      st.source, st.seq, why)
             return
         try:
-            ctrl.import_state(ctrl.decode_state(st.state_schema, st.internal_state))
-            if st.target_bis is not None and ctrl.target_bis is not None and st.target_bis != ctrl.target_bis:
-                self._take_target(st.source, st.target_bis, st.t_s)
+            ctrl.import_state(ctrl.decode_state(st.state_schema, internal))
+            target = none_if_unset(st.target_bis)
+            if target is not None and ctrl.target_bis is not None and target != ctrl.target_bis:
+                self._take_target(st.source, target, st.t_s)
             elif self.refused_target.end():
                 self._alarm(modes.target_refused(f"{st.source}'s BIS target agrees again", False), st.t_s)
         except ControllerError as e:
@@ -438,7 +447,7 @@ class ControllerNode:
             return
         sent = self.pending_ack.pop(a.command_seq, None)
         if sent is not None:  # BIS sample sent by the monitor -> the pump's answer here (before our lock)
-            self.loop_latency_us = self.node.received_us - sent
+            self.loop_latency_us = max(self.node.received_us - sent, -1)  # clocks apart: unknown
         if a.accepted:
             return
         pump = keys.parse(key)[2]
@@ -563,11 +572,11 @@ class ControllerNode:
             make = cast(type[Message], lambda **kw: signer.sign(ControllerState(**kw)))
         published = self.node.publish(
             self.state_key, make, t_s=m.t_s, step=m.step, algorithm=self.algorithm, mode=d.published,
-            target_bis=lp.ctrl.target_bis, requested_rate_mg_per_s=rate,
+            target_bis=unset_if_none(lp.ctrl.target_bis), requested_rate_mg_per_s=rate,
             target_ce_ug_per_ml=_finite(cmd.target_ce_ug_per_ml), model_ce_ug_per_ml=_finite(cmd.model_ce_ug_per_ml),
             innovation_ug_per_ml=_finite(cmd.innovation_ug_per_ml), input_bis=m.bis, input_bis_valid=m.valid,
             input_bis_seq=m.seq, input_delivered_mg_per_s=delivered, loop_latency_us=self.loop_latency_us,
-            internal_state=state, state_schema=schema)
+            internal_state=unset_if_none(state), state_schema=schema)
         assert isinstance(published, ControllerState)
         self.last_state = published
         if not self.taken_stamps_us[0]:
@@ -683,8 +692,9 @@ def _invalid(m: BisMeasurement) -> BisMeasurement:
     return msgspec.structs.replace(m, valid=False)
 
 
-def _finite(a: np.ndarray) -> float | None:
-    return None if not np.isfinite(a[0]) else float(a[0])
+def _finite(a: np.ndarray) -> float | UnsetType:
+    """A signal for ControllerState: left out (UNSET) when the algorithm has none (NaN)."""
+    return UNSET if not np.isfinite(a[0]) else float(a[0])
 
 
 def main(cfg: ControllerNodeConfig) -> None:

@@ -41,7 +41,7 @@ SPEED = "10"
 HOSTS = {"pump": 1, "bedside": 2, "ctl": 3, "ctl2": 4, "rec": 5, "attacker": 6}
 CMD_KEY = keys.pump_command(ROOM, "pump1")
 BIS_RANGE = (40.0, 65.0)
-BIG_SEQ = 2**62 - 10**6
+BIG_SEQ = 2**53 - 10**6
 INGRESS_HZ = DEFAULT_INGRESS_LIMIT_HZ  # the router's limit per client and signal (the secured template's too)
 
 
@@ -442,7 +442,7 @@ class TestOpenNetwork:
                  what="the poisoned state refused")
         assert "controller state not signed" in loop.procs.log("controller2")
         wait_for(lambda: len(loop.states("controller2", n0)) >= 3, what="the standby stepping after it")
-        assert all(s["model_ce_ug_per_ml"] is not None and s["model_ce_ug_per_ml"] > 0.5 * real["model_ce_ug_per_ml"]
+        assert all(s.get("model_ce_ug_per_ml") is not None and s["model_ce_ug_per_ml"] > 0.5 * real["model_ce_ug_per_ml"]
                    for s in loop.states("controller2", n0))  # a poisoned model would start from 0
         sender.request("race", watch=keys.alive(ROOM, "controller", "controller1"), key=CMD_KEY, type="PumpCommand",
                     fields=command_fields("attacker1", loop.case_t(), rate=1200.0, seq=1), n=50, period_s=0.02,

@@ -113,7 +113,7 @@ def test_a_conforming_sample_passes_every_message_rule():
     ([bis_sample(0, step=4), bis_sample(1, step=3)], "t_s and step", "step went back from 4 to 3"),
     ([bis_sample(0, t_s=5.0), bis_sample(1, t_s=4.0)], "t_s and step", "t_s went back from 5 to 4"),
     ([bis_sample(0, source="m2")], "source is the device id", "'m2'"),
-    ([Sample(keys.bis(ROOM, "m1"), b'{"schema": "mcps.BisMeasurement/1"}', 0)], "messages decode",
+    ([Sample(keys.bis(ROOM, "m1"), b'{"schema": "mcps.BisMeasurement/2"}', 0)], "messages decode",
      "missing required field"),
 ])
 def test_each_broken_message_rule_fails_with_its_reason(samples, check, reason):
@@ -149,14 +149,14 @@ def test_sim_clock_steps_count_from_zero_and_never_go_back():
 def test_info_rules_name_what_a_controller_would_refuse():
     from controller.discovery import LoopNeeds
     good = DeviceInfo(source="m1", seq=0, stamp_us=now_us(), kind="monitor", room=ROOM, software_version="x",
-                      clock="wall", dt_s=1.0, schema_versions={"BisMeasurement": 1}, detail={"patient": "p1"})
+                      clock="wall", dt_s=1.0, schema_versions={"BisMeasurement": 2}, detail={"patient": "p1"})
     assert all(r.status == "pass" for r in check_info(good, ROOM, "monitor", "m1", LoopNeeds())), \
         check_info(good, ROOM, "monitor", "m1", LoopNeeds())
     for change, check, reason in (
             ({"kind": "pump"}, "info identity", "kind 'pump' on the key of monitor m1"),
             ({"schema_versions": {}}, "info schema versions", "schema_versions is empty"),
             ({"schema_versions": {"BisMeasurement": 2}}, "info schema versions", "BisMeasurement v2"),
-            ({"schema_versions": {"DeviceInfo": 1}}, "controller compatibility", "do not list BisMeasurement"),
+            ({"schema_versions": {"DeviceInfo": 2}}, "controller compatibility", "do not list BisMeasurement"),
             ({"dt_s": 0.5}, "controller compatibility", "sample time 0.5 s"),
             ({"clock": "sim"}, "controller compatibility", "clock sim"),
             ({"detail": {"bis_min": "80", "bis_max": "20"}}, "controller compatibility", "BIS range 80-20")):
@@ -167,7 +167,7 @@ def test_info_rules_name_what_a_controller_would_refuse():
     advice = {r.check: r.status for r in check_info(no_patient, ROOM, "monitor", "m1", LoopNeeds())}
     assert advice["monitor announces its patient"] == "warn"  # advice, not a failure
     newer = DeviceInfo(**{f: getattr(good, f) for f in DeviceInfo.__struct_fields__}
-                       | {"schema_versions": {"BisMeasurement": 1, "Frobnication": 1}})
+                       | {"schema_versions": {"BisMeasurement": 2, "Frobnication": 1}})
     advice = {r.check: r.status for r in check_info(newer, ROOM, "monitor", "m1", LoopNeeds())}
     assert advice["info message types known"] == "warn" and advice["info schema versions"] == "pass"
     assert check_stamp(now_us(), now_us(), 1.0) == ""
@@ -244,7 +244,7 @@ def test_check_pump_refuses_to_drive_a_pump_another_controller_holds(procs, hub)
         wait_alive(hub[1], keys.alive(ROOM, "controller", "holder"), proc=holder)
 
         def take(seq: int) -> bool:
-            cmd = {"schema": "mcps.PumpCommand/1", "source": "holder", "seq": seq, "stamp_us": now_us(),
+            cmd = {"schema": "mcps.PumpCommand/2", "source": "holder", "seq": seq, "stamp_us": now_us(),
                    "controller_id": "holder", "t_s": 0.0, "step": -1, "action": "stop"}
             n = len(answers)
             hub[1].put(keys.pump_command(ROOM, "pump1"), json.dumps(cmd))
@@ -372,7 +372,7 @@ def test_the_projects_controller_binds_the_foreign_monitor_and_closes_the_loop(p
 def test_a_controller_must_list_the_state_it_publishes():
     from controller.discovery import LoopNeeds
     info = DeviceInfo(source="c1", seq=0, stamp_us=now_us(), kind="controller", room=ROOM, software_version="x",
-                      clock="wall", dt_s=1.0, schema_versions={"PumpCommand": 1})
+                      clock="wall", dt_s=1.0, schema_versions={"PumpCommand": 2})
     got = {r.check: (r.status, r.reason) for r in check_info(info, ROOM, "controller", "c1", LoopNeeds())}
     assert got["info schema versions"] == ("fail", "does not list what it publishes: ControllerState")
 

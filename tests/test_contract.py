@@ -41,6 +41,7 @@ from mcps.core.messages import (
     encode,
     schema_name,
     schema_versions,
+    unset_if_none,
 )
 from mcps.core.pkpd import mg_per_s_to_ml_per_h
 from recorder.reading import Rec, Recording
@@ -231,7 +232,8 @@ def session(name: str = "model-based", params: dict | None = None, pause: tuple[
         out += [rec(keys.bis(ROOM, "monitor1"), b, t),
                 rec(keys.controller_state(ROOM, CID), ControllerState(
                     source=CID, seq=k, stamp_us=t + 1, t_s=o.t_s, step=k, algorithm=name, mode=mode,
-                    target_bis=ctrl.target_bis, requested_rate_mg_per_s=sent, input_bis=b.bis, input_bis_valid=b.valid,
+                    target_bis=unset_if_none(ctrl.target_bis), requested_rate_mg_per_s=sent, input_bis=b.bis,
+                    input_bis_valid=b.valid,
                     input_bis_seq=k, input_delivered_mg_per_s=float(o.delivered_mg_per_s[0])), t + 1),
                 rec(keys.pump_command(ROOM, "pump1"), PumpCommand(
                     source=CID, seq=k, stamp_us=t + 1, controller_id=CID, t_s=o.t_s, step=k, action="rate",

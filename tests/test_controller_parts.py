@@ -38,7 +38,7 @@ def bis(step: int, value: float = 60.0, valid: bool = True) -> BisMeasurement:
     ("pump", dict(concentration_mg_per_ml=0.0), "no concentration or rate limit"),
     ("pump", dict(dt_s=0.5), "sample time 0.5 s, controller needs 1.0 s"),
     ("monitor", dict(clock="sim"), "clock sim, controller runs wall"),
-    ("monitor", dict(schema_versions={"BisMeasurement": 2}), "schema BisMeasurement v2, controller speaks v1"),
+    ("monitor", dict(schema_versions={"BisMeasurement": 3}), "schema BisMeasurement v3, controller speaks v2"),
     ("monitor", dict(schema_versions={}), "no schema versions in its information"),
     ("monitor", dict(schema_versions={"Alarm": 1}), "its schema versions do not list BisMeasurement"),
     ("pump", dict(schema_versions={"PumpStatus": 1}), "do not list PumpCommand, PumpAnswer"),

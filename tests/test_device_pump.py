@@ -128,6 +128,8 @@ def test_a_command_that_fails_to_decode_is_answered_with_the_reason_and_changes_
         51: {**good, "seq": 51, "stamp_us": float(good["stamp_us"])},  # a float stamp
         52: {**good, "seq": 52, "rate_ml_per_h": -5.0},  # out of range
         53: {**good, "seq": 53, "colour": "red"},  # an unknown field
+        55: {**{k: v for k, v in good.items() if k != "stamp_us"}, "seq": 55, "schema": "mcps.PumpCommand/1",
+             "stamp_ns": good["stamp_us"] * 1000},  # as a controller of schema version 1 sends it
     }
     for payload in bad.values():
         p.session.put(keys.pump_command(ROOM, PUMP), json.dumps(payload).encode())
@@ -138,6 +140,8 @@ def test_a_command_that_fails_to_decode_is_answered_with_the_reason_and_changes_
                for a in answers)
     assert "PumpCommand/v99" in answers[0].reason and "stamp_us" in answers[1].reason
     assert "rate_ml_per_h" in answers[2].reason and "colour" in answers[3].reason
+    assert answers[4].reason == ("undecodable command: mcps.PumpCommand/1 is an older version of PumpCommand: "
+                                 "this system speaks mcps.PumpCommand/2 (PROTOCOL.md, Schema versions)")
     assert p.alarm("command-malformed").priority == "medium"
     a1, s1 = p.step(rate_ml_per_h=300.0)  # the pump went on at the holder's rate: nothing refused was acted on
     assert a1.accepted and s1.step == 1 and s1.delivered_mg_per_s == pytest.approx(300.0 * 10 / 3600)

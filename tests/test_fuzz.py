@@ -346,11 +346,11 @@ def mutated(draw, types=MESSAGE_TYPES):
         d[f.name] = _beyond(draw, _bounded(f.type))
         typed = anyt = True
     elif kind == "schema":
-        n = t.__name__
-        d["schema"] = draw(st.sampled_from([f"mcps.{n}/0", f"mcps.{n}/2", f"mcps.{n}/99", f"mcps.{n}/-1",
-                                            f"mcps.{n}/1.0", f"mcps.{n}/01", f"mcps.{n}", f"mcps.{n}/1 ",
-                                            f"MCPS.{n}/1", f"mcps.{n.lower()}/1", "mcps.Unknown/1", "", "/1",
-                                            1, None, [f"mcps.{n}/1"]]))
+        n, v = t.__name__, int(TAGS[t].rsplit("/", 1)[1])  # every spelling but the current version's tag
+        d["schema"] = draw(st.sampled_from([f"mcps.{n}/0", f"mcps.{n}/{v - 1}", f"mcps.{n}/{v + 1}", f"mcps.{n}/99",
+                                            f"mcps.{n}/-1", f"mcps.{n}/{v}.0", f"mcps.{n}/0{v}", f"mcps.{n}",
+                                            f"mcps.{n}/{v} ", f"MCPS.{n}/{v}", f"mcps.{n.lower()}/{v}",
+                                            "mcps.Unknown/1", "", f"/{v}", v, None, [f"mcps.{n}/{v}"]]))
         typed = anyt = True
     elif kind == "other-schema":
         d["schema"] = draw(st.sampled_from([v for k, v in TAGS.items() if k is not t]))
@@ -385,7 +385,7 @@ def mutated(draw, types=MESSAGE_TYPES):
 
 
 def hostile_random_bytes() -> st.SearchStrategy:
-    prefixes = st.sampled_from([b"", b"{", b'{"schema":"mcps.', b'{"schema":"mcps.PumpCommand/1",', b"\xef\xbb\xbf",
+    prefixes = st.sampled_from([b"", b"{", b'{"schema":"mcps.', b'{"schema":"mcps.PumpCommand/2",', b"\xef\xbb\xbf",
                                 b"[", b'"'])
     return st.builds(lambda p, b: p + b, prefixes, st.binary(max_size=600))
 

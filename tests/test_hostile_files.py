@@ -62,7 +62,7 @@ def _small_recording(path: Path, payloads: list[bytes], n_channels: int = 1) -> 
     with open(path, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="", library="test")
-        sid = w.register_schema("mcps.BisMeasurement/1", "jsonschema", b"{}")
+        sid = w.register_schema("mcps.BisMeasurement/2", "jsonschema", b"{}")
         cids = [w.register_channel(keys.bis("or1", f"monitor{i}"), "json", sid, {"type": "BisMeasurement"})
                 for i in range(n_channels)]
         w.add_metadata("session", {"room": "or1", "session_id": "hostile"})
@@ -95,7 +95,7 @@ def _zeros_zstd(n_bytes: int, prefix: bytes = b"") -> bytes:
 
 def _huge_message_chunk(size: int) -> bytes:
     """A chunk of `size` bytes declared honestly: a schema, a channel and one message of zeros filling it."""
-    schema = _record(0x03, struct.pack("<H", 1) + struct.pack("<I", 21) + b"mcps.BisMeasurement/1"
+    schema = _record(0x03, struct.pack("<H", 1) + struct.pack("<I", 21) + b"mcps.BisMeasurement/2"
                      + struct.pack("<I", 10) + b"jsonschema" + struct.pack("<I", 0))
     topic = keys.bis("or1", "monitor1").encode()
     channel = _record(0x04, struct.pack("<HH", 1, 1) + struct.pack("<I", len(topic)) + topic
@@ -171,7 +171,7 @@ def hostile(genuine, tmp_path_factory) -> dict[str, Path]:
     files["bomb-many"] = _bomb(d / "bomb-many.mcap", [_huge_message_chunk(60 * MIB)] * 40)  # 2.4 GB in 80 KB
     files["channels-65k"] = _small_recording(d / "channels-65k.mcap", [_bis(i) for i in range(65_535)], 65_535)
     files["non-json"] = _small_recording(d / "non-json.mcap", [_bis(0), b"\xff\xfe\x00 not json {", _bis(2)])
-    deep = b'{"schema":"mcps.BisMeasurement/1","x":' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+    deep = b'{"schema":"mcps.BisMeasurement/2","x":' + b"[" * 100_000 + b"]" * 100_000 + b"}"
     files["deep-json"] = _small_recording(d / "deep-json.mcap", [_bis(0), deep, _bis(2)])
     dup = _bis(1, 50.0)[:-1] + b',"bis":99.0}'
     files["duplicate-key"] = _small_recording(d / "duplicate-key.mcap", [_bis(0), dup, _bis(2)])

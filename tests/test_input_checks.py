@@ -352,6 +352,8 @@ def test_a_fake_monitor0_is_not_selected_and_two_monitors_for_one_patient_refuse
     ctl = next(replies(session, keys.info(room, "controller", "controller1"), DeviceInfo, 2.0))
     assert ctl.detail["monitor"] == "monitor1" and ctl.detail["patient"]  # the loop's devices, as it announces them
     w.close()
+    for name in ("controller", "patient", "monitor", "fake", "pump"):  # the first room done: its processes too
+        assert procs.stop(name) == 0
 
     room2 = "twomon"
     w2 = Watch(session, room2)
@@ -413,7 +415,7 @@ def test_a_poisoned_controller_state_is_rejected_against_the_pump_history_at_tak
     n0 = len(w.states)
     put_poison(0)
     # the standby took it: its own next step runs on the poisoned (empty) model
-    wait_for(lambda: any(s["model_ce_ug_per_ml"] is not None and s["model_ce_ug_per_ml"] < 0.2
+    wait_for(lambda: any(s.get("model_ce_ug_per_ml") is not None and s["model_ce_ug_per_ml"] < 0.2
                          for s in w.of("controller2", n0)), what="the poisoned state imported")
     procs.kill9("controller")  # the last states the standby took before the holder died are poisoned
     n = len(w.states)
@@ -421,36 +423,46 @@ def test_a_poisoned_controller_state_is_rejected_against_the_pump_history_at_tak
     took = next(s for s in w.of("controller2", n) if s["mode"] != Modes.STANDBY)
     assert "differs from the pump's delivery history" in procs.log("controller2")
     assert w.alarm("controller-state-rejected")
-    assert took["model_ce_ug_per_ml"] is not None and abs(took["model_ce_ug_per_ml"] - real["model_ce_ug_per_ml"]) < 0.5
+    assert took.get("model_ce_ug_per_ml") is not None and abs(took["model_ce_ug_per_ml"] - real["model_ce_ug_per_ml"]) < 0.5
     pub.undeclare()
     w.close()
 
 
 def test_a_device_token_without_valid_information_is_logged_and_raised_as_a_low_alarm(procs, hub):
-    """Two tokens the controller cannot use: a monitor with no info queryable, and a pump whose info
-    queryable answers with a monitor's DeviceInfo. Each gets its own low alarm naming its info key."""
+    """Three tokens the controller cannot use: a monitor with no info queryable, a pump whose info
+    queryable answers with a monitor's DeviceInfo, and a patient of schema version 1. Each gets its own low
+    alarm naming its info key (and the version)."""
     session, room = hub[1], "badinfo"
     w = Watch(session, room)
     tokens = [session.liveliness().declare_token(keys.alive(room, "monitor", "mon9")),
-              session.liveliness().declare_token(keys.alive(room, "pump", "pump9"))]
+              session.liveliness().declare_token(keys.alive(room, "pump", "pump9")),
+              session.liveliness().declare_token(keys.alive(room, "patient", "pat9"))]
     wrong = encode(msgspec.structs.replace(info("monitor", "pump9"), room=room))
+    v1 = msgspec.to_builtins(msgspec.structs.replace(info("patient", "pat9"), room=room))
+    v1 = {**{k: v for k, v in v1.items() if k != "stamp_us"}, "schema": "mcps.DeviceInfo/1", "stamp_ns": 10**18}
 
     def answer(q: Any) -> None:
         q.reply(q.key_expr, wrong)
     queryable = session.declare_queryable(keys.info(room, "pump", "pump9"), answer)
+    old = session.declare_queryable(keys.info(room, "patient", "pat9"), lambda q: q.reply(q.key_expr, json.dumps(v1)))
     procs.start("controller", "controller", "--room", room, "--clock", "wall")
-    got = wait_for(lambda: len({a["alarm_id"] for a in w.alarm("device-info")}) >= 2 and w.alarm("device-info"),
-                   what="two device-info alarms", timeout_s=60)
+    got = wait_for(lambda: len({a["alarm_id"] for a in w.alarm("device-info")}) >= 3 and w.alarm("device-info"),
+                   what="three device-info alarms", timeout_s=60)
     texts = {a["alarm_id"]: a["text"] for a in got}
     assert {a["priority"] for a in got} == {"low"}
     assert f"no valid DeviceInfo on {keys.info(room, 'monitor', 'mon9')}" in texts["controller1.info-monitor-mon9"]
     assert (f"the DeviceInfo on {keys.info(room, 'pump', 'pump9')} is of monitor pump9"
             in texts["controller1.info-pump-pump9"])
+    assert (f"the DeviceInfo on {keys.info(room, 'patient', 'pat9')} is refused: mcps.DeviceInfo/1 is an older "
+            "version of DeviceInfo: this system speaks mcps.DeviceInfo/2 (PROTOCOL.md, Schema versions)"
+            in texts["controller1.info-patient-pat9"])
     log_text = procs.log("controller")
     assert "mon9" in log_text and "pump9" in log_text
     tokens[0].undeclare()  # a device that leaves takes its alarm with it
     wait_for(lambda: any(a["alarm_id"] == "controller1.info-monitor-mon9" for a in w.alarm("device-info", False)),
              what="the monitor's alarm cleared")
     queryable.undeclare()
+    old.undeclare()
     tokens[1].undeclare()
+    tokens[2].undeclare()
     w.close()

@@ -45,13 +45,13 @@ def test_every_message_carries_its_schema_name_and_version():
     for t in MESSAGE_TYPES:
         name = schema_name(t)
         assert name == f"mcps.{t.__name__}/{schema_versions()[t.__name__]}"
-        assert schema_versions()[t.__name__] == (2 if t is ControllerState else 1)
+        assert schema_versions()[t.__name__] == (3 if t is ControllerState else 2)
         assert json.loads((ROOT / "schemas" / f"{t.__name__}.json").read_text())["$id"] == name
 
 
 def test_a_message_of_another_type_is_refused_on_a_typed_key():
     cmd = PumpCommand(source="c", seq=0, stamp_us=0, controller_id="c", t_s=0.0, step=0, action="rate")
-    with pytest.raises(ValueError, match="expected mcps.BisMeasurement/1"):
+    with pytest.raises(ValueError, match="expected mcps.BisMeasurement/2"):
         decode(encode(cmd), BisMeasurement, "k")
 
 

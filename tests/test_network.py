@@ -152,10 +152,10 @@ def test_malformed_messages_are_refused_and_change_nothing(tmp_path):
     """Garbage on every key of a running lockstep case: logged, never acted on, same result."""
     spec = CaseSpec(out_dir=tmp_path, patient=13, duration_min=4.0)
     r = CaseRunner(spec)
-    bad_payloads = [b"not json", b'{"schema":"mcps.BisMeasurement/1","bis":"x"}', b"{}", b"\xff" * 100,
+    bad_payloads = [b"not json", b'{"schema":"mcps.BisMeasurement/2","bis":"x"}', b"{}", b"\xff" * 100,
                     encode(BisMeasurement(source="m", seq=0, stamp_us=0, t_s=0, step=0, bis=50, signal_quality_pct=90,
                                           valid=True)).replace(b"/1", b"/9"),
-                    b'{"schema":"mcps.PumpCommand/1","source":"x","seq":0,"stamp_us":0,"controller_id":"x","t_s":0,'
+                    b'{"schema":"mcps.PumpCommand/2","source":"x","seq":0,"stamp_us":0,"controller_id":"x","t_s":0,'
                     b'"step":0,"action":"rate","rate_ml_per_h":1e999}']
     try:
         r.start()

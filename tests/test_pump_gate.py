@@ -71,14 +71,14 @@ def test_signed_holder_commands_are_accepted_and_forgeries_refused_first_without
 
 
 def test_spoofed_holder_with_huge_sequence_is_refused_and_the_real_holder_keeps_control():
-    """The measured attack: the holder's id, seq 2^62 - 10^6, 1200 mL/h every 0.2 s."""
+    """The measured attack: the holder's id, seq 2^53 - 10^6, 1200 mL/h every 0.2 s."""
     for signed in (True, False):
         g = gate(signed)
         for k in range(5):
             assert send(g, cmd(seq=k), 0.2 * k).accepted
         for i in range(100):
             now = 1.0 + 0.2 * i
-            d = send(g, cmd(seq=2**62 - 10**6 + i, rate=1200.0, sign=False), now)
+            d = send(g, cmd(seq=2**53 - 10**6 + i, rate=1200.0, sign=False), now)
             assert not d.accepted and d.priority == "high"
             assert d.alarm == ("command-identity" if signed else "command-sequence-jump")
             assert g.last_seq["controller1"] == 4 + i and g.lease_holder == "controller1"  # unchanged
@@ -95,7 +95,7 @@ def test_check_by_fields_in_signed_mode_refuses():
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from(["controller1", "controller2", "controller3", "x"]),
-                          st.integers(0, 1 << 62), st.sampled_from(["rate", "bolus", "stop", "release"]),
+                          st.integers(0, (1 << 53) - 1), st.sampled_from(["rate", "bolus", "stop", "release"]),
                           st.floats(0.0, 5000.0)), max_size=30))
 def test_property_no_unsigned_command_changes_any_state(attacks):
     g = gate()

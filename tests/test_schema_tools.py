@@ -15,12 +15,20 @@ from mcps.app.up import CaseRunner, CaseSpec
 from mcps.core.errors import McpsError
 from mcps.core.messages import (
     JSON_SCHEMA_DIALECT,
+    MAX_INT,
     MESSAGE_TYPES,
+    SCHEMA_VERSION,
     BisMeasurement,
+    ControllerState,
     MessageError,
     decode,
+    encode,
     json_schema,
+    none_if_unset,
+    now_us,
     schema_name,
+    schema_versions,
+    unset_if_none,
 )
 from mcps.core.schema_files import check_files, render
 
@@ -154,23 +162,12 @@ def test_the_foxglove_checker_refuses_what_the_parser_throws_on():
         assert unparsable_fields({"type": "object", "properties": {"ok": {"type": "number"}, "x": prop}}, "T") == {"x"}, what
 
 
-# The fields Foxglove's parser cannot read, with the schema kept faithful to the decoder: a field that may be
-# null needs "null" in its type, and the parser accepts no type list (no other spelling of "or null" passes
-# it either: it reads `type` alone, and `type` is an assertion). These are ControllerState's nullable fields,
-# so its channel stays unreadable in Foxglove while the others parse; the cure is a wire change (an absent
-# value as an omitted property instead of null) with the next schema version. Any NEW field here fails.
-FOXGLOVE_UNREADABLE = {"ControllerState": {"target_bis", "target_ce_ug_per_ml", "model_ce_ug_per_ml",
-                                            "innovation_ug_per_ml", "internal_state"}}
-
-
+# Foxglove's parser accepts no nullable field (no type list, no "null"): the protocol has none. A value a
+# sender does not have is an omitted property (ControllerState's target_bis, model signals, internal_state).
 @pytest.mark.parametrize("name", sorted(SCHEMAS))
 def test_every_schema_is_held_to_foxglove_s_parser(name):
     schema = SCHEMAS[name]
-    assert unparsable_fields(schema, name) == FOXGLOVE_UNREADABLE.get(name, set())
-    if name in FOXGLOVE_UNREADABLE:
-        with pytest.raises(FoxgloveSchemaError, match="unsupported type"):
-            foxglove_datatypes(schema, schema_name(TYPES[name]))
-        return
+    assert unparsable_fields(schema, name) == set()
     types = foxglove_datatypes(schema, schema_name(TYPES[name]))
     top = {f for f, _, _ in types[schema_name(TYPES[name])]}
     assert top == set(schema["properties"]) == set(TYPES[name].__struct_fields__) | {"schema"}
@@ -216,8 +213,7 @@ def test_every_schema_has_the_contract_s_shape(name):
         assert path == "$" or "$defs" not in node, path
         if "enum" in node:
             assert node["type"] == "string" and all(isinstance(v, str) for v in node["enum"]), path
-        if isinstance(node.get("type"), list):
-            assert len(node["type"]) == 2 and node["type"][1] == "null", path  # nullable: [T, "null"]
+        assert not isinstance(node.get("type"), list) and node.get("type") != "null", path  # nothing nullable
         if is_object(node):
             assert isinstance(node.get("properties"), dict), path
             if node["additionalProperties"] is not False:
@@ -267,31 +263,77 @@ def integer_bounds(schema: dict[str, Any], name: str) -> dict[str, tuple[Any, An
     return out
 
 
-# Integers that JavaScript's JSON.parse may round (Foxglove reads JSON messages with it): a declared bound
-# beyond +-2^53, or no bound at all. stamp_us (and the other ns stamps) are the known case: their
-# representation changes in a later task. The message counters (seq, command_seq, Alarm.count) are
-# declared up to 2^62, and a few counters and indices carry no upper bound; none of these reach 2^53 in a
-# case, but their declared ranges exceed it. The exact sets are asserted so any NEW such field fails.
+# JavaScript's JSON.parse (Foxglove reads JSON messages with it) reads an integer exactly only within
+# +-(2^53 - 1): every integer field, stamps and counters included, is declared within it.
 STAMPS = {f"{t.__name__}.stamp_us" for t in MESSAGE_TYPES} | {
     "ControllerHistory.first_stamp_us", "ControllerHistory.last_stamp_us"}
-COUNTERS_TO_2_62 = {f"{t.__name__}.seq" for t in MESSAGE_TYPES} | {"PumpAnswer.command_seq", "Alarm.count"}
-UNBOUNDED = {"DeviceInfo.schema_versions[]", "ControllerState.input_bis_seq", "ControllerState.loop_latency_us",
-             "DeliveryHistory.first_step", "DeliveryHistory.total_steps", "ControllerHistory.first_index",
-             "ControllerHistory.total_entries", "RecorderEvent.missing_from_seq", "RecorderEvent.missing_count"}
+COUNTERS = ({f"{t.__name__}.seq" for t in MESSAGE_TYPES}
+            | {"PumpAnswer.command_seq", "Alarm.count", "DeviceInfo.schema_versions[]", "ControllerState.input_bis_seq",
+               "ControllerState.loop_latency_us", "DeliveryHistory.first_step", "DeliveryHistory.total_steps",
+               "ControllerHistory.first_index", "ControllerHistory.total_entries", "RecorderEvent.missing_from_seq",
+               "RecorderEvent.missing_count"})
 
 
-def test_integers_beyond_javascript_s_safe_range_are_exactly_the_known_ones():
+def test_every_integer_is_within_javascript_s_safe_range():
     bounds: dict[str, tuple[Any, Any]] = {}
     for name, schema in SCHEMAS.items():
         bounds |= integer_bounds(schema, name)
     assert "ControllerHistory.step" in bounds and bounds["PatientState.step"] == (-1, 2**40)
-    beyond = {f for f, (lo, hi) in bounds.items() if lo is not None and hi is not None
-              and (hi > JS_SAFE_INT or lo < -JS_SAFE_INT)}
-    unbounded = {f for f, (lo, hi) in bounds.items() if lo is None or hi is None}
-    assert {f for f in beyond if bounds[f][1] == 2**63 - 1} == STAMPS
-    assert {f for f in beyond if bounds[f][1] == 2**62} == COUNTERS_TO_2_62
-    assert beyond == STAMPS | COUNTERS_TO_2_62
-    assert unbounded == UNBOUNDED
+    outside = {f: b for f, b in bounds.items() if b[0] is None or b[1] is None
+               or b[1] > JS_SAFE_INT - 1 or b[0] < -(JS_SAFE_INT - 1)}
+    assert outside == {}
+    assert {f for f, (_, hi) in bounds.items() if hi == JS_SAFE_INT - 1} == STAMPS | COUNTERS
+    assert MAX_INT == JS_SAFE_INT - 1
+
+
+def test_a_stamp_is_microseconds_and_exact_as_a_javascript_number():
+    stamp = now_us()
+    assert 1.7e15 < stamp < MAX_INT  # microseconds since the epoch (2023 ...), below 2^53 until the year 2255
+    assert int(float(stamp)) == stamp  # what JSON.parse reads is the integer sent
+    assert MAX_INT / 1e6 / 86400 / 365.25 + 1970 > 2255
+    big = BisMeasurement(source="m", seq=MAX_INT, stamp_us=MAX_INT, t_s=0.0, step=0, bis=50.0,
+                         signal_quality_pct=90.0, valid=True)
+    assert decode(encode(big)) == big
+    for field in ("seq", "stamp_us"):
+        over = {**json.loads(encode(big)), field: MAX_INT + 1}
+        with pytest.raises(MessageError, match=f"<= 9007199254740991 - at `\\$.{field}`"):
+            decode(json.dumps(over).encode())
+
+
+@pytest.mark.parametrize("name", sorted(SCHEMAS))
+def test_an_older_version_of_each_type_is_refused_with_the_reason(name):
+    t = TYPES[name]
+    ours = schema_versions()[name]
+    example = {"schema": f"mcps.{name}/{ours - 1}", "source": "old1", "seq": 0, "stamp_ns": 1_765_000_000 * 10**9}
+    with pytest.raises(MessageError) as e:
+        decode(json.dumps(example).encode(), None, "mcps/or1/x/old1/y")
+    assert e.value.reason == (f"mcps.{name}/{ours - 1} is an older version of {name}: this system speaks "
+                              f"{schema_name(t)} (PROTOCOL.md, Schema versions)")
+    with pytest.raises(MessageError, match=f"mcps.{name}/{ours + 1} is a newer version of {name}: this system "
+                                           f"speaks {schema_name(t)}"):
+        decode(json.dumps({**example, "schema": f"mcps.{name}/{ours + 1}"}).encode(), t)
+    with pytest.raises(MessageError, match="Invalid value"):  # a tag that names no version stays msgspec's reason
+        decode(json.dumps({**example, "schema": f"mcps.{name}/v{ours}"}).encode(), t)
+
+
+def test_versions_are_2_and_controller_state_3():
+    assert schema_versions() == {t.__name__: 3 if t is ControllerState else 2 for t in MESSAGE_TYPES}
+    assert SCHEMA_VERSION == 2
+
+
+def test_absent_values_are_omitted_and_null_is_refused():
+    st = ControllerState(source="c1", seq=0, stamp_us=now_us(), t_s=0.0, step=0, algorithm="tci", mode="tci",
+                         requested_rate_mg_per_s=0.1)
+    raw = json.loads(encode(st))
+    for field in ("target_bis", "target_ce_ug_per_ml", "model_ce_ug_per_ml", "innovation_ug_per_ml", "internal_state"):
+        assert field not in raw
+        assert none_if_unset(getattr(decode(encode(st)), field)) is None
+        with pytest.raises(MessageError, match=f"got `null` - at `\\$.{field}`"):
+            decode(json.dumps({**raw, field: None}).encode())
+    jsonschema.validate(raw, SCHEMAS["ControllerState"])
+    full = msgspec.structs.replace(st, target_bis=50.0, model_ce_ug_per_ml=2.5, internal_state={"x": 1})
+    assert decode(encode(full)) == full and none_if_unset(full.target_bis) == 50.0
+    assert unset_if_none(None) is msgspec.UNSET and unset_if_none(2.0) == 2.0
 
 
 def test_mcps_schemas_writes_the_files_the_code_generates(tmp_path):

@@ -237,7 +237,7 @@ def test_a_keyed_standby_imports_only_the_authenticated_holders_state(procs, hub
     assert "controller state not signed" in log2 or "bad signature" in log2
     after = w.of("controller2", n0)
     # the standby's own model went on from the holder's last genuine state (the poisoned one would start from 0)
-    assert after and all(s["model_ce_ug_per_ml"] is not None and s["model_ce_ug_per_ml"] > 0.5 * real["model_ce_ug_per_ml"]
+    assert after and all(s.get("model_ce_ug_per_ml") is not None and s["model_ce_ug_per_ml"] > 0.5 * real["model_ce_ug_per_ml"]
                          for s in after)
     procs.kill9("controller")
     n = len(w.states)
@@ -246,7 +246,7 @@ def test_a_keyed_standby_imports_only_the_authenticated_holders_state(procs, hub
     # bumpless from its own tracking (the model went on rising during induction; a poisoned one would be near 0)
     mine = w.of("controller2", n0)
     last = mine[next(i for i, s in enumerate(mine) if s is took) - 1]  # its last state standing by
-    assert took["model_ce_ug_per_ml"] is not None and took["model_ce_ug_per_ml"] > 0.5 * real["model_ce_ug_per_ml"]
+    assert took.get("model_ce_ug_per_ml") is not None and took["model_ce_ug_per_ml"] > 0.5 * real["model_ce_ug_per_ml"]
     assert abs(took["model_ce_ug_per_ml"] - last["model_ce_ug_per_ml"]) < 0.5
     assert "differs from the pump's delivery history" not in procs.log("controller2")  # nothing poisoned got in
     pub.undeclare()

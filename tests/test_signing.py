@@ -74,7 +74,7 @@ def test_tampering_with_any_field_is_refused(name):
 
 
 @settings(max_examples=200, deadline=None)
-@given(seq=st.integers(0, 1 << 62), rate=st.floats(0.0, 100000.0), stamp=st.integers(0, (1 << 53) - 1),
+@given(seq=st.integers(0, (1 << 53) - 1), rate=st.floats(0.0, 100000.0), stamp=st.integers(0, (1 << 53) - 1),
        new_rate=st.floats(0.0, 100000.0))
 def test_property_a_changed_rate_never_verifies(seq, rate, stamp, new_rate):
     signed = KEY1.sign(command(seq=seq, rate_ml_per_h=rate, stamp_us=stamp))

@@ -181,7 +181,7 @@ def test_live_view_records_a_room_as_it_happens(tmp_path):
                                               bis=90.0 - i, signal_quality_pct=95.0, valid=i % 5 != 0)))
         alarm_pub.put(encode(Alarm(source="m1", seq=0, stamp_us=now_us(), t_s=24.0, alarm_id="a1",
                                    priority="high", condition="electrode-off", text="check electrodes")))
-        bis_pub.put(b'{"schema": "mcps.BisMeasurement/1", "bis": 300}')  # refused, never plotted
+        bis_pub.put(b'{"schema": "mcps.BisMeasurement/2", "bis": 300}')  # refused, never plotted
         token.undeclare()
         wait_for(lambda: "26 messages received, 1 refused, 2 presence changes" in err.read_text(), 30,
                  "view-live to receive everything")

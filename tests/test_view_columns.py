@@ -181,7 +181,7 @@ def test_live_rows_carry_modes_and_case_time_from_one_drain_to_the_next():
 
 def test_live_rows_refuse_what_does_not_decode_and_never_plot_it():
     rows = LiveRows(several_rooms=False, origin_ns=T0_NS)
-    b = rows.handle([(keys.bis("or1", "monitor1"), b'{"schema": "mcps.BisMeasurement/1", "bis": 300}', T0_NS),
+    b = rows.handle([(keys.bis("or1", "monitor1"), b'{"schema": "mcps.BisMeasurement/2", "bis": 300}', T0_NS),
                      (keys.bis("or1", "monitor1"), encode(pump_status(0, 1.0)), T0_NS)])  # wrong type for the key
     assert (rows.received, rows.refused) == (0, 2)
     assert b.rows() == {}

@@ -451,7 +451,7 @@ class PumpDriver:
         `over` says otherwise)."""
         step = over.pop("step", None)
         step = self.step() if step is None else step
-        fields: dict[str, Any] = dict(schema="mcps.PumpCommand/1", source=controller,
+        fields: dict[str, Any] = dict(schema="mcps.PumpCommand/2", source=controller,
                                       seq=self.next_seq(controller) if seq is None else seq,
                                       stamp_us=now_us(), controller_id=controller,
                                       t_s=max(step, 0) * self.dt_s, step=step, action=action)

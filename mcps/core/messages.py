@@ -9,15 +9,16 @@ fails is refused with `MessageError` and never acted on.
 from __future__ import annotations
 
 import json
+import re
 import time
-from typing import Annotated, Any, Final, Literal, Union, cast, get_args
+from typing import Annotated, Any, Final, Literal, TypeVar, Union, cast, get_args
 
 import msgspec
-from msgspec import Meta
+from msgspec import UNSET, Meta, UnsetType
 
 from mcps.core.errors import McpsError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # v2: stamp_us (was stamp_ns), every integer within +-(2^53 - 1); ControllerState is at 3
 
 DEFAULT_TTL_S = 5.0  # a command's time-to-live unless its sender says otherwise
 
@@ -31,8 +32,9 @@ Volume = Annotated[float, Meta(ge=0.0, le=100000.0, description="volume in mL")]
 Dose = Annotated[float, Meta(ge=0.0, le=1.0e7, description="drug mass in mg")]
 TimeS = Annotated[float, Meta(ge=0.0, le=1.0e9, description="case time in seconds since the case started")]
 Step = Annotated[int, Meta(ge=-1, le=1 << 40, description="simulation step index (sim clock); -1 when not stepped")]
-Seq = Annotated[int, Meta(ge=0, le=1 << 62, description="the publisher's own message counter, from 0")]
-StampUs = Annotated[int, Meta(ge=0, le=(1 << 53) - 1, description="sender's wall-clock time, us since the Unix epoch")]
+MAX_INT = (1 << 53) - 1  # every integer on the wire is within +-MAX_INT: exact in every JSON parser (IEEE doubles)
+Seq = Annotated[int, Meta(ge=0, le=MAX_INT, description="the publisher's own message counter, from 0")]
+StampUs = Annotated[int, Meta(ge=0, le=MAX_INT, description="sender's wall-clock time, us since the Unix epoch")]
 Id = Annotated[str, Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+(?!\n)$", description="identifier")]
 Text = Annotated[str, Meta(max_length=2000)]
 Signed = Annotated[float, Meta(ge=-1000.0, le=1000.0)]
@@ -88,7 +90,7 @@ class DeviceInfo(Message, frozen=True, tag=_tag("DeviceInfo")):
     software_version: Annotated[str, Meta(max_length=64)]
     clock: Clock
     dt_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="sample period in seconds")]
-    schema_versions: dict[str, int]
+    schema_versions: dict[str, Annotated[int, Meta(ge=1, le=MAX_INT)]]
     drug: Annotated[str, Meta(max_length=64)] = ""
     concentration_mg_per_ml: Annotated[float, Meta(ge=0.0, le=1000.0)] = 0.0
     max_rate_ml_per_h: RateMlH = 0.0
@@ -128,7 +130,8 @@ class PumpCommand(Message, frozen=True, tag=_tag("PumpCommand")):
     action: Literal["rate", "bolus", "stop", "release"]
     rate_ml_per_h: RateMlH = 0.0
     bolus_ml: Volume = 0.0
-    ttl_s: Annotated[float, Meta(gt=0.0, le=3600.0, description="refused if older than this")] = DEFAULT_TTL_S
+    ttl_s: Annotated[float, Meta(gt=0.0, le=3600.0, description=(
+        "case seconds: refused once older than this on the pump's case clock (wall age x its --speed)"))] = DEFAULT_TTL_S
     signature: Signature = ""
 
 
@@ -160,29 +163,33 @@ class PumpStatus(Message, frozen=True, tag=_tag("PumpStatus")):
     alarms: list[Annotated[str, Meta(max_length=64)]]
 
 
-class ControllerState(Message, frozen=True, tag=_tag("ControllerState", 2)):  # v2: typed mode, state as a tagged object
+# v2: typed mode, state as a tagged object; v3: stamp_us, bounded integers, absent values omitted (no null)
+class ControllerState(Message, frozen=True, tag=_tag("ControllerState", 3)):
     """The controller's internal signals at one sample (seed Fig. 8) and the inputs it acted on
-    (the BIS sample and the delivered infusion), so `mcps audit` can re-run it exactly. Only states that
-    carry internal_state are signed."""
+    (the BIS sample and the delivered infusion), so `mcps audit` can re-run it exactly. A value the
+    controller does not have (no BIS target in TCI, no model, no state to publish) is left out of the
+    message, never null (`UNSET` here; `none_if_unset` reads it). Only states that carry internal_state
+    are signed."""
 
     t_s: TimeS
     step: Step
     algorithm: Id
     mode: Mode
-    target_bis: Annotated[Bis | None, Meta(description="BIS target; null when the algorithm has none (TCI)")]
     requested_rate_mg_per_s: RateMgS
-    target_ce_ug_per_ml: Annotated[float | None, Meta(description="model target Ce, ug/mL")] = None
-    model_ce_ug_per_ml: Annotated[float | None, Meta(description="internal-model Ce, ug/mL")] = None
-    innovation_ug_per_ml: Annotated[float | None, Meta(description="filtered innovation i(t), ug/mL")] = None
+    target_bis: Annotated[float, Meta(ge=0.0, le=100.0, description="BIS target; absent when the algorithm has none (TCI)")] | UnsetType = UNSET
+    target_ce_ug_per_ml: Annotated[float | UnsetType, Meta(description="model target Ce, ug/mL (absent: none)")] = UNSET
+    model_ce_ug_per_ml: Annotated[float | UnsetType, Meta(description="internal-model Ce, ug/mL (absent: none)")] = UNSET
+    innovation_ug_per_ml: Annotated[float | UnsetType, Meta(
+        description="filtered innovation i(t), ug/mL (absent: none)")] = UNSET
     input_bis: Bis = 0.0
     input_bis_valid: bool = True
-    input_bis_seq: int = -1
+    input_bis_seq: Annotated[int, Meta(ge=-1, le=MAX_INT, description="seq of the BIS sample acted on (-1: none)")] = -1
     input_delivered_mg_per_s: RateMgS = 0.0
-    loop_latency_us: Annotated[int, Meta(ge=-1, description="previous cycle: BIS sent by the monitor to the pump's "
+    loop_latency_us: Annotated[int, Meta(ge=-1, le=MAX_INT, description="previous cycle: BIS sent by the monitor to the pump's "
                                                            "answer received here, microseconds (-1: unknown)")] = -1
-    internal_state: Annotated[dict[str, Any] | None, Meta(
+    internal_state: Annotated[dict[str, Any] | UnsetType, Meta(
         description="the algorithm's state after this sample (model, filters; named fields), for a standby's "
-                    "takeover; null when not published")] = None
+                    "takeover; absent when not published")] = UNSET
     state_schema: Annotated[str, Meta(max_length=64, description="tag of internal_state: '<algorithm>/<version>' "
                                                                  "(empty when there is none)")] = ""
     signature: Signature = ""
@@ -198,7 +205,7 @@ class Alarm(Message, frozen=True, tag=_tag("Alarm")):
     text: Text
     active: bool = True
     acknowledged: bool = False
-    count: Annotated[int, Meta(ge=0, le=1 << 62, description=(
+    count: Annotated[int, Meta(ge=0, le=MAX_INT, description=(
         "occurrences of the condition while active (alarms are latched: published when raised, "
         "escalated or cleared, not at every occurrence)"))] = 1
 
@@ -231,11 +238,11 @@ class DeliveryHistory(Message, frozen=True, tag=_tag("DeliveryHistory")):
     drug state."""
 
     dt_s: Annotated[float, Meta(gt=0.0, le=3600.0)]
-    first_step: Annotated[int, Meta(ge=0)]
+    first_step: Annotated[int, Meta(ge=0, le=MAX_INT)]
     delivered_mg_per_s: Annotated[list[RateMgS], Meta(max_length=HISTORY_CHUNK_STEPS)]
     clock: Clock = "wall"
     t_s: TimeS = 0.0
-    total_steps: Annotated[int, Meta(ge=-1)] = -1  # steps in the whole history (-1: not given), so a lost last chunk shows
+    total_steps: Annotated[int, Meta(ge=-1, le=MAX_INT)] = -1  # steps in the whole history (-1: not given), so a lost last chunk shows
 
 
 # Entries per ControllerHistory message: four numbers each (at most ~70 JSON bytes), well under MAX_PAYLOAD_BYTES
@@ -249,12 +256,12 @@ class ControllerHistory(Message, frozen=True, tag=_tag("ControllerHistory")):
     instead of watched step by step. `total_entries`: entries in the whole history; `first_stamp_us`/
     `last_stamp_us`: when its first and last decisions were taken (the same in every chunk)."""
 
-    first_index: Annotated[int, Meta(ge=0)]
+    first_index: Annotated[int, Meta(ge=0, le=MAX_INT)]
     t_s: Annotated[list[TimeS], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
     step: Annotated[list[Step], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
     input_bis: Annotated[list[Bis], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
     input_delivered_mg_per_s: Annotated[list[RateMgS], Meta(max_length=CONTROLLER_HISTORY_CHUNK_STEPS)]
-    total_entries: Annotated[int, Meta(ge=0)] = 0
+    total_entries: Annotated[int, Meta(ge=0, le=MAX_INT)] = 0
     first_stamp_us: StampUs = 0
     last_stamp_us: StampUs = 0
 
@@ -265,8 +272,8 @@ class RecorderEvent(Message, frozen=True, tag=_tag("RecorderEvent")):
     kind: Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started"]
     key: Annotated[str, Meta(max_length=512)]
     detail: Text = ""
-    missing_from_seq: int = -1
-    missing_count: int = 0
+    missing_from_seq: Annotated[int, Meta(ge=-1, le=MAX_INT, description="first missing seq of a gap (-1: none)")] = -1
+    missing_count: Annotated[int, Meta(ge=0, le=MAX_INT, description="messages missing in a gap")] = 0
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
@@ -303,14 +310,42 @@ def encode(msg: Message) -> bytes:
     return _encoder.encode(msg)
 
 
+class _Tagged(msgspec.Struct):
+    """Only the schema tag of a payload (every other field ignored): what a refused message says it is."""
+
+    schema: str
+
+
+_tagged = msgspec.json.Decoder(_Tagged)
+_VERSIONS: dict[str, int] = {}  # filled below: type name -> the version this system speaks
+_TAG = re.compile(r"mcps\.([A-Za-z]+)/([0-9]{1,9})")
+
+
+def version_mismatch(payload: bytes) -> str:
+    """Why a payload is not decoded when its tag names a known type at another version than this system's
+    (an older or a newer peer), else ''."""
+    try:
+        tag = _tagged.decode(payload).schema
+    except (msgspec.ValidationError, msgspec.DecodeError, RecursionError):
+        return ""
+    m = _TAG.fullmatch(tag)
+    if m is None or m[1] not in _VERSIONS or int(m[2]) == _VERSIONS[m[1]]:
+        return ""
+    name, ours = m[1], _VERSIONS[m[1]]
+    age = "an older" if int(m[2]) < ours else "a newer"
+    return (f"{tag} is {age} version of {name}: this system speaks {_tag(name, ours)} "
+            "(PROTOCOL.md, Schema versions)")
+
+
 def decode(payload: bytes, expected: type[Message] | None = None, key: str = "?") -> Message:
-    """Decode and validate; raises MessageError naming the key and the reason."""
+    """Decode and validate; raises MessageError naming the key and the reason (a known type at another
+    schema version is named as such)."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise MessageError(key, f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     try:
         msg = _any.decode(payload)  # the union needs the schema tag: no message without its version
     except (msgspec.ValidationError, msgspec.DecodeError) as e:
-        raise MessageError(key, str(e)) from None
+        raise MessageError(key, version_mismatch(payload) or str(e)) from None
     except RecursionError:  # nesting deeper than the interpreter's limit, inside a free-form field
         raise MessageError(key, "JSON nested too deeply") from None
     if expected is not None and type(msg) is not expected:
@@ -511,3 +546,18 @@ def json_schema(t: type[Message]) -> dict:
 
 def schema_versions() -> dict[str, int]:
     return {t.__name__: int(schema_name(t).rsplit("/", 1)[1]) for t in MESSAGE_TYPES}
+
+
+_VERSIONS.update(schema_versions())
+
+T = TypeVar("T")
+
+
+def unset_if_none(value: T | None) -> T | UnsetType:
+    """A value for an optional message field: None (the sender has none) becomes UNSET, left out of the JSON."""
+    return UNSET if value is None else value
+
+
+def none_if_unset(value: T | UnsetType) -> T | None:
+    """An optional message field as read: None when the message left it out."""
+    return None if isinstance(value, UnsetType) else value

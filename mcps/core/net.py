@@ -249,9 +249,10 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
 _refused_replies = RateLimitedLog(log)  # invalid replies to gets, whoever sends them: bounded lines
 
 
-def replies(session: zenoh.Session, key: str, msg_type: type[M], timeout_s: float) -> Iterator[M]:
+def replies(session: zenoh.Session, key: str, msg_type: type[M], timeout_s: float,
+            refused: list[str] | None = None) -> Iterator[M]:
     """The valid replies of `msg_type` to a get on `key`, as they come (an invalid one is logged, rate-limited,
-    and skipped).
+    and skipped; its reason appended to `refused` when given).
 
     No consolidation: Zenoh's default keeps one reply per key, and a history comes as several chunks on
     the same key."""
@@ -261,6 +262,8 @@ def replies(session: zenoh.Session, key: str, msg_type: type[M], timeout_s: floa
                 yield cast(M, decode(r.ok.payload.to_bytes(), msg_type, key))  # decode checked its type
             except MessageError as e:
                 _refused_replies(f"reply to {key}", logging.WARNING, "%s", e)
+                if refused is not None:
+                    refused.append(e.reason)
 
 
 class StopEvent(threading.Event):
@@ -671,8 +674,12 @@ class Node:
     def _replies(self, key: str, msg_type: type[M], timeout_s: float) -> Iterator[M]:
         return replies(self.session, key, msg_type, timeout_s)
 
-    def query_info(self, room: str, kind: str, dev: str, timeout_s: float = 2.0) -> DeviceInfo | None:
-        return self.query(keys.info(room, kind, dev), DeviceInfo, timeout_s)
+    def query_info(self, room: str, kind: str, dev: str, timeout_s: float = 2.0,
+                   refused: list[str] | None = None) -> DeviceInfo | None:
+        """The device's DeviceInfo, or None; why each invalid reply was refused is appended to `refused`."""
+        for m in replies(self.session, keys.info(room, kind, dev), DeviceInfo, timeout_s, refused):
+            return m
+        return None
 
     # -- life cycle -----------------------------------------------------------------------------
     def run_until_stopped(self, tick: Callable[[], float | None] | None = None) -> None:

@@ -32,6 +32,7 @@ from mcps.core.messages import (
     PumpAnswer,
     PumpStatus,
     RecorderEvent,
+    none_if_unset,
 )
 from recorder.view import layout
 from recorder.view.layout import Device, device_label, entity_path
@@ -203,7 +204,7 @@ def _series(b: Batch, ch: Channel[Any], ctx: Context) -> np.ndarray:
     b._cover(case, ch.wall_ns)
     dev = ctx.label(ch.device)
     for s in SERIES[type(msgs[0])]:
-        vals = np.fromiter((math.nan if (v := getattr(m, s.field)) is None else v for m in msgs), np.float64, n)
+        vals = np.fromiter((math.nan if (v := none_if_unset(getattr(m, s.field))) is None else v for m in msgs), np.float64, n)
         if np.isnan(vals).all():
             continue  # e.g. a PID controller has no model Ce
         ent = entity_path(s.signal, ch.device, ctx.several_rooms)

@@ -48,10 +48,10 @@ def main() -> None:
     source = "someone-else" if "other-source" in faults else args.id
 
     def on_info(query: zenoh.Query) -> None:
-        info = {"schema": "mcps.DeviceInfo/1", "source": args.id, "seq": 0, "stamp_us": time.time_ns() // 1000,
+        info = {"schema": "mcps.DeviceInfo/2", "source": args.id, "seq": 0, "stamp_us": time.time_ns() // 1000,
                 "kind": "pump" if "kind-pump" in faults else "monitor", "room": args.room,
                 "software_version": "broken 0.0", "clock": "wall", "dt_s": 1.0,
-                "schema_versions": {} if "empty-schemas" in faults else {"BisMeasurement": 1, "DeviceInfo": 1},
+                "schema_versions": {} if "empty-schemas" in faults else {"BisMeasurement": 2, "DeviceInfo": 2},
                 "drug": "propofol", "concentration_mg_per_ml": 10.0, "max_rate_ml_per_h": 1200.0,
                 "detail": {"patient": "patient1"}}
         query.reply(f"{base}/info", json.dumps(info))
@@ -66,7 +66,7 @@ def main() -> None:
     try:
         while not stopping:
             stamp = time.time_ns() // 10**6 if "stamp-ms" in faults else time.time_ns() // 1000
-            msg = {"schema": "mcps.BisMeasurement/1", "source": source, "seq": 2 * k if "seq-jump" in faults else k,
+            msg = {"schema": "mcps.BisMeasurement/2", "source": source, "seq": 2 * k if "seq-jump" in faults else k,
                    "stamp_us": stamp, "t_s": float(k), "step": 10**6 - k if "step-back" in faults else k, "bis": 90.0,
                    "signal_quality_pct": 95.0, "valid": True}
             pub.put(json.dumps(msg))

@@ -23,8 +23,8 @@ import time
 import zenoh
 
 log = logging.getLogger("vendor-ctl")
-SPEAKS = {"BisMeasurement": 1, "PumpCommand": 1, "PumpAnswer": 1, "PumpStatus": 1, "DeviceInfo": 1,
-          "ControllerState": 2}
+SPEAKS = {"BisMeasurement": 2, "PumpCommand": 2, "PumpAnswer": 2, "PumpStatus": 2, "DeviceInfo": 2,
+          "ControllerState": 3}
 
 
 def session(connect: list[str], listen: list[str]) -> zenoh.Session:
@@ -87,7 +87,7 @@ class Controller:
                     d = json.loads(r.ok.payload.to_bytes())
                 except ValueError:
                     continue
-                if isinstance(d, dict) and d.get("schema") == "mcps.DeviceInfo/1" and d.get("source") == dev:
+                if isinstance(d, dict) and d.get("schema") == "mcps.DeviceInfo/2" and d.get("source") == dev:
                     return d
         return None
 
@@ -131,7 +131,7 @@ class Controller:
         return True
 
     def on_info(self, query: zenoh.Query) -> None:
-        info = {"schema": "mcps.DeviceInfo/1", "source": self.id, "seq": 0, "stamp_us": time.time_ns() // 1000,
+        info = {"schema": "mcps.DeviceInfo/2", "source": self.id, "seq": 0, "stamp_us": time.time_ns() // 1000,
                 "kind": "controller", "room": self.room, "software_version": "vendor-ctl 0.1", "clock": "wall",
                 "dt_s": self.dt_s, "schema_versions": SPEAKS,
                 "detail": {"algorithm": "vendor-proportional"}}
@@ -141,7 +141,7 @@ class Controller:
         """Under the lock."""
         if self.pub is None:
             return
-        cmd = {"schema": "mcps.PumpCommand/1", "source": self.id, "seq": self.seq, "stamp_us": time.time_ns() // 1000,
+        cmd = {"schema": "mcps.PumpCommand/2", "source": self.id, "seq": self.seq, "stamp_us": time.time_ns() // 1000,
                "controller_id": self.id, "t_s": t_s, "step": -1, "action": action, "rate_ml_per_h": rate_ml_per_h,
                "ttl_s": 5.0}
         self.seq += 1
@@ -158,7 +158,7 @@ class Controller:
                 b = json.loads(sample.payload.to_bytes())
             except ValueError:
                 return
-            if not (isinstance(b, dict) and b.get("schema") == "mcps.BisMeasurement/1"
+            if not (isinstance(b, dict) and b.get("schema") == "mcps.BisMeasurement/2"
                     and b.get("source") == monitor["source"] and b.get("valid") is True
                     and isinstance(b.get("bis"), (int, float)) and isinstance(b.get("t_s"), (int, float))):
                 return
@@ -167,7 +167,7 @@ class Controller:
             self.last_t_s = float(b["t_s"])
             rate = min(float(pump["max_rate_ml_per_h"]), max(0.0, self.gain * (float(b["bis"]) - self.target)))
             self.command("rate", rate, float(b["t_s"]))
-            state = {"schema": "mcps.ControllerState/2", "source": self.id, "seq": self.state_seq,
+            state = {"schema": "mcps.ControllerState/3", "source": self.id, "seq": self.state_seq,
                      "stamp_us": time.time_ns() // 1000, "t_s": float(b["t_s"]), "step": b.get("step", -1),
                      "algorithm": "vendor-proportional", "mode": "closed-loop", "target_bis": self.target,
                      "requested_rate_mg_per_s": rate * float(pump["concentration_mg_per_ml"]) / 3600.0,

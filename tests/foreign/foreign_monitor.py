@@ -20,7 +20,7 @@ import time
 
 import zenoh
 
-SCHEMA_VERSIONS = {"BisMeasurement": 1, "DeviceInfo": 1, "PatientState": 1}
+SCHEMA_VERSIONS = {"BisMeasurement": 2, "DeviceInfo": 2, "PatientState": 2}
 
 
 def session(connect: list[str], listen: list[str]) -> zenoh.Session:
@@ -65,7 +65,7 @@ class Monitor:
         with self.lock:
             if self.patient:
                 detail["patient"] = self.patient
-        info = {"schema": "mcps.DeviceInfo/1", "source": self.id, "seq": 0, "stamp_us": time.time_ns() // 1000,
+        info = {"schema": "mcps.DeviceInfo/2", "source": self.id, "seq": 0, "stamp_us": time.time_ns() // 1000,
                 "kind": "monitor", "room": self.room, "software_version": "vendor-bis 0.1", "clock": self.clock,
                 "dt_s": self.dt_s, "schema_versions": SCHEMA_VERSIONS, "detail": detail}
         query.reply(f"mcps/{self.room}/monitor/{self.id}/info", json.dumps(info))
@@ -74,7 +74,7 @@ class Monitor:
         parts = str(sample.key_expr).split("/")
         try:
             st = json.loads(sample.payload.to_bytes())
-            ok = (isinstance(st, dict) and st.get("schema") == "mcps.PatientState/1" and len(parts) == 5
+            ok = (isinstance(st, dict) and st.get("schema") == "mcps.PatientState/2" and len(parts) == 5
                   and st.get("source") == parts[3] and isinstance(st.get("bis_true"), (int, float))
                   and isinstance(st.get("t_s"), (int, float)) and isinstance(st.get("step"), int))
         except ValueError:
@@ -94,7 +94,7 @@ class Monitor:
                 fields = {"t_s": float(st["t_s"]), "step": st["step"], "bis": bis,
                           "signal_quality_pct": 95.0, "valid": True}
                 self.last = (st["step"], fields)
-            msg = {"schema": "mcps.BisMeasurement/1", "source": self.id, "seq": self.seq, "stamp_us": time.time_ns() // 1000,
+            msg = {"schema": "mcps.BisMeasurement/2", "source": self.id, "seq": self.seq, "stamp_us": time.time_ns() // 1000,
                    **fields}
             self.seq += 1
             self.pub.put(json.dumps(msg))

@@ -78,6 +78,16 @@ def case_ns(t_s: float) -> int:
     the Foxglove live view's `recorder.view.foxglove.case_ns`."""
     return round(t_s * 1_000_000_000)
 
+
+def own_case_ns(msg: object) -> int | None:
+    """A message's own case time in ns (a lockstep recording's log and publish time), None when it carries none:
+    no `t_s` (DeviceInfo, OperatorCommand, FaultInjection, RecorderEvent), a list of them (ControllerHistory),
+    or an alarm acknowledgement (its `t_s` is 0: not a time of the case)."""
+    t_s = getattr(msg, "t_s", None)
+    if type(t_s) is not float or (t_s == 0.0 and getattr(msg, "acknowledged", False) is True):
+        return None
+    return case_ns(t_s)
+
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode 5, length, channel, sequence, log, publish
 
 MAX_CHANNELS = 4096  # channels per file for keys no valid device token announced (then: the catch-all)
@@ -440,10 +450,9 @@ class Recorder:
         """(log_time, publish_time) of a decoded message in the file's time base (see the module doc)."""
         if not self.case_time:
             return recv_ns, stamp_us * 1000
-        t_s = getattr(msg, "t_s", None)
-        if type(t_s) is not float:  # none of its own (a ControllerHistory's t_s is a list: no one time)
+        t_ns = own_case_ns(msg)
+        if t_ns is None:  # none of its own: the latest case time recorded
             return self.case_ns, self.case_ns
-        t_ns = case_ns(t_s)
         if t_ns > self.case_ns:
             self.case_ns = t_ns
         return t_ns, t_ns

@@ -9,6 +9,7 @@ import threading
 import time
 
 import jsonschema
+import msgspec
 import numpy as np
 import pytest
 from conftest import Inbox, wait_for
@@ -333,6 +334,24 @@ def test_a_lockstep_series_splits_every_n_case_seconds(tmp_path):
     assert [(p.messages[0].log_time // 10**9, p.messages[-1].log_time // 10**9) for p in parts] == \
         [(0, 60), (61, 120), (121, 180), (181, 240), (241, 299)]
     assert all(p.time_base == "case" and p.complete for p in parts)
+
+
+def test_the_own_case_time_of_each_kind_of_message():
+    """A lockstep file's time of a message: its t_s in ns; none for what carries no case time of its own."""
+    from mcps.core.messages import Alarm, ControllerHistory, DeviceInfo, schema_versions
+    from recorder.writer import own_case_ns
+    bis = BisMeasurement(source="monitor1", seq=0, stamp_us=1, t_s=61.5, step=61, bis=50.0, signal_quality_pct=95.0,
+                         valid=True)
+    raised = Alarm(source="pump1", seq=0, stamp_us=1, t_s=42.0, alarm_id="pump1.occlusion", priority="high",
+                   condition="occlusion", text="occluded")
+    info = DeviceInfo(source="pump1", seq=0, stamp_us=5, kind="pump", room="or1", software_version="1.0", clock="sim",
+                      dt_s=1.0, schema_versions=schema_versions())
+    history = ControllerHistory(source="controller1", seq=0, stamp_us=1, first_index=0, t_s=[1.0, 2.0], step=[1, 2],
+                                input_bis=[50.0, 50.0], input_delivered_mg_per_s=[0.0, 0.0])
+    assert own_case_ns(bis) == 61_500_000_000 and own_case_ns(raised) == 42 * 10**9
+    assert own_case_ns(msgspec.structs.replace(raised, t_s=0.0)) == 0  # raised at the case's start
+    assert own_case_ns(msgspec.structs.replace(raised, t_s=0.0, acknowledged=True)) is None  # an acknowledgement
+    assert own_case_ns(info) is None and own_case_ns(history) is None
 
 
 def test_typed_reading_skips_what_does_not_validate_and_info_and_replay_leave_it_out(tmp_path):

@@ -155,7 +155,7 @@ def test_info_rules_name_what_a_controller_would_refuse():
     for change, check, reason in (
             ({"kind": "pump"}, "info identity", "kind 'pump' on the key of monitor m1"),
             ({"schema_versions": {}}, "info schema versions", "schema_versions is empty"),
-            ({"schema_versions": {"BisMeasurement": 2}}, "info schema versions", "BisMeasurement v2"),
+            ({"schema_versions": {"BisMeasurement": 3}}, "info schema versions", "BisMeasurement v3"),
             ({"schema_versions": {"DeviceInfo": 2}}, "controller compatibility", "do not list BisMeasurement"),
             ({"dt_s": 0.5}, "controller compatibility", "sample time 0.5 s"),
             ({"clock": "sim"}, "controller compatibility", "clock sim"),

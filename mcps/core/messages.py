@@ -523,7 +523,8 @@ def _schema_node(node: Any, defs: dict[str, Any], seen: tuple[str, ...] = ()) ->
 def json_schema(t: type[Message]) -> dict:
     """The JSON Schema of one message type, as written to schemas/<Name>.json and into MCAP: draft 2020-12,
     the message's object at the root with its properties inline (no $ref, no $defs), enums as typed
-    strings, nullable fields as a type list, the `schema` tag a required constant, ranges and patterns
+    strings (a nullable field would be a type list, which Foxglove's parser refuses: the messages have
+    none, an absent value is an omitted property), the `schema` tag a required constant, ranges and patterns
     kept, unknown properties refused at every level (maps excepted: their keys are free)."""
     s = msgspec.json.schema(t)
     body = _schema_node({"$ref": s["$ref"]}, s.get("$defs", {}))

@@ -63,6 +63,7 @@ from mcps.core.messages import (
 )
 from mcps.core.net import Node, ZenohOptions, install_stop_handlers
 from mcps.core.ratelimit import RateLimitedLog
+from recorder.casetime import own_case_ns
 from recorder.reading import CLOCK_CONFLICT
 
 log = logging.getLogger("mcps.recorder")
@@ -72,21 +73,6 @@ EventKind = Literal["device-joined", "device-left", "gap", "invalid-message", "r
 _EVENT_KINDS = frozenset(get_args(get_type_hints(RecorderEvent)["kind"]))  # what this version's RecorderEvent takes
 TIME_BASES: dict[str, str] = {"sim": "case", "wall": "wall"}  # session clock -> the file's time base
 
-
-def case_ns(t_s: float) -> int:
-    """A case time in seconds as an MCAP time of a lockstep recording (ns on a timeline from 0); the same as
-    the Foxglove live view's `recorder.view.foxglove.case_ns`."""
-    return round(t_s * 1_000_000_000)
-
-
-def own_case_ns(msg: object) -> int | None:
-    """A message's own case time in ns (a lockstep recording's log and publish time), None when it carries none:
-    no `t_s` (DeviceInfo, OperatorCommand, FaultInjection, RecorderEvent), a list of them (ControllerHistory),
-    or an alarm acknowledgement (its `t_s` is 0: not a time of the case)."""
-    t_s = getattr(msg, "t_s", None)
-    if type(t_s) is not float or (t_s == 0.0 and getattr(msg, "acknowledged", False) is True):
-        return None
-    return case_ns(t_s)
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # MCAP Message record: opcode 5, length, channel, sequence, log, publish
 

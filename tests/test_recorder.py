@@ -339,7 +339,7 @@ def test_a_lockstep_series_splits_every_n_case_seconds(tmp_path):
 def test_the_own_case_time_of_each_kind_of_message():
     """A lockstep file's time of a message: its t_s in ns; none for what carries no case time of its own."""
     from mcps.core.messages import Alarm, ControllerHistory, DeviceInfo, schema_versions
-    from recorder.writer import own_case_ns
+    from recorder.casetime import own_case_ns
     bis = BisMeasurement(source="monitor1", seq=0, stamp_us=1, t_s=61.5, step=61, bis=50.0, signal_quality_pct=95.0,
                          valid=True)
     raised = Alarm(source="pump1", seq=0, stamp_us=1, t_s=42.0, alarm_id="pump1.occlusion", priority="high",

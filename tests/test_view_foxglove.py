@@ -29,8 +29,9 @@ from mcps.core.messages import (
     schema_name,
     schema_versions,
 )
+from recorder.casetime import case_ns
 from recorder.view import ViewError
-from recorder.view.foxglove import SUBPROTOCOL, Feed, FeedLimits, Inbox, case_ns
+from recorder.view.foxglove import SUBPROTOCOL, Feed, FeedLimits, Inbox
 
 ROOM = "fx"
 NS = 1_000_000_000

@@ -152,7 +152,9 @@ class PumpNode:
                               t_s=now, step=cmd.step, accepted=False,
                               applied_rate_ml_per_h=float(self.core.rate_ml_per_h[0]), reason=why)
             return
-        age = (now_us() - cmd.stamp_us) / 1e6  # negative: stamped in the future (refused beyond 1 s)
+        # its age in case seconds (the pump's --speed times the wall age), the clock of ttl_s, watchdog, lease
+        # and hold alike; negative: stamped in the future (refused beyond 1 case second)
+        age = (now_us() - cmd.stamp_us) / 1e6 * self.cfg.speed
         dec = self.gate.check_command(cmd, age_s=0.0 if self.cfg.clock == "sim" else age, now_s=now,
                                       step_ok=self.cfg.clock != "sim" or cmd.step == self.k,
                                       pending_bolus_ml=float(self.core.bolus_remaining_ml[0]),
@@ -180,7 +182,7 @@ class PumpNode:
                              cmd.controller_id[:64], dec.reason)
         applied = float(self.core.rate_ml_per_h[0])
         answer: dict[str, Any] = dict(command_source=cmd.controller_id, command_seq=cmd.seq, t_s=now,
-                      step=cmd.step if self.cfg.clock == "sim" else -1, accepted=dec.accepted,
+                      step=cmd.step, accepted=dec.accepted,
                       applied_rate_ml_per_h=applied, reason=dec.reason)
         # lockstep: its sender's command for this step (accepted, or refused only for what it asks, e.g. at
         # the dose limit) advances the pump one step; a forged, lease-less or stale one does not. The status
@@ -258,7 +260,7 @@ class PumpNode:
         else:
             state = "infusing" if rate > 0 else "idle"
         self.last_status = dict(
-            t_s=now, step=self.k if self.cfg.clock == "sim" else -1, state=state,
+            t_s=now, step=self.k, state=state,  # the delivery period it reports (both clocks)
             rate_ml_per_h=float(self.core.rate_ml_per_h[0]), delivered_mg_per_s=rate,
             infused_ml=float(self.core.infused_ml[0]), infused_mg=float(self.core.infused_mg[0]),
             remaining_ml=float(max(self.core.remaining_ml[0], 0.0)),

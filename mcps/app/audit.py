@@ -134,6 +134,7 @@ class _Run:
         self.status: dict[tuple[str, int], PumpStatus] = {}
         for s in self.statuses:
             self.status.setdefault((s.source, s.step), s)
+        self.lockstep = False  # the controller's configuration says: statuses are then numbered by its steps
         self.n = 0
         self.first_t: float | None = None
         self.last_t: float | None = None
@@ -164,6 +165,7 @@ class _Run:
                     raise _Divergence("the recorded controller configuration cannot be rebuilt: "
                                       f"{_why(e)}") from None
                 algorithm, warm = detail["algorithm"], w
+                self.lockstep = m.clock == "sim"
                 pump_id, mon_id = detail.get("pump", ""), detail.get("monitor", "")
                 continue
             if ctrl is None:
@@ -201,7 +203,7 @@ class _Run:
                               f"{'valid' if d.input_bis_valid else 'invalid'}) is not the recorded sample "
                               f"{d.input_bis_seq} ({'missing' if b is None else repr(b.bis)}"
                               f"{'' if b is None else ', valid' if b.valid else ', invalid'})")
-        if d.step > 0:
+        if d.step > 0 and self.lockstep:  # (on the wall clock the pump numbers its own delivery periods)
             st = self.status.get((pump_id, d.step - 1))
             if st is not None and st.delivered_mg_per_s != d.input_delivered_mg_per_s:
                 raise _Divergence(f"{where}: delivered infusion used {d.input_delivered_mg_per_s!r} mg/s differs "

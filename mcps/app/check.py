@@ -141,18 +141,17 @@ def check_stamp(stamp_us: int, received_us: int, tolerance_s: float) -> str:
 
 def step_rule(kind: str, clock: str, step: int) -> str:
     """'' when a data message's `step` is what PROTOCOL.md (section 4, "Time") says a `kind` puts there on
-    `clock`, else why not. Today: the sim clock numbers every message with the case's step (from 0); on the
-    wall clock the pump says -1, the patient counts its ticks from 0 and the monitor copies its patient's step,
-    and a controller copies its BIS sample's step (-1 when it steps without one). Issue 12's one time base
-    may change the wall-clock rule: this is the one place to follow it."""
-    if clock == "sim" and step < 0:
+    `clock`, else why not: in both clocks the patient numbers its periods from 0, the monitor copies its
+    patient's step, the pump numbers its delivery periods from 0 (its answers carry the command's step,
+    judged by the caller), and a controller copies its BIS sample's step (-1 when it steps without one)."""
+    if step >= 0 or kind == "controller" and clock == "wall":
+        return ""
+    if clock == "sim":
         return "a sim-clock message carries the case's step (from 0)"
-    if clock == "wall" and kind == "pump" and step != -1:
-        return "a wall-clock pump's statuses and answers carry step -1"
-    if clock == "wall" and kind in ("patient", "monitor") and step < 0:
-        return (f"a wall-clock {kind}'s messages carry the case's step (the patient's tick count, from 0"
-                f"{'; the monitor copies it' if kind == 'monitor' else ''})")
-    return ""
+    if kind == "pump":
+        return "a pump's statuses carry the step of the delivery period they report (from 0)"
+    return (f"a wall-clock {kind}'s messages carry the case's step (the patient's period count, from 0"
+            f"{'; the monitor copies it' if kind == 'monitor' else ''})")
 
 
 def check_info(info: DeviceInfo, room: str, kind: str, dev: str, needs: LoopNeeds) -> list[Row]:
@@ -247,16 +246,17 @@ def check_messages(samples: list[Sample], dev: str, clock: str, tolerance_s: flo
     t.add("stamp", not stamps, _first(stamps) if stamps else "us since the Unix epoch, near the kit's clock")
     times: list[str] = []
     last_t: dict[str, tuple[float, int]] = {}
-    kinds = {keys.parse(s.key)[1] for s, _ in decoded}
     for s, m in decoded:
         t_raw = getattr(m, "t_s", None)
         if keys.parse(s.key)[3] not in DATA_SIGNALS or t_raw is None:
             continue
         t_s, step = float(t_raw), int(getattr(m, "step", -1))
-        # a lockstep pump's answer carries the command's step (-1: a command it could not decode)
-        answer = isinstance(m, PumpAnswer) and clock == "sim"
+        # a pump's answer carries the command's step (-1: a command it could not decode, or, on the wall
+        # clock, a controller's decision about no BIS sample)
+        answer = isinstance(m, PumpAnswer)
         undecodable = isinstance(m, PumpAnswer) and m.reason.startswith("undecodable command")
-        why = "" if answer and (step >= 0 or undecodable) else step_rule(keys.parse(s.key)[1], clock, step)
+        ok = answer and (step >= 0 or undecodable or clock == "wall")
+        why = "" if ok else step_rule(keys.parse(s.key)[1], clock, step)
         if why:
             times.append(f"step {step} on {s.key}: {why}")
         prev_t = last_t.get(s.key)
@@ -266,8 +266,8 @@ def check_messages(samples: list[Sample], dev: str, clock: str, tolerance_s: flo
             if step >= 0 and step < prev_t[1] and not answer:
                 times.append(f"step went back from {prev_t[1]} to {step} on {s.key}")
         last_t[s.key] = (t_s, max(step, prev_t[1]) if prev_t is not None else step)
-    t.add("t_s and step", not times, _first(times) if times else "t_s and step never back, " + (
-        "step -1" if clock == "wall" and kinds == {"pump"} else "steps as section 4 of PROTOCOL.md says"))
+    t.add("t_s and step", not times, _first(times) if times else
+          "t_s and step never back, steps as section 4 of PROTOCOL.md says")
     return t.rows
 
 

@@ -65,6 +65,7 @@ from mcps.core.messages import (
 )
 from mcps.core.net import StopEvent, ZenohOptions, install_stop_handlers, open_session
 from mcps.core.ratelimit import RateLimitedLog
+from recorder.casetime import own_case_ns
 from recorder.view.stream import ViewError
 
 log = logging.getLogger("mcps.view.foxglove")
@@ -78,11 +79,6 @@ _TYPES: dict[str, type[Message]] = {t.__name__: t for t in MESSAGE_TYPES}
 What = Literal["sample", "alive", "info"]
 Item = tuple[What, str, bytes | bool, int]  # what, key, payload (or, for "alive": present), receive ns (wall)
 RoomClock = Literal["wall", "sim"]
-
-
-def case_ns(t_s: float) -> int:
-    """A case time in seconds as a log time in integer nanoseconds."""
-    return round(t_s * 1_000_000_000)
 
 
 @dataclass(frozen=True)
@@ -230,13 +226,14 @@ class Feed:
                 return
             self.types[key] = type_name
         r = self._room(room)
-        t_s = getattr(msg, "t_s", None)
-        if isinstance(t_s, float):  # (a ControllerHistory's t_s is a list of them: it carries no one time)
-            r.latest_ns = case_ns(t_s)
+        own = own_case_ns(msg)  # (recorder.casetime: the recorder's rule too)
+        if own is not None:
+            r.latest_ns = max(r.latest_ns, own)
+        at_ns = r.latest_ns if own is None else own
         if isinstance(msg, DeviceInfo):  # published on a config key: it tells the clock too
             self._told(key, msg, out)
         if r.clock is not None:
-            self._emit(Out(key, type_name, payload, r.latest_ns if r.clock == "sim" else recv), out)
+            self._emit(Out(key, type_name, payload, at_ns if r.clock == "sim" else recv), out)
             return
         if self.held >= self.limits.max_held or self.held_bytes + len(payload) > self.limits.max_held_bytes:
             self.dropped["held"] += 1
@@ -245,7 +242,7 @@ class Feed:
             return
         if not r.held:
             r.held_since_ns = recv
-        r.held.append((key, type_name, payload, recv, r.latest_ns))
+        r.held.append((key, type_name, payload, recv, at_ns))
         self.held += 1
         self.held_bytes += len(payload)
         self._ask(room, kind, dev, asks)

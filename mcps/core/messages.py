@@ -18,7 +18,7 @@ from msgspec import UNSET, Meta, UnsetType
 
 from mcps.core.errors import McpsError
 
-SCHEMA_VERSION = 2  # v2: stamp_us (was stamp_ns), every integer within +-(2^53 - 1); ControllerState is at 3
+SCHEMA_VERSION = 2  # v2: stamp_us (v1 stamped ns), every integer within +-(2^53 - 1); ControllerState is at 3
 
 DEFAULT_TTL_S = 5.0  # a command's time-to-live unless its sender says otherwise
 

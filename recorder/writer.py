@@ -40,7 +40,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Literal, cast, get_args, get_type_hints
+from typing import Literal, cast
 
 import zenoh
 from mcap.records import MessageIndex
@@ -69,8 +69,7 @@ from recorder.reading import CLOCK_CONFLICT
 log = logging.getLogger("mcps.recorder")
 
 TYPES = {t.__name__: t for t in MESSAGE_TYPES}
-EventKind = Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started"]  # RecorderEvent.kind
-_EVENT_KINDS = frozenset(get_args(get_type_hints(RecorderEvent)["kind"]))  # what this version's RecorderEvent takes
+EventKind = Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started", "clock-conflict"]  # RecorderEvent.kind
 TIME_BASES: dict[str, str] = {"sim": "case", "wall": "wall"}  # session clock -> the file's time base
 
 
@@ -458,8 +457,7 @@ class Recorder:
         log.warning("%s: %s", key[:200], detail)
         self.mcap.add_metadata(f"{CLOCK_CONFLICT}/{key}", {"key": key, "device_clock": info.clock,
                                                             "recorder_clock": self.cfg.clock, "detail": detail})
-        if CLOCK_CONFLICT in _EVENT_KINDS:  # an event kind only once RecorderEvent's schema has it
-            self.event(cast(EventKind, CLOCK_CONFLICT), key, detail)
+        self.event("clock-conflict", key, detail)
 
     def _account(self) -> None:
         """What was not recorded on a channel of its own, as `recorder` metadata of the file (once per file)."""

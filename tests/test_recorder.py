@@ -251,6 +251,8 @@ def test_replay_into_another_room_keeps_payloads_order_and_timing(procs, hub, tm
     for kind, dev in (("patient", "patient1"), ("monitor", "monitor1"), ("pump", "pump1")):
         assert conflicts[keys.alive("or1", kind, dev)] == "wall", conflicts
     assert int(told.meta("recorder")["clock_conflicts"]) == len(conflicts)
+    events = {e["key"] for e in (json.loads(m.data) for m in told.of_type("RecorderEvent")) if e["kind"] == "clock-conflict"}
+    assert events == set(conflicts)  # each also a RecorderEvent on the timeline
     assert "on the wall clock" in procs.log("simrec")
     p = subprocess.run([sys.executable, "-m", "mcps", "info", str(sim)], capture_output=True, text=True,
                        env={**os.environ, "COLUMNS": "300"})

@@ -269,7 +269,7 @@ class ControllerHistory(Message, frozen=True, tag=_tag("ControllerHistory")):
 class RecorderEvent(Message, frozen=True, tag=_tag("RecorderEvent")):
     """What the recorder saw that is not a sample: presence changes, gaps, invalid messages."""
 
-    kind: Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started"]
+    kind: Literal["device-joined", "device-left", "gap", "invalid-message", "recorder-started", "clock-conflict"]
     key: Annotated[str, Meta(max_length=512)]
     detail: Text = ""
     missing_from_seq: Annotated[int, Meta(ge=-1, le=MAX_INT, description="first missing seq of a gap (-1: none)")] = -1

@@ -236,9 +236,14 @@ def test_out_of_limit_stale_and_unleased_commands_are_refused(stack):
     n = len(stack.answers)
     s = stack.session
     token = s.liveliness().declare_token(keys.alive("or1", "controller", "intruder"))  # a controller, leaseless
-    wait_for(lambda: any(r.ok is not None for r in s.liveliness().get(keys.alive("or1", "controller", "intruder"))),
-             what="the intruder's token")
-    _rogue_command(s, controller_id="intruder", rate_ml_per_h=100.0)                # no lease
+
+    def seen_with_its_token(seq: int) -> bool:  # until the pump has the token, it refuses the intruder for that
+        _rogue_command(s, controller_id="intruder", rate_ml_per_h=100.0, seq=seq)  # no lease
+        a = wait_for(lambda: next((a for a in stack.answers[n:] if a["command_source"] == "intruder"
+                                   and a["command_seq"] == seq), None), what=f"the answer to the intruder's {seq}")
+        return "has no liveliness token" not in a["reason"]
+    seqs = iter(range(10**9, 10**9 + 200))
+    wait_for(lambda: seen_with_its_token(next(seqs)), what="the pump seeing the intruder's token")
     _rogue_command(s, rate_ml_per_h=5000.0, seq=2 * 10**9)                           # above the drug library
     _rogue_command(s, stamp_us=now_us() - 60 * 10**6, seq=3 * 10**9)         # stale
     wait_for(lambda: sum(1 for a in stack.answers[n:] if not a["accepted"]) >= 3, what="three refusals", timeout_s=20)

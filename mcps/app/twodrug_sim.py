@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from controller.base import Observation
-from controller.miso_pid import MisoPID
+from controller.miso import make_miso
 from devices.monitor.model import BandLimitedNoise, disturbance_by_name, measured_bis, noise_rng
 from devices.patient.model import DEFAULT_PATIENT_ID, PatientTraits, patient_by_id
 from mcps.core.errors import McpsError
@@ -54,6 +54,7 @@ class TwoDrugCase:
     remifentanil_pump_lost_at_s: float | None = None
     propofol_pump_lost_at_s: float | None = None
     controller_params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    controller: str = "miso-pid"  # a name of `controller.miso.MISO_CONTROLLERS`
 
     def __post_init__(self) -> None:
         if not self.patient_ids:
@@ -115,7 +116,7 @@ def run_twodrug_case(case: TwoDrugCase, patients: TwoDrugBatch | None = None,
                               (batch.n, batch.dt_s))
     n, dt = batch.n, case.dt_s
     steps = int(round(case.duration_s / dt))
-    ctrl = MisoPID(n, dt, target_bis=case.target_bis, **case.controller_params)
+    ctrl = make_miso(case.controller, n, dt, target_bis=case.target_bis, **case.controller_params)
     t = np.arange(steps) * dt
     dist_s = disturbance_by_name(case.disturbance).array(t)
     dist = dist_s.tolist()

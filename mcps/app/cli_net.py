@@ -176,7 +176,10 @@ def controller(
                                    "room's only patient)."),
     monitor_id: str = typer.Option(Binding.monitor, "--monitor", help="Id of its BIS monitor (default: the one "
                                    "monitor announcing its patient)."),
-    pump_id: str = typer.Option(Binding.pump, "--pump", help="Id of its pump (default: the first compatible)."),
+    pump_id: str = typer.Option(Binding.pump, "--pump", help="Id of its pump (default: the first compatible); "
+                                "a two-drug controller's propofol pump (default: the first announcing propofol)."),
+    remifentanil_pump: str = typer.Option("", "--remifentanil-pump", help="A two-drug controller's remifentanil "
+                                          "pump (default: the first announcing remifentanil)."),
     operators: Optional[list[str]] = typer.Option(None, "--operator", help="Operator id whose commands it takes; "
                                                   "repeatable (default: operator1)."),
     target_bis_min: float = typer.Option(ClinicalLimits.target_bis_min, "--target-bis-min",
@@ -199,15 +202,17 @@ def controller(
                                  show_default="none: open mode"),
     verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt, *, net: ZenohOptions,
 ) -> None:
-    """Run the plug-and-play controller: finds its room's devices and closes the loop."""
+    """Run the plug-and-play controller: finds its room's devices and closes the loop (a two-drug law such as
+    miso-pid commands a propofol and a remifentanil pump: controller.miso_node)."""
     from controller.base import available, load_plugin
+    from controller.miso import MISO_CONTROLLERS
     from controller.node import main
     setup_logging(verbose)
     check_clock(clock)
     for p in plugin or []:
         load_plugin(p)
-    if algorithm not in available():
-        fail(f"unknown algorithm {algorithm!r}; available: {', '.join(available())}")
+    if algorithm not in available() and algorithm not in MISO_CONTROLLERS:
+        fail(f"unknown algorithm {algorithm!r}; available: {', '.join([*available(), *sorted(MISO_CONTROLLERS)])}")
     params: dict[str, float] = {}
     if target_bis is not None:
         params["target_bis"] = target_bis
@@ -216,6 +221,15 @@ def controller(
     limits = ClinicalLimits(operators=tuple(operators) if operators else ClinicalLimits.operators,
                             target_bis_min=target_bis_min, target_bis_max=target_bis_max, max_bolus_mg=max_bolus_mg,
                             max_boluses=max_boluses, bolus_window_s=bolus_window_s)
+    if algorithm in MISO_CONTROLLERS:
+        from controller import miso_node
+        if target_ce is not None:
+            fail(f"--target-ce: a two-drug controller ({algorithm}) is BIS-guided")
+        miso_node.main(miso_node.MisoNodeConfig(
+            algorithm=algorithm, params=params, room=room, dev_id=dev_id, clock=clock, dt_s=dt, net=net,
+            await_recorder=await_recorder, binding=Binding(patient=patient_id, monitor=monitor_id, pump=pump_id),
+            remifentanil_pump=remifentanil_pump, limits=limits, signing_key=signing_key, trusted_keys_dir=keys_dir))
+        return
     main(ControllerNodeConfig(algorithm=algorithm, params=params, room=room, dev_id=dev_id, clock=clock, dt_s=dt,
                               net=net, await_recorder=await_recorder,
                               binding=Binding(patient=patient_id, monitor=monitor_id, pump=pump_id), limits=limits,

@@ -4,8 +4,14 @@ PID core, stepped together (no processes, no network). Returns arrays; no CLI he
 Per sample k: true BIS of state k (`mcps.core.twodrug.TwoDrugBatch`, Bouillon 2004 surface) -> monitor
 (+ disturbance(t_k) + noise_k, clamped; `devices.monitor.model`, the noise streams of `mcps.app.sim`) ->
 `controller.miso_pid.MisoPID.step` with the pumps present at t_k -> both rates -> patient.step. The rates
-reach the patient as commanded (no pump core: the propofol pump core of `devices.pump` knows one drug in
-mg/mL); a lost pump delivers nothing.
+reach the patient as commanded; a lost pump delivers nothing.
+
+With `TwoDrugCase.pumps` the case is what the network runs (`mcps up --controller miso-pid`, lockstep), bit for
+bit: the law is built with both pumps' drug-library limits (`controller.miso_node.limits_parameters`), its rates
+are turned into each pump's mL/h as the two-drug controller node turns them (`pump_rates_ml_per_h`), each drug's
+pump core (`devices.pump.model.PumpCore` with its `devices.pump.library.DRUG_LIBRARY` entry) delivers them, and
+the patient takes the delivered mg/s (remifentanil as ug/s, 1000 x mg/s, as the two-drug patient device does).
+The rates in the result are then the delivered ones.
 """
 from __future__ import annotations
 
@@ -18,9 +24,11 @@ from typing import Any
 import numpy as np
 
 from controller.base import Observation
-from controller.miso import make_miso
+from controller.miso import MISO_CONTROLLERS, make_miso
+from controller.miso_node import DRUGS, PumpLimits, limits_parameters, pump_rates_ml_per_h
 from devices.monitor.model import BandLimitedNoise, disturbance_by_name, measured_bis, noise_rng
 from devices.patient.model import DEFAULT_PATIENT_ID, PatientTraits, patient_by_id
+from devices.pump.model import DrugLibraryEntry, PumpCore
 from mcps.core.errors import McpsError
 from mcps.core.metrics import CaseMetrics, case_metrics
 from mcps.core.minto import DEFAULT_REMIFENTANIL_MODEL
@@ -55,6 +63,8 @@ class TwoDrugCase:
     propofol_pump_lost_at_s: float | None = None
     controller_params: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     controller: str = "miso-pid"  # a name of `controller.miso.MISO_CONTROLLERS`
+    pumps: bool = False  # through both drugs' pump cores, as the network delivers (module docstring)
+    syringe_ml: float = 500.0  # each pump's syringe (with `pumps`)
 
     def __post_init__(self) -> None:
         if not self.patient_ids:
@@ -116,7 +126,14 @@ def run_twodrug_case(case: TwoDrugCase, patients: TwoDrugBatch | None = None,
                               (batch.n, batch.dt_s))
     n, dt = batch.n, case.dt_s
     steps = int(round(case.duration_s / dt))
-    ctrl = make_miso(case.controller, n, dt, target_bis=case.target_bis, **case.controller_params)
+    params = dict(case.controller_params)
+    pumps: tuple[PumpCore, PumpCore] | None = None
+    if case.pumps:
+        entries = _library()
+        lims = tuple(PumpLimits(e.concentration_mg_per_ml, e.max_rate_ml_per_h) for e in entries)
+        params = {**limits_parameters(MISO_CONTROLLERS[case.controller], lims[0], lims[1]), **params}
+        pumps = (PumpCore(entries[0], n, case.syringe_ml), PumpCore(entries[1], n, case.syringe_ml))
+    ctrl = make_miso(case.controller, n, dt, target_bis=case.target_bis, **params)
     t = np.arange(steps) * dt
     dist_s = disturbance_by_name(case.disturbance).array(t)
     dist = dist_s.tolist()
@@ -134,8 +151,11 @@ def run_twodrug_case(case: TwoDrugCase, patients: TwoDrugBatch | None = None,
         y = measured_bis(bis_true, dist[k], noise[k])
         pr_ok, pp_ok = bool(tk < r_lost), bool(tk < p_lost)
         cmd = ctrl.step(Observation(tk, y, valid, up), propofol_pump=pp_ok, remifentanil_pump=pr_ok)
-        up = cmd.propofol_mg_per_s if pp_ok else np.zeros(n)
-        ur = cmd.remifentanil_ug_per_s if pr_ok else np.zeros(n)
+        if pumps is None:
+            up = cmd.propofol_mg_per_s if pp_ok else np.zeros(n)
+            ur = cmd.remifentanil_ug_per_s if pr_ok else np.zeros(n)
+        else:
+            up, ur = _deliver(pumps, lims, cmd.propofol_mg_per_s, cmd.remifentanil_ug_per_s, pp_ok, pr_ok, dt)
         out["bis_true"][k], out["bis_measured"][k], out["up"][k], out["ur"][k] = bis_true, y, up, ur
         out["cp"][k], out["ce"][k] = batch.x[:, 0], batch.x[:, 3]
         out["cpr"][k], out["cer"][k] = batch.xr[:, 0], batch.xr[:, 3]
@@ -146,6 +166,28 @@ def run_twodrug_case(case: TwoDrugCase, patients: TwoDrugBatch | None = None,
     bis_observed = measured_bis(out["bis_true"], dist_s[:, None], 0.0)
     return TwoDrugResult(case, t, out["bis_true"], out["bis_measured"], bis_observed, out["up"], out["ur"], out["cp"], out["ce"],
                          out["cpr"], out["cer"], tuple(loops))
+
+
+def _library() -> tuple[DrugLibraryEntry, DrugLibraryEntry]:
+    """The propofol and remifentanil drug-library entries the network's pumps use (`mcps pump --drug NAME`)."""
+    from devices.pump.library import DRUG_LIBRARY
+    return DRUG_LIBRARY[DRUGS[0]], DRUG_LIBRARY[DRUGS[1]]
+
+
+def _deliver(pumps: tuple[PumpCore, PumpCore], lims: tuple[PumpLimits, ...], up_mg_per_s: np.ndarray,
+             ur_ug_per_s: np.ndarray, propofol_ok: bool, remifentanil_ug_ok: bool,
+             dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """One step of both pumps as the network runs it: the node's mL/h per patient (`pump_rates_ml_per_h`), each
+    pump core's delivery (mg/s); a lost pump delivers nothing. Returns propofol mg/s and remifentanil ug/s."""
+    rates = [pump_rates_ml_per_h(float(p), float(r), lims[0], lims[1]) for p, r in zip(up_mg_per_s, ur_ug_per_s)]
+    out = []
+    for j, (pump, ok) in enumerate(zip(pumps, (propofol_ok, remifentanil_ug_ok))):
+        if ok:
+            pump.set_rate(np.array([r[j] for r in rates]))
+            out.append(pump.step(dt_s) / dt_s)
+        else:
+            out.append(np.zeros(pump.n))
+    return out[0], out[1] * 1000.0
 
 
 @dataclass(frozen=True)

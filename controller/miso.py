@@ -14,6 +14,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from controller.base import ControllerError, Observation, State
+from controller.miso_mpc import MisoMPC
 from controller.miso_pid import MisoCommand, MisoPID
 
 
@@ -36,7 +37,7 @@ class MisoController(Protocol):
     def import_state(self, state: Any) -> None: ...
 
 
-MISO_CONTROLLERS: dict[str, type[Any]] = {"miso-pid": MisoPID}
+MISO_CONTROLLERS: dict[str, type[Any]] = {"miso-pid": MisoPID, "miso-mpc": MisoMPC}
 
 
 class UnknownMisoController(ControllerError):

@@ -300,7 +300,8 @@ class TestOpenNetwork:
         bis = encode(BisMeasurement(**{**bis_fields(1.0, 5.0, 1), "stamp_us": now_us()}))
         status = encode(PumpStatus(source="pump1", seq=1, stamp_us=now_us(), t_s=1.0, step=-1, state="infusing",
                                    rate_ml_per_h=1200.0, delivered_mg_per_s=3.3, infused_ml=1.0, infused_mg=10.0,
-                                   remaining_ml=400.0, bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[]))
+                                   remaining_ml=400.0, bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[],
+                                   drug="propofol", concentration_mg_per_ml=10.0))
         for key in ("mcps/**", f"mcps/{ROOM}/**"):
             open_loop.att.call("put", key=key, hex=bis.hex())
             open_loop.att.call("put", key=key, hex=status.hex())

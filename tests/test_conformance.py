@@ -127,7 +127,7 @@ def test_a_pump_numbers_its_statuses_in_both_clocks_and_its_answers_carry_the_co
     def status(seq: int, step: int) -> Sample:
         st = PumpStatus(source="pump1", seq=seq, stamp_us=now, t_s=float(seq), step=step, state="idle",
                         rate_ml_per_h=0.0, delivered_mg_per_s=0.0, infused_ml=0.0, infused_mg=0.0, remaining_ml=50.0,
-                        bolus_remaining_ml=0.0, lease_holder="", alarms=[])
+                        bolus_remaining_ml=0.0, lease_holder="", alarms=[], drug="propofol", concentration_mg_per_ml=10.0)
         return Sample(keys.pump_status(ROOM, "pump1"), encode(st), now)
     answer = PumpAnswer(source="pump1", seq=0, stamp_us=now, command_source="c", command_seq=0, t_s=1.0, step=-1,
                         accepted=True, applied_rate_ml_per_h=1.0)  # a wall-clock decision about no BIS sample

@@ -241,7 +241,8 @@ def session(name: str = "model-based", params: dict | None = None, pause: tuple[
                 rec(keys.pump_status(ROOM, "pump1"), PumpStatus(
                     source="pump1", seq=k, stamp_us=t + 2, t_s=o.t_s, step=k, state="infusing", rate_ml_per_h=0.0,
                     delivered_mg_per_s=1.0 if k < 60 else 0.15, infused_ml=0.0, infused_mg=0.0,
-                    remaining_ml=50.0, bolus_remaining_ml=0.0, lease_holder=CID, alarms=[]), t + 2)]
+                    remaining_ml=50.0, bolus_remaining_ml=0.0, lease_holder=CID, alarms=[],
+                    drug="propofol", concentration_mg_per_ml=10.0), t + 2)]
     return Recording(path=Path("synthetic.mcap"), messages=out, metadata=[], attachments=[],
                      complete=True)
 

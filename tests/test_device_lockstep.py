@@ -29,7 +29,8 @@ def _pump_status(step: int, delivered_mg_per_s: float, seq: int) -> bytes:
     return encode(PumpStatus(source="pump1", seq=seq, stamp_us=now_us(), t_s=float(step), step=step,
                              state="infusing", rate_ml_per_h=delivered_mg_per_s * 360.0,
                              delivered_mg_per_s=delivered_mg_per_s, infused_ml=0.0, infused_mg=0.0, remaining_ml=500.0,
-                             bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[]))
+                             bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[],
+                             drug="propofol", concentration_mg_per_ml=10.0))
 
 
 def test_patient_re_sends_its_step_unchanged_and_steps_only_on_the_pumps_status(procs, hub):
@@ -43,6 +44,7 @@ def test_patient_re_sends_its_step_unchanged_and_steps_only_on_the_pumps_status(
         x = ref.x[0]
         return dict(source="patient1", t_s=float(step), step=step, cp_ug_per_ml=float(max(x[0], 0.0)), ce_ug_per_ml=float(max(x[3], 0.0)),
                     bis_true=float(ref.bis()[0]), stimulation_bis=disturbance_by_name("none").at(float(step)),
+                    cp_remifentanil_ng_per_ml=0.0, ce_remifentanil_ng_per_ml=0.0,  # a propofol-only patient
                     simulation_truth=True, end_of_case=step >= 3)
 
     # waiting for the pump, the patient re-sends step 0 every 0.2 s: the same state each time

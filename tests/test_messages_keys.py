@@ -17,6 +17,7 @@ from mcps.core.messages import (
     ControllerState,
     PatientState,
     PumpCommand,
+    PumpStatus,
     decode,
     encode,
     schema_name,
@@ -47,7 +48,8 @@ def test_every_message_carries_its_schema_name_and_version():
     for t in MESSAGE_TYPES:
         name = schema_name(t)
         assert name == f"mcps.{t.__name__}/{schema_versions()[t.__name__]}"
-        assert schema_versions()[t.__name__] == (3 if t in (ControllerState, PatientState, ControllerHistory) else 2)
+        want = {ControllerState: 4, PatientState: 4, PumpStatus: 3, ControllerHistory: 3}.get(t, 2)
+        assert schema_versions()[t.__name__] == want
         assert json.loads((ROOT / "schemas" / f"{t.__name__}.json").read_text())["$id"] == name
 
 

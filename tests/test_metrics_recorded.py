@@ -168,7 +168,7 @@ def test_readings_far_apart_are_scored_as_they_are_without_a_grid_to_fill(tmp_pa
     s.write(keys.pump_status("or1", "pump1"), "PumpStatus", True, encode(PumpStatus(
         source="pump1", seq=0, stamp_us=1, t_s=0.0, step=0, state="infusing", rate_ml_per_h=36.0,
         delivered_mg_per_s=0.1, infused_ml=0.0, infused_mg=0.0, remaining_ml=50.0, bolus_remaining_ml=0.0,
-        lease_holder="controller1", alarms=[])), 999, 1, 0)
+        lease_holder="controller1", alarms=[], drug="propofol", concentration_mg_per_ml=10.0)), 999, 1, 0)
     s.finish()
     c = recorded_case(load(s.paths[0]))
     assert list(c.t_s) == [float(t) for t in times] and c.valid.all()

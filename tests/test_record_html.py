@@ -147,7 +147,8 @@ def _hand_recording(path: Path, speed: float | None = None, extras: bool = False
         msgs.append(_rec(keys.pump_status(ROOM, "pump1"), PumpStatus(
             source="pump1", seq=i, stamp_us=10**15 + i, t_s=t, step=i, state="infusing", rate_ml_per_h=65.0,
             delivered_mg_per_s=65.0 * 10 / 3600, infused_ml=0.018 * i, infused_mg=0.18 * i, remaining_ml=50.0,
-            bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[]), t))
+            bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[],
+            drug="propofol", concentration_mg_per_ml=10.0), t))
         msgs.append(_rec(keys.controller_state(ROOM, "controller1"), ControllerState(
             source="controller1", seq=i, stamp_us=10**15 + i, t_s=t, step=i, algorithm="model-based",
             mode="fallback" if lost else "closed-loop", requested_rate_mg_per_s=0.18,

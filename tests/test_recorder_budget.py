@@ -31,7 +31,7 @@ def status(seq: int) -> bytes:
     return encode(PumpStatus(source="pump1", seq=seq, stamp_us=now_us(), t_s=float(seq), step=-1,
                              state="infusing", rate_ml_per_h=100.0, delivered_mg_per_s=0.3, infused_ml=1.0,
                              infused_mg=10.0, remaining_ml=400.0, bolus_remaining_ml=0.0, lease_holder="c1",
-                             alarms=[]))
+                             alarms=[], drug="propofol", concentration_mg_per_ml=10.0))
 
 
 def junk(i: int) -> tuple[str, bytes]:

@@ -165,7 +165,7 @@ def _status(pump: str, step: int, mg_per_s: float, seq: int, source: str | None 
     return encode(PumpStatus(source=source or pump, seq=seq, stamp_us=now_us(), t_s=float(step), step=step,
                              state="infusing", rate_ml_per_h=mg_per_s * 360.0, delivered_mg_per_s=mg_per_s,
                              infused_ml=0.0, infused_mg=0.0, remaining_ml=500.0, bolus_remaining_ml=0.0,
-                             lease_holder=CTL, alarms=[]))
+                             lease_holder=CTL, alarms=[], drug="propofol", concentration_mg_per_ml=10.0))
 
 
 def test_the_patient_steps_only_on_its_own_pumps_status(procs, hub):

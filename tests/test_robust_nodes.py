@@ -53,7 +53,8 @@ def bis_payload(seq: int) -> bytes:
 def status_payload(seq: int) -> bytes:
     return encode(PumpStatus(source="pump1", seq=seq, stamp_us=now_us(), t_s=1.0, step=-1, state="infusing",
                              rate_ml_per_h=1200.0, delivered_mg_per_s=3.3, infused_ml=1.0, infused_mg=10.0,
-                             remaining_ml=400.0, bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[]))
+                             remaining_ml=400.0, bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[],
+                             drug="propofol", concentration_mg_per_ml=10.0))
 
 
 class Valid(Inbox):

@@ -23,6 +23,7 @@ from mcps.core.messages import (
     ControllerState,
     MessageError,
     PatientState,
+    PumpStatus,
     decode,
     encode,
     json_schema,
@@ -318,9 +319,9 @@ def test_an_older_version_of_each_type_is_refused_with_the_reason(name):
         decode(json.dumps({**example, "schema": f"mcps.{name}/v{ours}"}).encode(), t)
 
 
-def test_versions_are_2_and_controller_and_patient_state_3():
-    assert schema_versions() == {t.__name__: 3 if t in (ControllerState, PatientState, ControllerHistory) else 2
-                                 for t in MESSAGE_TYPES}
+def test_versions_are_2_but_the_two_drug_states_4_and_pump_status_and_controller_history_3():
+    later = {ControllerState: 4, PatientState: 4, ControllerHistory: 3, PumpStatus: 3}
+    assert schema_versions() == {t.__name__: later.get(t, 2) for t in MESSAGE_TYPES}
     assert SCHEMA_VERSION == 2
 
 

@@ -45,7 +45,7 @@ def pump_status(t: int, rate: float) -> PumpStatus:
     return PumpStatus(source="pump1", seq=t, stamp_us=(T0_NS + t * STEP_NS) // 1000, t_s=float(t), step=t, state="infusing",
                       rate_ml_per_h=rate, delivered_mg_per_s=rate / 360.0, infused_ml=t * rate / 3600.0,
                       infused_mg=t * rate / 360.0, remaining_ml=50.0, bolus_remaining_ml=0.0, lease_holder="controller1",
-                      alarms=[])
+                      alarms=[], drug="propofol", concentration_mg_per_ml=10.0)
 
 
 def case(room: str, rate0: float, n: int = 6) -> list[tuple[str, Message, int]]:

@@ -21,7 +21,7 @@ def status(seq: int, rate: float) -> bytes:
     return encode(PumpStatus(source="pump1", seq=seq, stamp_us=now_us(), t_s=float(seq), step=seq,
                              state="infusing", rate_ml_per_h=rate, delivered_mg_per_s=rate / 360.0, infused_ml=0.0,
                              infused_mg=0.0, remaining_ml=50.0, bolus_remaining_ml=0.0, lease_holder="controller1",
-                             alarms=[]))
+                             alarms=[], drug="propofol", concentration_mg_per_ml=10.0))
 
 
 def lanes(rrd: Path) -> dict[str, list[str]]:

@@ -175,7 +175,8 @@ class PumpNode:
                           infused_mg=float(self.core.infused_mg[0]),
                           remaining_ml=float(max(self.core.remaining_ml[0], 0.0)), bolus_remaining_ml=0.0,
                           lease_holder=self.gate.lease_holder if self.gate.lease_valid(now) else "",
-                          alarms=sorted(self.active_conditions()))
+                          alarms=sorted(self.active_conditions()), drug=self.cfg.drug.drug,
+                          concentration_mg_per_ml=self.cfg.drug.concentration_mg_per_ml)
 
     def _on_fault(self, key: str, f: FaultInjection) -> None:
         if f.fault == "occlusion":
@@ -327,7 +328,8 @@ class PumpNode:
             infused_ml=core.infused_ml.item(0), infused_mg=core.infused_mg.item(0),
             remaining_ml=float(max(core.remaining_ml.item(0), 0.0)),
             bolus_remaining_ml=core.bolus_remaining_ml.item(0),
-            lease_holder=self.gate.lease_holder if self.gate.lease_valid(now) else "", alarms=sorted(conditions))
+            lease_holder=self.gate.lease_holder if self.gate.lease_valid(now) else "", alarms=sorted(conditions),
+            drug=self.cfg.drug.drug, concentration_mg_per_ml=self.cfg.drug.concentration_mg_per_ml)
         self.k += 1
         # lockstep: put at once, the patient waits on it (wall clock: after the tick, not under the node lock)
         self.node.publish(self.status_key, PumpStatus, now=self.cfg.clock == "sim", **self.last_status)

@@ -18,7 +18,8 @@ from msgspec import UNSET, Meta, UnsetType
 
 from mcps.core.errors import McpsError
 
-SCHEMA_VERSION = 2  # v2: stamp_us (v1 stamped ns), every integer within +-(2^53 - 1); ControllerState, PatientState and ControllerHistory are at 3
+SCHEMA_VERSION = 2  # v2: stamp_us (v1 stamped ns), every integer within +-(2^53 - 1); ControllerHistory is at 3,
+# PatientState and ControllerState at 4 (two drugs), PumpStatus at 3 (its drug)
 
 DEFAULT_TTL_S = 5.0  # a command's time-to-live unless its sender says otherwise
 
@@ -30,6 +31,8 @@ RateMlH = Annotated[float, Meta(ge=0.0, le=100000.0, description="infusion rate 
 RateMgS = Annotated[float, Meta(ge=0.0, le=1000.0, description="drug rate in mg/s")]
 Volume = Annotated[float, Meta(ge=0.0, le=100000.0, description="volume in mL")]
 Dose = Annotated[float, Meta(ge=0.0, le=1.0e7, description="drug mass in mg")]
+ConcNg = Annotated[float, Meta(ge=0.0, le=1.0e6, description="concentration in ng/mL (= ug/L)")]
+DrugName = Annotated[str, Meta(max_length=64, description="the drug's name in the pump's drug library")]
 TimeS = Annotated[float, Meta(ge=0.0, le=1.0e9, description="case time in seconds since the case started")]
 Step = Annotated[int, Meta(ge=-1, le=1 << 40, description="simulation step index (sim clock); -1 when not stepped")]
 # A pump's answer to every command after its patient's case has ended: normal at every end of case (the
@@ -101,10 +104,12 @@ class DeviceInfo(Message, frozen=True, tag=_tag("DeviceInfo")):
     detail: dict[str, str] = {}
 
 
-# v3: stimulation_bis (the stimulation profile's BIS at this step)
-class PatientState(Message, frozen=True, tag=_tag("PatientState", 3)):
+# v3: stimulation_bis (the stimulation profile's BIS at this step); v4: remifentanil Cp and Ce
+class PatientState(Message, frozen=True, tag=_tag("PatientState", 4)):
     """Simulation truth from the virtual patient (not a measurement): concentrations, the drug effect's BIS
-    and the surgical stimulation added to it. A monitor measures clamp(bis_true + stimulation_bis + noise)."""
+    and the surgical stimulation added to it. A monitor measures clamp(bis_true + stimulation_bis + noise).
+    A two-drug patient's bis_true is the propofol-remifentanil response surface's; a propofol-only patient's
+    remifentanil concentrations are 0."""
 
     t_s: TimeS
     step: Step
@@ -113,6 +118,10 @@ class PatientState(Message, frozen=True, tag=_tag("PatientState", 3)):
     bis_true: Bis
     stimulation_bis: Annotated[float, Meta(ge=-100.0, le=100.0, description=(
         "BIS points the stimulation (disturbance) profile adds at this step; 0 without one"))] = 0.0
+    cp_remifentanil_ng_per_ml: Annotated[ConcNg, Meta(description=(
+        "remifentanil plasma concentration, ng/mL; 0 for a propofol-only patient"))] = 0.0
+    ce_remifentanil_ng_per_ml: Annotated[ConcNg, Meta(description=(
+        "remifentanil effect-site concentration, ng/mL; 0 for a propofol-only patient"))] = 0.0
     simulation_truth: bool = True
     end_of_case: bool = False
 
@@ -154,8 +163,11 @@ class PumpAnswer(Message, frozen=True, tag=_tag("PumpAnswer")):
     reason: Text = ""
 
 
-class PumpStatus(Message, frozen=True, tag=_tag("PumpStatus")):
-    """What the pump is delivering and has delivered; `delivered_mg_per_s` is the average over the step."""
+# v3: drug and concentration_mg_per_ml (every status carries its drug)
+class PumpStatus(Message, frozen=True, tag=_tag("PumpStatus", 3)):
+    """What the pump is delivering and has delivered; `delivered_mg_per_s` is the average over the step.
+    Every status names the pump's drug and its concentration (its drug-library entry), so a patient or a
+    controller can tell a propofol pump from a remifentanil one from any single status."""
 
     t_s: TimeS
     step: Step
@@ -168,15 +180,20 @@ class PumpStatus(Message, frozen=True, tag=_tag("PumpStatus")):
     bolus_remaining_ml: Volume
     lease_holder: Annotated[str, Meta(max_length=64)]
     alarms: list[Annotated[str, Meta(max_length=64)]]
+    drug: DrugName
+    concentration_mg_per_ml: Annotated[float, Meta(gt=0.0, le=1000.0, description=(
+        "the syringe's drug concentration, mg/mL (remifentanil 50 ug/mL is 0.05)"))]
 
 
-# v2: typed mode, state as a tagged object; v3: stamp_us, bounded integers, absent values omitted (no null)
-class ControllerState(Message, frozen=True, tag=_tag("ControllerState", 3)):
+# v2: typed mode, state as a tagged object; v3: stamp_us, bounded integers, absent values omitted (no null);
+# v4: a two-drug controller's remifentanil request and the remifentanil delivery it saw
+class ControllerState(Message, frozen=True, tag=_tag("ControllerState", 4)):
     """The controller's internal signals at one sample (seed Fig. 8) and the inputs it acted on
     (the BIS sample and the delivered infusion), so `mcps audit` can re-run it exactly. A value the
     controller does not have (no BIS target in TCI, no model, no state to publish) is left out of the
     message, never null (`UNSET` here; `none_if_unset` reads it). Only states that carry internal_state
-    are signed."""
+    are signed. A two-drug (MISO) controller also gives its remifentanil request and the remifentanil delivery
+    it acted on; a propofol-only controller leaves both out."""
 
     t_s: TimeS
     step: Step
@@ -192,6 +209,12 @@ class ControllerState(Message, frozen=True, tag=_tag("ControllerState", 3)):
     input_bis_valid: bool = True
     input_bis_seq: Annotated[int, Meta(ge=-1, le=MAX_INT, description="seq of the BIS sample acted on (-1: none)")] = -1
     input_delivered_mg_per_s: RateMgS = 0.0
+    requested_remifentanil_rate_mg_per_s: Annotated[float, Meta(ge=0.0, le=1000.0, description=(
+        "a two-drug controller's remifentanil request, mg/s (ug/s / 1000); absent for a propofol-only one"))] \
+        | UnsetType = UNSET
+    input_remifentanil_delivered_mg_per_s: Annotated[float, Meta(ge=0.0, le=1000.0, description=(
+        "the remifentanil pump's delivery over the step before, mg/s, as acted on; absent for a propofol-only "
+        "controller"))] | UnsetType = UNSET
     loop_latency_us: Annotated[int, Meta(ge=-1, le=MAX_INT, description="previous cycle: BIS sent by the monitor to the pump's "
                                                            "answer received here, microseconds (-1: unknown)")] = -1
     internal_state: Annotated[dict[str, Any] | UnsetType, Meta(

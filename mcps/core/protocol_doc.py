@@ -39,7 +39,7 @@ HELPERS: tuple[tuple[str, str], ...] = (
 
 # Units by field-name suffix (units are in the names): longest suffix first
 UNITS: tuple[tuple[str, str], ...] = (
-    ("_mg_per_ml", "mg/mL"), ("_ug_per_ml", "ug/mL (= mg/L)"), ("_ml_per_h", "mL/h"), ("_mg_per_s", "mg/s"),
+    ("_mg_per_ml", "mg/mL"), ("_ng_per_ml", "ng/mL (= ug/L)"), ("_ug_per_ml", "ug/mL (= mg/L)"), ("_ml_per_h", "mL/h"), ("_mg_per_s", "mg/s"),
     ("_mg_per_h", "mg/h"), ("_pct", "%"), ("_ns", "ns"), ("_us", "us"), ("_ml", "mL"), ("_mg", "mg"), ("_s", "s"),
 )
 
@@ -81,6 +81,10 @@ FIELD_NOTES: dict[tuple[str, str], str] = {
     ("PumpStatus", "bolus_remaining_ml"): "bolus volume still to give",
     ("PumpStatus", "lease_holder"): "the controller holding a valid lease (empty: none)",
     ("PumpStatus", "alarms"): "the pump's active alarm conditions, sorted",
+    ("PumpStatus", "drug"): "the drug of the pump's library entry, as in its DeviceInfo (`propofol`, "
+                            "`remifentanil`): a two-drug patient tells its pumps apart by it",
+    ("PumpStatus", "concentration_mg_per_ml"): "the syringe's concentration (propofol 10, remifentanil 50 ug/mL "
+                                               "= 0.05); delivered_mg_per_s is rate_ml_per_h x this / 3600",
     ("ControllerState", "algorithm"): "the control algorithm's registered name",
     ("ControllerState", "mode"): "the loop's mode",
     ("ControllerState", "requested_rate_mg_per_s"): "the rate this decision asks of the pump",
@@ -337,7 +341,7 @@ def lockstep_messages(step: int = 12) -> list[tuple[str, Message]]:
         (keys.pump_status("or1", "pump1"), messages.PumpStatus(
             source="pump1", seq=step, stamp_us=us + 450, t_s=t, step=step, state="infusing", rate_ml_per_h=412.5,
             delivered_mg_per_s=1.1458333333333333, infused_ml=61.0, infused_mg=610.0, remaining_ml=439.0,
-            bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[])),
+            bolus_remaining_ml=0.0, lease_holder="controller1", alarms=[], drug="propofol", concentration_mg_per_ml=10.0)),
         (keys.pump_answer("or1", "pump1"), messages.PumpAnswer(
             source="pump1", seq=step, stamp_us=us + 460, command_source="controller1", command_seq=step, t_s=t,
             step=step, accepted=True, applied_rate_ml_per_h=412.5)),

@@ -23,8 +23,8 @@ import time
 import zenoh
 
 log = logging.getLogger("vendor-ctl")
-SPEAKS = {"BisMeasurement": 2, "PumpCommand": 2, "PumpAnswer": 2, "PumpStatus": 2, "DeviceInfo": 2,
-          "ControllerState": 3}
+SPEAKS = {"BisMeasurement": 2, "PumpCommand": 2, "PumpAnswer": 2, "PumpStatus": 3, "DeviceInfo": 2,
+          "ControllerState": 4}
 
 
 def session(connect: list[str], listen: list[str]) -> zenoh.Session:
@@ -167,7 +167,7 @@ class Controller:
             self.last_t_s = float(b["t_s"])
             rate = min(float(pump["max_rate_ml_per_h"]), max(0.0, self.gain * (float(b["bis"]) - self.target)))
             self.command("rate", rate, float(b["t_s"]))
-            state = {"schema": "mcps.ControllerState/3", "source": self.id, "seq": self.state_seq,
+            state = {"schema": "mcps.ControllerState/4", "source": self.id, "seq": self.state_seq,
                      "stamp_us": time.time_ns() // 1000, "t_s": float(b["t_s"]), "step": b.get("step", -1),
                      "algorithm": "vendor-proportional", "mode": "closed-loop", "target_bis": self.target,
                      "requested_rate_mg_per_s": rate * float(pump["concentration_mg_per_ml"]) / 3600.0,

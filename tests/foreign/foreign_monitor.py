@@ -21,7 +21,7 @@ import time
 
 import zenoh
 
-SCHEMA_VERSIONS = {"BisMeasurement": 2, "DeviceInfo": 2, "PatientState": 3}
+SCHEMA_VERSIONS = {"BisMeasurement": 2, "DeviceInfo": 2, "PatientState": 4}
 
 
 def session(connect: list[str], listen: list[str]) -> zenoh.Session:
@@ -75,7 +75,7 @@ class Monitor:
         parts = str(sample.key_expr).split("/")
         try:
             st = json.loads(sample.payload.to_bytes())
-            ok = (isinstance(st, dict) and st.get("schema") == "mcps.PatientState/3" and len(parts) == 5
+            ok = (isinstance(st, dict) and st.get("schema") == "mcps.PatientState/4" and len(parts) == 5
                   and st.get("source") == parts[3] and isinstance(st.get("bis_true"), (int, float))
                   and isinstance(st.get("t_s"), (int, float)) and isinstance(st.get("step"), int))
         except ValueError:

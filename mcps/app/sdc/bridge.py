@@ -408,7 +408,7 @@ class Pump(Device):
                           infused_mg=self.infused_ml * conc,
                           remaining_ml=max(self.bridge.cfg.syringe_ml - self.infused_ml, 0.0), bolus_remaining_ml=0.0,
                           lease_holder=self.gate.lease_holder if self.gate.lease_valid(now) else "",
-                          alarms=sorted(self.gate.alarms.active))
+                          alarms=sorted(self.gate.alarms.active), drug=self.drug.drug, concentration_mg_per_ml=conc)
         self._publish_alarms()
         self.k += 1
 

@@ -63,6 +63,10 @@ class CaseSpec:
     room: str = keys.DEFAULT_ROOM
     patient: int = DEFAULT_PATIENT_ID
     algorithm: str = ControllerNodeConfig.algorithm
+    # a two-drug law of controller.miso.MISO_CONTROLLERS ("": the single-drug case of `algorithm`): then pump2
+    # delivers remifentanil (`mcps pump --drug remifentanil`), the patient follows both pumps and the controller is
+    # controller.miso_node
+    miso: str = ""
     duration_min: float = DEFAULT_DURATION_S / 60.0
     clock: str = "sim"
     speed: float = 1.0
@@ -83,7 +87,8 @@ class CaseSpec:
     cpus: str = "auto"
 
 
-LOOP = ("patient", "monitor", "pump", "controller")
+LOOP = ("patient", "monitor", "pump", "pump2", "controller")
+REMIFENTANIL_PUMP_ID = "pump2"  # the two-drug case's remifentanil pump (pump1 is the propofol pump)
 CONTROLLER_ID = ControllerNodeConfig.dev_id  # the controller this runner starts (and asks for progress and the series)
 OPERATOR_ID = "operator1"  # the case's operator: its key signs `mcps cmd`, the controller obeys only it
 
@@ -125,12 +130,17 @@ def hub_endpoint(listen: str) -> str:
 
 def pump_args(s: CaseSpec) -> list[str]:
     """`mcps pump` options of the case's drug library entry, safety settings and syringe (each exactly)."""
-    d, f = s.drug, s.safety
+    d = s.drug
     return ["--max-rate-ml-per-h", repr(d.max_rate_ml_per_h), "--concentration-mg-per-ml",
             repr(d.concentration_mg_per_ml), "--max-bolus-ml", repr(d.max_bolus_ml), "--max-dose-mg-per-h",
-            repr(d.max_dose_mg_per_h), "--syringe-ml", repr(s.syringe_ml), "--lease-s", repr(f.lease_s),
-            "--watchdog-s", repr(f.watchdog_s), "--hold-s", repr(f.hold_s), "--fallback-ml-per-h",
-            repr(f.fallback_rate_ml_per_h), "--takeover-grace-s", repr(f.takeover_grace_s)]
+            repr(d.max_dose_mg_per_h), "--syringe-ml", repr(s.syringe_ml), *safety_args(s)]
+
+
+def safety_args(s: CaseSpec) -> list[str]:
+    """`mcps pump` options of the case's safety settings (lease, watchdog, hold, fallback, grace), each exactly."""
+    f = s.safety
+    return ["--lease-s", repr(f.lease_s), "--watchdog-s", repr(f.watchdog_s), "--hold-s", repr(f.hold_s),
+            "--fallback-ml-per-h", repr(f.fallback_rate_ml_per_h), "--takeover-grace-s", repr(f.takeover_grace_s)]
 
 
 @dataclass
@@ -277,22 +287,30 @@ class CaseRunner:
         signed = s.clock == "wall"
         self.spawn("pump", ["pump", *clock, "--speed", str(s.speed), *pump_args(s),
                             *(["--keys", str(pump_trusts)] if signed else [])])
-        self.spawn("controller", ["controller", *clock, "--algorithm", s.algorithm, "--id", CONTROLLER_ID,
-                                  "--patient", patient_id, "--monitor", monitor_id, "--pump", pump_id,
+        two: list[str] = []  # the controller's and the patient's remifentanil pump (two-drug case)
+        if s.miso:
+            self.spawn("pump2", ["pump", *clock, "--speed", str(s.speed), "--id", REMIFENTANIL_PUMP_ID, "--drug",
+                                 "remifentanil", "--syringe-ml", repr(s.syringe_ml), *safety_args(s),
+                                 *(["--keys", str(pump_trusts)] if signed else [])])
+            two = ["--remifentanil-pump", REMIFENTANIL_PUMP_ID]
+        self.spawn("controller", ["controller", *clock, "--algorithm", s.miso or s.algorithm, "--id", CONTROLLER_ID,
+                                  "--patient", patient_id, "--monitor", monitor_id, "--pump", pump_id, *two,
                                   *(["--target-bis", repr(s.target_bis)] if s.target_bis is not None else []),
                                   *(["--signing-key", str(key_file)] if signed else []), "--keys", str(ctrl_trusts),
                                   "--operator", OPERATOR_ID])
         for kind, dev in (("monitor", MonitorNodeConfig.dev_id), ("pump", PumpNodeConfig.dev_id),
-                          ("controller", CONTROLLER_ID)):
+                          *((("pump", REMIFENTANIL_PUMP_ID),) if s.miso else ()), ("controller", CONTROLLER_ID)):
             self.wait_alive(kind, dev)
         self.spawn("patient", ["patient", *clock, "--speed", str(s.speed), "--patient", str(s.patient),
-                               "--duration-min", str(s.duration_min), "--pump", pump_id, "--disturbance", s.disturbance,
+                               "--duration-min", str(s.duration_min), "--pump", pump_id, *two,
+                               "--disturbance", s.disturbance,
                                "--truth", s.truth, *(["--truth-seed", str(s.truth_seed)] if s.truth_seed is not None else [])])
 
     def case_config_json(self) -> str:
         import json
         s = self.spec
-        return json.dumps({"room": s.room, "patient": s.patient, "algorithm": s.algorithm, "duration_min": s.duration_min,
+        return json.dumps({"room": s.room, "patient": s.patient, "algorithm": s.miso or s.algorithm,
+                           **({"drugs": ["propofol", "remifentanil"]} if s.miso else {}), "duration_min": s.duration_min,
                            "clock": s.clock, "speed": s.speed, "noise_seed": s.noise_seed,
                            "noise_std_bis": s.noise_std_bis, "disturbance": s.disturbance, "target_bis": s.target_bis,
                            "truth": s.truth, "truth_seed": s.truth_seed,
@@ -378,6 +396,22 @@ class CaseRunner:
                  f"target changes unknown), target {target:g}")
         return case_metrics(t, bis, valid, target, rate, 1.0), basis
 
+    def doses_mg(self) -> dict[str, float]:
+        """Each drug's total given in the case (mg), from its pump's last recorded status ({} without a
+        recording): what the closing summary of a two-drug case shows."""
+        from mcps.core.messages import PumpStatus
+        from recorder.reading import RecordingError, load
+        if not (self.spec.record and self.mcap_path.exists()):
+            return {}
+        try:
+            statuses = load(self.mcap_path).typed(PumpStatus)
+        except RecordingError:
+            return {}
+        last: dict[str, float] = {}
+        for d in statuses:
+            last[str(getattr(d.msg, "drug", "propofol"))] = d.msg.infused_mg
+        return last
+
     def series(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t_s, measured BIS, delivered mg/s) of the case: from the recording, else from the controller's history."""
         if self.spec.record and self.mcap_path.exists():
@@ -416,6 +450,9 @@ _DRUG, _SAFETY = _SPEC.drug, _SPEC.safety
 def up(
     patient: int = typer.Option(_SPEC.patient, "--patient", help="Table 1 patient (1-13)."),
     algorithm: str = typer.Option(_SPEC.algorithm, "--algorithm", help="model-based, pid or tci."),
+    miso: str = typer.Option(_SPEC.miso, "--controller", show_default="none: one drug, --algorithm",
+                             help="A two-drug controller (miso-pid): propofol on pump1 and remifentanil on pump2, "
+                                  "the patient on both (the Bouillon 2004 surface)."),
     duration_min: float = typer.Option(_SPEC.duration_min, "--duration-min", help="Length of the case in minutes "
                                        "(case time)."),
     clock: str = typer.Option(_SPEC.clock, "--clock", help="sim (lockstep, as fast as possible) or wall."),
@@ -469,14 +506,26 @@ def up(
     from mcps.app.report import metrics_table
 
     console = make_console()
+    from controller.miso import MISO_CONTROLLERS, make_miso
     if algorithm not in available():
         raise typer.BadParameter(f"unknown algorithm {algorithm!r}; available: {', '.join(available())}")
+    if miso and miso not in MISO_CONTROLLERS:
+        raise typer.BadParameter(f"--controller {miso!r}: known two-drug controllers: {', '.join(sorted(MISO_CONTROLLERS))}")
+    if miso and truth != "schnider":
+        raise typer.BadParameter(f"--truth {truth}: a two-drug case's patient is Schnider propofol + Minto "
+                                 "remifentanil on the Bouillon 2004 surface (--truth schnider)")
     patient_by_id(patient)
     if clock not in ("sim", "wall") or not speed > 0 or not duration_min > 0:
         raise typer.BadParameter("--clock sim|wall, --speed > 0, --duration-min > 0")
     disturbance_by_name(disturbance)
     truth_patient(patient_by_id(patient), truth, truth_seed)  # a bad --truth / --truth-seed: its message
-    if target_bis is not None:  # the controller's own checks, before any process starts (ControllerError): its
+    if target_bis is not None and miso:  # the law's own check, then the clinical range an operator's target has
+        make_miso(miso, 1, 1.0, target_bis=target_bis)
+        lim = ControllerNodeConfig().limits
+        if not lim.target_bis_min <= target_bis <= lim.target_bis_max:
+            raise typer.BadParameter(f"--target-bis {target_bis:g} outside the clinical range "
+                                     f"{lim.target_bis_min:g}-{lim.target_bis_max:g}")
+    elif target_bis is not None:  # the controller's own checks, before any process starts (ControllerError): its
         # algorithm's range, then the clinical range of the controller this case starts (an operator's target)
         check_start_target(create(algorithm, ControllerSetup((DEFAULT_TRAITS,), 1.0), target_bis=target_bis),
                            ControllerNodeConfig().limits)
@@ -496,7 +545,7 @@ def up(
                             max_dose_mg_per_h=max_dose)  # checked as built (PumpError)
     safety = SafetyConfig(lease_s=lease_s, watchdog_s=watchdog_s, hold_s=hold_s, fallback_rate_ml_per_h=fallback,
                           takeover_grace_s=grace_s)
-    spec = CaseSpec(room=room, patient=patient, algorithm=algorithm, duration_min=duration_min, clock=clock, speed=speed,
+    spec = CaseSpec(room=room, patient=patient, algorithm=algorithm, miso=miso, duration_min=duration_min, clock=clock, speed=speed,
                     noise_seed=noise_seed, noise_std_bis=noise_std, disturbance=disturbance, truth=truth,
                     truth_seed=truth_seed, target_bis=target_bis,
                     drug=drug, safety=safety, syringe_ml=syringe, out_dir=out, record=record, rerun=rerun_live,
@@ -529,8 +578,14 @@ def up(
             console.print("[yellow]no metrics: the case's series could not be read "
                           f"({'recording' if record else 'controller history'} missing or too short)[/yellow]")
         else:
-            console.print(metrics_table([(str(patient), rows)], title=f"patient {patient}, {algorithm}, {clock} clock",
-                                        basis=basis, target0_bis=50.0 if target_bis is None else target_bis))
+            console.print(metrics_table([(str(patient), rows)], title=f"patient {patient}, {miso or algorithm}, "
+                                        f"{clock} clock", basis=basis,
+                                        target0_bis=50.0 if target_bis is None else target_bis))
+        if miso:
+            doses = runner.doses_mg()
+            console.print("doses: " + ("; ".join(f"{drug} {mg:.1f} mg" if drug == "propofol" else
+                                                 f"{drug} {mg * 1000.0:.0f} ug" for drug, mg in doses.items())
+                                       or "not in the recording"), soft_wrap=True)
     console.print(f"processes stopped (exit codes {codes}); logs in {runner.run_dir}", soft_wrap=True)
     if record:
         name = _mcps_exe()

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mcps.core import keys
 from mcps.core.messages import (
     Alarm,
     BisMeasurement,
@@ -28,6 +29,8 @@ MIN_METRIC_SAMPLES = 60  # fewer BIS samples than this: no case metrics
 METRICS_BASIS = "measured BIS"  # what a recording's metrics are computed on: the monitor's readings
 ASSUMED_TARGET_BIS = 50.0       # when no controller state names a BIS target (TCI): said in the basis
 MAX_LOST_SAMPLES = 86_400       # missing readings filled in as signal lost, at most (a day at 1 Hz; bounds memory)
+PROPOFOL, REMIFENTANIL = "propofol", "remifentanil"  # the drug names of the pumps' drug library
+UG_PER_MG = 1000.0              # remifentanil is dosed in ug (the pumps count every drug in mg)
 
 # How a case reads, the same in the Rerun view and the HTML record (both import these):
 # the BIS band is the target in force +- TARGET_BAND_BIS, following every target change. It is the band the
@@ -71,6 +74,76 @@ class Presence:
 
 
 @dataclass(frozen=True)
+class PumpDose:
+    """One pump of a recording: its drug and syringe concentration (as its statuses name them) and what it
+    delivered up to the patient's end of case: the sum of its runs' counts (a pump restarted under the same id
+    counts from 0 again; each run's last count is added), from `statuses` status messages."""
+
+    key: str                       # the pump's status key
+    pump: str                      # its id (`<room>.<id>` in a recording of several rooms)
+    drug: str
+    concentration_mg_per_ml: float
+    infused_mg: float
+    infused_ml: float
+    statuses: int
+    first_t_s: float               # case time of its first and last status
+    last_t_s: float
+
+    def dose_text(self, weight_kg: float | None = None) -> str:
+        """The dose in the drug's unit: remifentanil in ug (ug/kg), any other drug in mg (mg/kg)."""
+        return dose_text(self.drug, self.infused_mg, weight_kg)
+
+
+def dose_text(drug: str, mg: float, weight_kg: float | None = None) -> str:
+    """A drug's dose as a clinician writes it: remifentanil in ug (and ug/kg), other drugs in mg (and mg/kg)."""
+    if drug == REMIFENTANIL:
+        ug = mg * UG_PER_MG
+        return f"{ug:.0f} ug" + (f" ({ug / weight_kg:.2f} ug/kg)" if weight_kg else "")
+    return f"{mg:.0f} mg" + (f" ({mg / weight_kg:.2f} mg/kg)" if weight_kg else "")
+
+
+def concentration_text(drug: str, mg_per_ml: float) -> str:
+    """A syringe's concentration in the drug's unit: remifentanil ug/mL, other drugs mg/mL."""
+    return f"{mg_per_ml * UG_PER_MG:g} ug/mL" if drug == REMIFENTANIL else f"{mg_per_ml:g} mg/mL"
+
+
+def pump_doses(rec: Recording, end_s: float = float("inf")) -> tuple[PumpDose, ...]:
+    """Every pump of the recording (`PumpDose`), in key order; only statuses up to `end_s` (the patient's end
+    of case, as `recorded_case` finds it) count."""
+    by_key: dict[str, list[PumpStatus]] = collections.defaultdict(list)
+    for d in rec.typed(PumpStatus):
+        if d.msg.t_s <= end_s:
+            by_key[d.rec.topic].append(d.msg)
+    rooms = {p[0] for p in map(keys.device_key, by_key) if p is not None}
+    out = []
+    for key, statuses in sorted(by_key.items()):
+        statuses.sort(key=lambda m: (m.t_s, m.seq))
+        mg = ml = 0.0
+        for prev, cur in zip(statuses, statuses[1:]):
+            if cur.infused_mg < prev.infused_mg:  # a new run of the pump: the last one's count ended here
+                mg, ml = mg + prev.infused_mg, ml + prev.infused_ml
+        last = statuses[-1]
+        parts = keys.device_key(key)
+        pump = last.source if parts is None else (f"{parts[0]}.{parts[2]}" if len(rooms) > 1 else parts[2])
+        out.append(PumpDose(key, pump, last.drug, last.concentration_mg_per_ml, mg + last.infused_mg,
+                            ml + last.infused_ml, len(statuses), statuses[0].t_s, last.t_s))
+    return tuple(out)
+
+
+def patient_weight_kg(devices: dict[str, dict]) -> float | None:
+    """The weight of the recording's (first) patient, from its DeviceInfo; None when not recorded."""
+    for _, d in sorted(devices.items()):
+        if d.get("kind") == "patient":
+            try:
+                w = float(d.get("detail.weight_kg", ""))
+            except ValueError:
+                continue
+            if w > 0.0 and np.isfinite(w):
+                return w
+    return None
+
+
+@dataclass(frozen=True)
 class Summary:
     duration_s: float
     complete: bool
@@ -89,6 +162,15 @@ class Summary:
     clock_conflicts: list[str] = field(default_factory=list)  # devices that named another clock
     metrics_basis: str = METRICS_BASIS  # what `metrics` is computed on (and the target it assumed, if any)
     target0_bis: float | None = None    # the initial target T0 the induction metrics are relative to (None: no case)
+    pumps: tuple[PumpDose, ...] = ()    # every pump, its drug and the dose it delivered up to the end of case
+
+    def doses_mg(self) -> dict[str, float]:
+        """The dose of each drug given (mg; remifentanil too: `dose_text` writes it in ug), summed over its pumps,
+        in the order the pumps are named."""
+        out: dict[str, float] = {}
+        for p in self.pumps:
+            out[p.drug] = out.get(p.drug, 0.0) + p.infused_mg
+        return out
 
 
 @dataclass(frozen=True)
@@ -133,7 +215,8 @@ def recorded_case(rec: Recording) -> CaseSeries:
     invalid (signal lost: the monitor was gone). The target in force is the ControllerState.target_bis of the
     controller in charge (standby states ignored); when none carries one (TCI) the target is 50 and `basis`
     says so. The patient's end-of-case state closes the case: readings at or after it are not the case's
-    (the in-process runner's last sample is the step before it)."""
+    (the in-process runner's last sample is the step before it). The delivered rate is the propofol pumps'
+    (the metrics' dose is propofol's; a remifentanil pump's statuses are its own: `pump_doses`)."""
     states = tuple(sorted((d.msg for d in rec.typed(ControllerState) if d.msg.mode != Modes.STANDBY),
                           key=lambda m: m.t_s))
     end = [d.msg.t_s for d in rec.typed(PatientState) if d.msg.end_of_case]
@@ -142,7 +225,7 @@ def recorded_case(rec: Recording) -> CaseSeries:
     for d in rec.typed(BisMeasurement):
         if d.msg.t_s < end_s:
             bis.setdefault(round(d.msg.t_s, 6), (d.msg.bis, d.msg.valid))
-    status = [d.msg for d in rec.typed(PumpStatus)]
+    status = [d.msg for d in rec.typed(PumpStatus) if d.msg.drug == PROPOFOL]  # (remifentanil: its own pump)
     empty = np.zeros(0)
     if not bis or not status:
         return CaseSeries(empty, empty, np.zeros(0, dtype=bool), empty, empty, 1.0, METRICS_BASIS,
@@ -213,4 +296,4 @@ def summarise(rec: Recording) -> Summary:
     conflicts = [d.get("detail", "") for name, d in rec.metadata if name.startswith(CLOCK_CONFLICT + "/")]
     return Summary(dur, rec.complete, channels, gaps, [d.msg for d in rec.typed(Alarm)], presence, devices, invalid,
                    len(rec.invalid()), metrics, rec.meta("session"), rec.problem, rec.time_base,
-                   t0 / 1e9 if case else 0.0, conflicts, basis, target0)
+                   t0 / 1e9 if case else 0.0, conflicts, basis, target0, pump_doses(rec, series.end_s))

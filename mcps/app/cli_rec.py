@@ -55,7 +55,7 @@ def info(file: Path = typer.Argument(..., help="MCAP recording.")) -> None:
     from rich.table import Table
 
     from mcps.app.report import metrics_table
-    from recorder.info import summarise
+    from recorder.info import concentration_text, patient_weight_kg, summarise
     from recorder.reading import load
     s = summarise(load(file))
     c = console()
@@ -82,6 +82,15 @@ def info(file: Path = typer.Argument(..., help="MCAP recording.")) -> None:
                                      for k, d in sorted(s.devices.items())))
     for p in s.presence:
         c.print(f"  {p.t_s:8.2f} s {p.event:13s} {p.key}")
+    if s.pumps:
+        weight = patient_weight_kg(s.devices)
+        pumps = Table(title="drugs given (up to the end of case)")
+        for col in ("pump", "drug", "syringe", "dose", "statuses", "case time s"):
+            pumps.add_column(col, justify="right" if col in ("dose", "statuses", "case time s") else "left")
+        for pd in s.pumps:
+            pumps.add_row(pd.pump, pd.drug, concentration_text(pd.drug, pd.concentration_mg_per_ml),
+                          pd.dose_text(weight), str(pd.statuses), f"{pd.first_t_s:.0f}-{pd.last_t_s:.0f}")
+        c.print(pumps)
     if s.metrics is not None:
         c.print(metrics_table([("case", s.metrics)], title="case metrics", basis=s.metrics_basis,
                               target0_bis=s.target0_bis))

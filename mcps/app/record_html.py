@@ -31,7 +31,7 @@ import json
 import math
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +50,19 @@ from mcps.core.messages import (
     none_if_unset,
 )
 from mcps.core.metrics import CaseMetrics
-from recorder.info import TARGET_BAND_BIS, Summary, mode_hex, recorded_case, summarise, target_band
+from recorder.info import (
+    PROPOFOL,
+    REMIFENTANIL,
+    TARGET_BAND_BIS,
+    UG_PER_MG,
+    Summary,
+    concentration_text,
+    dose_text,
+    mode_hex,
+    recorded_case,
+    summarise,
+    target_band,
+)
 from recorder.reading import Rec, Recording, load
 
 LEGEND_X = 1.09  # legends right of the axes (clear of the mg/kg/h scale), never over the data
@@ -117,6 +129,20 @@ class Series:
     ctrl_t_s: np.ndarray
     model_ce_ug_per_ml: np.ndarray
     target_ce_ug_per_ml: np.ndarray
+    # remifentanil (a two-drug case; empty arrays, or NaN requests, without one): its pump's statuses, the
+    # two-drug patient's Cp and Ce (on patient_t_s), the controller's request (on ctrl_t_s)
+    remi_pump_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    remi_rate_ml_per_h: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    remi_infused_mg: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    remi_cp_ng_per_ml: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    remi_ce_ng_per_ml: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    remi_requested_mg_per_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def two_drugs(self) -> bool:
+        """A remifentanil pump reported, or the patient had remifentanil in it."""
+        return bool(self.remi_pump_t_s.size or np.any(self.remi_cp_ng_per_ml > 0.0)
+                    or np.any(self.remi_ce_ng_per_ml > 0.0))
 
 
 @dataclass(frozen=True)
@@ -141,6 +167,7 @@ class CaseRecord:
     presence: list[tuple[float, str, str]]  # (case s, event, what): devices joining and leaving, gaps
     bounds: tuple[tuple[float, str, str], ...] = ()  # (case s, "started" | "ended", source): the patient's
     # case-start and case-end CaseEvents
+    remi_concentration_mg_per_ml: float = 0.0  # the remifentanil pump's syringe (0: no remifentanil pump)
 
 
 # ---------------------------------------------------------------------------------------------- reading
@@ -165,6 +192,27 @@ def _first_device(summary: Summary, kind: str) -> tuple[str, dict]:
         if d.get("kind") == kind:
             return name, d
     return "", {}
+
+
+def _pump_device(summary: Summary, drug: str) -> tuple[str, dict]:
+    """The first pump of `drug` (its DeviceInfo metadata); for propofol, the first pump of any other drug than
+    remifentanil, and then any pump (a recording whose pump named no drug)."""
+    pumps = [(name, d) for name, d in sorted(summary.devices.items()) if d.get("kind") == "pump"]
+    if drug == PROPOFOL:
+        return next(((n, d) for n, d in pumps if d.get("drug") != REMIFENTANIL), pumps[0] if pumps else ("", {}))
+    return next(((n, d) for n, d in pumps if d.get("drug") == drug), ("", {}))
+
+
+def _drugs_text(s: Summary) -> str:
+    """Every pump with its drug, syringe and limit ("propofol 10 mg/mL (pump1, limit 1200 mL/h); ...")."""
+    out = []
+    for p in s.pumps:
+        parts = keys.device_key(p.key)
+        info = s.devices.get(f"{parts[0]}/{parts[1]}/{parts[2]}", {}) if parts is not None else {}
+        limit = _float(info.get("max_rate_ml_per_h")) or 0.0
+        out.append(f"{p.drug} {concentration_text(p.drug, p.concentration_mg_per_ml)} ({p.pump}"
+                   + (f", limit {limit:g} mL/h" if limit else "") + ")")
+    return "; ".join(out)
 
 
 def _float(text: object) -> float | None:
@@ -200,7 +248,9 @@ def _series(rec: Recording) -> Series:
     bis[~valid] = np.nan
     cs = [m for m in c.in_charge if m.t_s <= c.end_s]  # the end-of-case state closes every line
     ct = np.array([m.t_s for m in cs])
-    ps = sorted((d.msg for d in rec.typed(PumpStatus) if d.msg.t_s <= c.end_s), key=lambda m: m.t_s)
+    statuses = [d.msg for d in rec.typed(PumpStatus) if d.msg.t_s <= c.end_s]
+    ps = sorted((m for m in statuses if m.drug != REMIFENTANIL), key=lambda m: m.t_s)  # propofol's
+    rs = sorted((m for m in statuses if m.drug == REMIFENTANIL), key=lambda m: m.t_s)
     pt = sorted((d.msg for d in rec.typed(PatientState) if d.msg.t_s <= c.end_s), key=lambda m: m.t_s)
     return Series(
         bis_t_s=bt, bis=bis, bis_valid=valid, bis_received=received, dt_s=c.dt_s,
@@ -213,7 +263,12 @@ def _series(rec: Recording) -> Series:
         ce_ug_per_ml=np.array([m.ce_ug_per_ml for m in pt]),
         stimulation_bis=np.array([m.stimulation_bis for m in pt]),
         ctrl_t_s=ct, model_ce_ug_per_ml=np.array([_opt(m.model_ce_ug_per_ml) for m in cs]),
-        target_ce_ug_per_ml=np.array([_opt(m.target_ce_ug_per_ml) for m in cs]))
+        target_ce_ug_per_ml=np.array([_opt(m.target_ce_ug_per_ml) for m in cs]),
+        remi_pump_t_s=np.array([m.t_s for m in rs]), remi_rate_ml_per_h=np.array([m.rate_ml_per_h for m in rs]),
+        remi_infused_mg=np.array([m.infused_mg for m in rs]),
+        remi_cp_ng_per_ml=np.array([m.cp_remifentanil_ng_per_ml for m in pt]),
+        remi_ce_ng_per_ml=np.array([m.ce_remifentanil_ng_per_ml for m in pt]),
+        remi_requested_mg_per_s=np.array([_opt(m.requested_remifentanil_rate_mg_per_s) for m in cs]))
 
 
 def _own_t(msg: Any, d: Rec, clock: Any) -> float:
@@ -279,7 +334,7 @@ def _events_and_alarms(rec: Recording, clock: Any) -> tuple[list[Event], list[Al
 def _header(rec: Recording, s: Summary, series: Series) -> tuple[list[tuple[str, str]], float | None, float, float]:
     case = rec.meta("case")
     _, pat = _first_device(s, "patient")
-    _, pump = _first_device(s, "pump")
+    _, pump = _pump_device(s, PROPOFOL)
     _, ctrl = _first_device(s, "controller")
     params: dict[str, Any] = {}
     for name, d in rec.metadata:  # the controller's first recorded configuration holds its parameters
@@ -317,10 +372,12 @@ def _header(rec: Recording, s: Summary, series: Series) -> tuple[list[tuple[str,
         ("algorithm", ctrl.get("detail.algorithm", "not recorded") if ctrl else "not recorded"),
         ("target", target),
         ("drug", f"{pump.get('drug', '?')} {conc:g} mg/mL, pump limit {_float(pump.get('max_rate_ml_per_h')) or 0:g} mL/h"
-         if pump else "not recorded"),
+         if pump else "not recorded") if not series.two_drugs else ("drugs", _drugs_text(s) or "not recorded"),
         ("disturbance", disturbance or "not recorded"),
         ("BIS noise", ("off" if noise in ("", "None") else f"seed {noise}") if case else "not recorded"),
         ("total propofol", dose),
+        *([("total remifentanil", dose_text(REMIFENTANIL, s.doses_mg().get(REMIFENTANIL, 0.0), weight)
+            if REMIFENTANIL in s.doses_mg() else "not recorded")] if series.two_drugs else []),
         ("started", start_text),
         ("clock", {"sim": "sim (lockstep)", "wall": "wall"}.get(session.get("clock", ""),
                                                                session.get("clock", "not recorded"))),
@@ -360,8 +417,10 @@ def read_case(rec: Recording) -> CaseRecord:
     res = audit(rec)
     bounds = tuple(sorted((d.msg.t_s, "started" if d.msg.kind == "case-start" else "ended", d.msg.source)
                     for d in rec.typed(CaseEvent) if d.msg.kind in ("case-start", "case-end")))
+    remi = next((p.concentration_mg_per_ml for p in s.pumps if p.drug == REMIFENTANIL), 0.0)
     return CaseRecord(rec.path, s, header, weight, conc, max_rate, series, events, alarms, res.describe(), res.verified,
-                      res.samples, res.states, res.first_divergence, s.metrics_basis, _presence(rec, s, clock), bounds)
+                      res.samples, res.states, res.first_divergence, s.metrics_basis, _presence(rec, s, clock), bounds,
+                      remi)
 
 
 def _presence(rec: Recording, s: Summary, clock: Any) -> list[tuple[float, str, str]]:
@@ -431,14 +490,17 @@ def _plots(case: CaseRecord) -> str:
     s = case.series
     with matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": "mcps-report", "font.size": 9,
                                 "axes.grid": True, "grid.alpha": 0.3}):
-        fig = Figure(figsize=(11, 10.2))
-        gs = fig.add_gridspec(6, 1, height_ratios=[3.2, 0.6, 0.3, 2.0, 1.1, 2.2], hspace=0.14)
+        two = s.two_drugs  # remifentanil's infusion, dose and Cp/Ce on axes of their own below propofol's
+        fig = Figure(figsize=(11, 15.0 if two else 10.2))
+        ratios = [3.2, 0.6, 0.3, 2.0, 1.1, 2.2] + ([2.0, 1.1, 2.0] if two else [])
+        gs = fig.add_gridspec(len(ratios), 1, height_ratios=ratios, hspace=0.14)
         ax_bis = fig.add_subplot(gs[0])
         ax_stim = fig.add_subplot(gs[1], sharex=ax_bis)
         ax_mode = fig.add_subplot(gs[2], sharex=ax_bis)
         ax_inf = fig.add_subplot(gs[3], sharex=ax_bis)
         ax_dose = fig.add_subplot(gs[4], sharex=ax_bis)
         ax_conc = fig.add_subplot(gs[5], sharex=ax_bis)
+        remi_axes = [fig.add_subplot(gs[i], sharex=ax_bis) for i in (6, 7, 8)] if two else []
         minutes = [t / 60 for t in (s.bis_t_s, s.target_t_s, s.pump_t_s, s.patient_t_s, s.ctrl_t_s)]
         bt, tt, pt, patt, ct = minutes
         dt_s = s.dt_s
@@ -539,22 +601,66 @@ def _plots(case: CaseRecord) -> str:
                          label="target Ce (controller)")
         ax_conc.set_ylim(bottom=0)
         ax_conc.set_ylabel("µg/mL")
-        ax_conc.set_xlabel("case time (min)")
         ax_conc.legend(loc="upper left", bbox_to_anchor=(LEGEND_X, 1.0), fontsize=8, frameon=False)
+        if two:
+            _remifentanil_plots(case, remi_axes, patt, ct)
+        (remi_axes[-1] if remi_axes else ax_conc).set_xlabel("case time (min)")
 
         # event markers, numbered as in the events table; labels of close events merge ("2-13")
         for e in case.events:
             colour = EVENT_COLOURS.get(e.category, "#000000")
-            for ax in (ax_bis, ax_inf, ax_dose, ax_conc):
+            for ax in (ax_bis, ax_inf, ax_dose, ax_conc, *remi_axes):
                 ax.axvline(e.t_s / 60, color=colour, lw=0.8, alpha=0.6)
         for first, last, t_min, colour in _marker_labels(case.events, t_end):
             ax_bis.annotate(str(first) if first == last else f"{first}-{last}", (t_min, 1.0),
                             xycoords=("data", "axes fraction"), xytext=(0, 2), textcoords="offset points",
                             ha="center", va="bottom", fontsize=7, color=colour, annotation_clip=False)
         ax_bis.set_xlim(0, max(t_end, 1e-3))
-        for ax in (ax_bis, ax_stim, ax_mode, ax_inf, ax_dose):
+        for ax in (ax_bis, ax_stim, ax_mode, ax_inf, ax_dose, *([ax_conc, *remi_axes[:-1]] if two else [])):
             ax.tick_params(labelbottom=False)
         return _svg(fig)
+
+
+REMI_COLOUR = "#9467bd"  # remifentanil's lines (violet), never propofol's blue
+
+
+def _remifentanil_plots(case: CaseRecord, axes: list[Any], patt: np.ndarray, ct: np.ndarray) -> None:
+    """Remifentanil's panels: the pump's rate in mL/h with ug/kg/min on the other axis (and the controller's
+    request), the cumulative dose in ug (ug/kg), the two-drug patient's Cp and Ce in ng/mL."""
+    s = case.series
+    ax_inf, ax_dose, ax_conc = axes
+    rt = s.remi_pump_t_s / 60
+    conc, weight = case.remi_concentration_mg_per_ml, case.weight_kg
+    if rt.size:
+        ax_inf.step(rt, s.remi_rate_ml_per_h, where="post", color=REMI_COLOUR, lw=1.1,
+                    label="remifentanil rate (pump)")
+        peak = float(np.max(s.remi_rate_ml_per_h, initial=0.0))
+        ax_dose.plot(rt, s.remi_infused_mg * UG_PER_MG, color=REMI_COLOUR, lw=1.1, label="cumulative remifentanil")
+    else:
+        peak = 0.0
+        ax_inf.text(0.01, 0.5, "no remifentanil pump status recorded", transform=ax_inf.transAxes, va="center",
+                    fontsize=8, color="#777777")
+    if ct.size and conc and np.isfinite(s.remi_requested_mg_per_s).any():
+        requested = s.remi_requested_mg_per_s / conc * 3600.0  # mg/s -> mL/h of the syringe
+        ax_inf.step(ct, requested, where="post", color="#ff7f0e", lw=0.9, ls="--", label="requested (controller)")
+        peak = max(peak, float(np.nanmax(requested)))
+    ax_inf.set_ylim(0, max(peak, 1.0) * 1.08)
+    if weight and conc:
+        sec = ax_inf.secondary_yaxis("right", functions=_scale(conc * UG_PER_MG / 60.0 / weight))
+        sec.set_ylabel("ug/kg/min")
+        sec2 = ax_dose.secondary_yaxis("right", functions=_scale(1.0 / weight))
+        sec2.set_ylabel("ug/kg")
+    ax_inf.set_ylabel("remi mL/h")
+    ax_dose.set_ylabel("ug")
+    ax_dose.set_ylim(bottom=0)
+    if patt.size:
+        ax_conc.plot(patt, s.remi_cp_ng_per_ml, color="#d62728", lw=1.0, label="remifentanil Cp (simulation)")
+        ax_conc.plot(patt, s.remi_ce_ng_per_ml, color=REMI_COLOUR, lw=4.5, alpha=0.6, solid_capstyle="butt",
+                     label="remifentanil Ce (simulation)", zorder=1)
+    ax_conc.set_ylim(bottom=0)
+    ax_conc.set_ylabel("ng/mL")
+    for ax in axes:
+        ax.legend(loc="upper left", bbox_to_anchor=(LEGEND_X, 1.0), fontsize=8, frameon=False)
 
 
 # ---------------------------------------------------------------------------------------------- page
@@ -609,7 +715,9 @@ def render(case: CaseRecord) -> str:
                  "plotted); shaded grey spans: no reading came (the monitor was silent); the BIS line breaks at both. "
                  f"Green band: the target in force ± {TARGET_BAND_BIS:g}. Numbered lines: the events below. Cp and Ce "
                  "are the simulated patient's (simulation truth); model Ce and target Ce the controller's in charge."
-                 "</p>")
+                 + (" Remifentanil (violet) has panels of its own below propofol's: its pump's rate (mL/h and "
+                    "µg/kg/min), its cumulative dose (µg) and the patient's remifentanil Cp and Ce (ng/mL)."
+                    if case.series.two_drugs else "") + "</p>")
     parts.append(f"<div class='plots' id='plots'>{_plots(case)}</div>")
 
     ev_rows = [(str(n), f"{e.t_s / 60:.2f}", f"<span class='dot' style='background:{EVENT_COLOURS[e.category]}'>"
@@ -645,10 +753,20 @@ def render(case: CaseRecord) -> str:
     if case.audit_divergence:
         parts.append(f"<p class='bad'>First mismatch: {_e(case.audit_divergence)}</p>")
 
+    if case.series.two_drugs or len(s.pumps) > 1:
+        drug_rows = [(p.pump, p.drug, concentration_text(p.drug, p.concentration_mg_per_ml),
+                      p.dose_text(case.weight_kg), f"{p.infused_ml:.1f} mL", str(p.statuses)) for p in s.pumps]
+        totals = "; ".join(f"{drug} {dose_text(drug, mg, case.weight_kg)}" for drug, mg in s.doses_mg().items())
+        parts.append(f"<h2>Drugs given</h2><p id='drug-totals'>{_e(totals)} (up to the end of case)</p>"
+                     + _table(("pump", "drug", "syringe", "dose", "volume", "statuses"), drug_rows, "drugs"))
+
     dev_rows = []
     for name, d in sorted(s.devices.items()):
-        what = d.get("detail.algorithm") or d.get("drug") or (f"patient {d['detail.patient']}"
-                                                            if d.get("kind") == "patient" else d.get("detail.patient", ""))
+        drug = d.get("drug", "")
+        if drug and case.series.two_drugs:  # each pump's syringe beside its drug
+            drug += f" {concentration_text(drug, _float(d.get('concentration_mg_per_ml')) or 0.0)}"
+        what = d.get("detail.algorithm") or drug or (f"patient {d['detail.patient']}"
+                                                     if d.get("kind") == "patient" else d.get("detail.patient", ""))
         if d.get("kind") == "monitor" and d.get("detail.patient"):
             what = f"measures {d['detail.patient']}"
         dev_rows.append((d.get("kind", "?"), name, what, d.get("clock", ""), d.get("software_version", "")))

@@ -55,7 +55,15 @@ from mcps.core.messages import (
     none_if_unset,
 )
 from mcps.core.metrics import CaseMetrics, metric_headings
-from recorder.info import MODE_COLOURS, TARGET_BAND_BIS, UNKNOWN_MODE_COLOUR, target_band
+from recorder.info import (
+    MODE_COLOURS,
+    REMIFENTANIL,
+    TARGET_BAND_BIS,
+    UG_PER_MG,
+    UNKNOWN_MODE_COLOUR,
+    concentration_text,
+    target_band,
+)
 from recorder.view import layout
 from recorder.view.layout import Device, device_label, entity_path
 
@@ -77,11 +85,17 @@ PRESENCE_CHANGES = ("device-joined", "device-left")
 SIGNAL_VALID, SIGNAL_LOST, SIGNAL_NONE = "valid", "signal lost", "no reading"
 MARKED_CASE_EVENTS = frozenset({"target-change", "limit-reached", "limit-cleared"})  # others: the log, the lanes
 BIS_COLOR: RGB = (31, 119, 180)
+REMI_COLOR: RGB = (148, 103, 189)  # remifentanil's lines (violet): never propofol's blue
 
 
 def mg_per_kg_per_h(rate_mg_per_s: np.ndarray, weight_kg: float) -> np.ndarray:
     """A drug rate in mg/s as the clinician's weight-normalised mg/kg/h."""
     return np.asarray(rate_mg_per_s, np.float64) * 3600.0 / weight_kg
+
+
+def ug_per_kg_per_min(rate_mg_per_s: np.ndarray, weight_kg: float) -> np.ndarray:
+    """A drug rate in mg/s as the weight-normalised ug/kg/min remifentanil is prescribed in."""
+    return np.asarray(rate_mg_per_s, np.float64) * (UG_PER_MG * 60.0) / weight_kg
 
 
 def clock_text(t_s: float) -> str:
@@ -284,14 +298,29 @@ class Context:
     signal: dict[Device, tuple[bool, float]] = field(default_factory=dict)   # monitor -> (valid, since case s)
     alarms: dict[str, dict[tuple[str, str], tuple[str, str]]] = field(default_factory=dict)  # room -> active
     alarm_lane: dict[str, str] = field(default_factory=dict)        # room -> the alarm lane's state
-    present: dict[str, dict[str, bool]] = field(default_factory=dict)  # room -> device label -> alive
+    present: dict[str, dict[Device, bool]] = field(default_factory=dict)  # room -> device -> alive
     lanes: dict[str, LaneStyle] = field(default_factory=dict)       # lane entity -> the states it has shown
     headers: dict[str, str] = field(default_factory=dict)           # room -> header markdown last built
     last_bis: dict[Device, tuple[float, int]] = field(default_factory=dict)  # monitor -> last reading (case s, ns)
     banded: set[Device] = field(default_factory=set)                # controllers whose target band is drawn
+    remifentanil_rooms: set[str] = field(default_factory=set)       # rooms with a remifentanil pump (two drugs)
+    drugs: dict[Device, str] = field(default_factory=dict)          # pump -> its drug (its statuses', DeviceInfo's)
 
     def label(self, device: Device) -> str:
         return device_label(device, self.several_rooms)
+
+    def pump_drug(self, device: Device, drug: str) -> None:
+        """Remember a pump's drug; a remifentanil pump makes its room a two-drug one."""
+        if drug:
+            self.drugs[device] = drug
+            if drug == REMIFENTANIL:
+                self.remifentanil_rooms.add(device.room)
+
+    def device_text(self, device: Device) -> str:
+        """A device as the device strip names it: its label, with its drug for a pump in a two-drug room
+        ("pump2 remifentanil")."""
+        drug = self.drugs.get(device, "")
+        return f"{self.label(device)} {drug}" if drug and device.room in self.remifentanil_rooms else self.label(device)
 
     def numerics_label(self, device: Device) -> str:
         """What a numeric adds to say whose it is: nothing in a view of one room, ` (<room>.<id>)` otherwise."""
@@ -371,8 +400,17 @@ def patient_columns(b: Batch, ch: Channel[PatientState], ctx: Context) -> None:
     _scalars(b, ctx, layout.BIS_TRUTH, ch, case, truth,
              Style(f"BIS simulation truth: drug effect + stimulation ({dev})", (190, 190, 190), 1.0))
     who = ctx.numerics_label(ch.device)
+    remi_cp, remi_ce = _values(ch.msgs, "cp_remifentanil_ng_per_ml"), _values(ch.msgs, "ce_remifentanil_ng_per_ml")
+    two_drugs = ch.device.room in ctx.remifentanil_rooms or bool(np.any(remi_cp > 0.0) or np.any(remi_ce > 0.0))
+    if two_drugs:  # (a propofol-only patient's remifentanil is 0 throughout: no remifentanil panel for it)
+        ctx.remifentanil_rooms.add(ch.device.room)
+        _scalars(b, ctx, layout.REMI_CP, ch, case, remi_cp,
+                 Style(f"remifentanil Cp plasma ng/mL ({dev}, simulation)", (214, 39, 40), 1.5))
+        _scalars(b, ctx, layout.REMI_CE, ch, case, remi_ce,
+                 Style(f"remifentanil Ce effect site ng/mL ({dev}, simulation)", REMI_COLOR, 6.0))
     _doc(b, layout.NUM_CE, ch.device, ctx, case, ch.wall_ns, [
-        f"## Ce {m.ce_ug_per_ml:.2f} ug/mL\n\nCp {m.cp_ug_per_ml:.2f} · stimulation {m.stimulation_bis:+.0f}{who}"
+        f"## Ce {m.ce_ug_per_ml:.2f} ug/mL\n\nCp {m.cp_ug_per_ml:.2f} · stimulation {m.stimulation_bis:+.0f}"
+        + (f" · remifentanil Ce {m.ce_remifentanil_ng_per_ml:.1f} ng/mL" if two_drugs else "") + who
         for m in ch.msgs])
 
 
@@ -477,6 +515,11 @@ def controller_columns(b: Batch, ch: Channel[ControllerState], ctx: Context) -> 
     if weight is not None:
         _scalars(b, ctx, layout.REQUESTED_MG_KG_H, ch, case, mg_per_kg_per_h(_values(ch.msgs, "requested_rate_mg_per_s"), weight),
                  Style(f"requested mg/kg/h ({dev})", (255, 127, 14), 1.5, step=True))
+        remi = _values(ch.msgs, "requested_remifentanil_rate_mg_per_s")
+        if not np.isnan(remi).all():  # a two-drug controller's second output
+            ctx.remifentanil_rooms.add(ch.device.room)
+            _scalars(b, ctx, layout.REMI_REQUESTED_UG_KG_MIN, ch, case, ug_per_kg_per_min(remi, weight),
+                     Style(f"requested remifentanil ug/kg/min ({dev})", (255, 127, 14), 1.5, step=True))
     lane = entity_path(layout.LANE_MODE, ch.device, ctx.several_rooms)
     for m, c, w in zip(ch.msgs, case, ch.wall_ns):
         if ctx.modes.get(ch.device) != m.mode:
@@ -497,7 +540,12 @@ def controller_columns(b: Batch, ch: Channel[ControllerState], ctx: Context) -> 
 
 def pump_status_columns(b: Batch, ch: Channel[PumpStatus], ctx: Context) -> None:
     """Pump rate (mL/h), the delivered drug rate in mg/kg/h (when the patient's weight is known), the
-    cumulative dose (mg); the infusion numeric."""
+    cumulative dose (mg); the infusion numeric. A remifentanil pump's go to the remifentanil panels instead:
+    mL/h, ug/kg/min, the cumulative dose in ug and its own numeric."""
+    ctx.pump_drug(ch.device, ch.msgs[-1].drug)
+    if ch.msgs[-1].drug == REMIFENTANIL:
+        _remifentanil_pump(b, ch, ctx)
+        return
     case = _series(b, ch, ctx)
     dev = ctx.label(ch.device)
     weight = ctx.weight_kg(ch.device.room)
@@ -510,9 +558,37 @@ def pump_status_columns(b: Batch, ch: Channel[PumpStatus], ctx: Context) -> None
     else:
         rates = [f"{r:.2f} mg/s" for r in delivered]
     who = ctx.numerics_label(ch.device)
+    drug = f"{ch.msgs[-1].drug} · " if ch.device.room in ctx.remifentanil_rooms else ""
     _doc(b, layout.NUM_INFUSION, ch.device, ctx, case, ch.wall_ns, [
-        f"## {m.rate_ml_per_h:.0f} mL/h\n\n{r} · {m.infused_mg:.0f} mg in all"
+        f"## {m.rate_ml_per_h:.0f} mL/h\n\n{drug}{r} · {m.infused_mg:.0f} mg in all"
         + ("" if m.state == "infusing" else f" · **{m.state}**") + who for m, r in zip(ch.msgs, rates)])
+
+
+def _remifentanil_pump(b: Batch, ch: Channel[PumpStatus], ctx: Context) -> None:
+    """A remifentanil pump: its rate in mL/h (one decimal: 0.2 ug/kg/min of 50 ug/mL is ~17 mL/h for 70 kg),
+    its delivery in ug/kg/min (when the weight is known, else ug/s), its cumulative dose in ug; its numeric."""
+    msgs = ch.msgs
+    case = np.fromiter((m.t_s for m in msgs), np.float64, len(msgs))
+    b._cover(case, ch.wall_ns)
+    dev = ctx.label(ch.device)
+    _scalars(b, ctx, layout.REMI_RATE_ML_PER_H, ch, case, _values(msgs, "rate_ml_per_h"),
+             Style(f"remifentanil rate mL/h ({dev})", REMI_COLOR, 2.0, step=True))
+    _scalars(b, ctx, layout.REMI_INFUSED_UG, ch, case, _values(msgs, "infused_mg") * UG_PER_MG,
+             Style(f"remifentanil infused ug ({dev})", REMI_COLOR, 2.0))
+    delivered = _values(msgs, "delivered_mg_per_s")
+    weight = ctx.weight_kg(ch.device.room)
+    if weight is not None:
+        per_kg = ug_per_kg_per_min(delivered, weight)
+        _scalars(b, ctx, layout.REMI_DELIVERED_UG_KG_MIN, ch, case, per_kg,
+                 Style(f"delivered remifentanil ug/kg/min ({dev})", REMI_COLOR, 3.0, step=True))
+        rates = [f"{r:.3f} ug/kg/min" for r in per_kg]
+    else:
+        rates = [f"{r * UG_PER_MG:.2f} ug/s" for r in delivered]
+    who = ctx.numerics_label(ch.device)
+    syringe = concentration_text(REMIFENTANIL, msgs[-1].concentration_mg_per_ml)
+    _doc(b, layout.NUM_REMIFENTANIL, ch.device, ctx, case, ch.wall_ns, [
+        f"## {m.rate_ml_per_h:.1f} mL/h\n\nremifentanil {syringe} · {r} · {m.infused_mg * UG_PER_MG:.0f} ug in all"
+        + ("" if m.state == "infusing" else f" · **{m.state}**") + who for m, r in zip(msgs, rates)])
 
 
 def _alarm_lane(b: Batch, ctx: Context, room: str, case_s: float, wall_ns: int) -> None:
@@ -615,6 +691,8 @@ def device_info_columns(b: Batch, ch: Channel[DeviceInfo], ctx: Context) -> None
     (mg/kg/h) and the case header; nothing is plotted."""
     for m in ch.msgs:
         ctx.infos[ch.device] = m
+        if m.kind == "pump":
+            ctx.pump_drug(ch.device, m.drug)
         first = ctx.setup.get(ch.device)
         if first is None or ("parameters" in m.detail and "parameters" not in first.detail):
             ctx.setup[ch.device] = m  # a controller's parameters come with its first configuration
@@ -622,8 +700,9 @@ def device_info_columns(b: Batch, ch: Channel[DeviceInfo], ctx: Context) -> None
 
 COLUMNS: dict[type[Message], Callable[[Batch, Channel[Any], Context], None]] = {
     DeviceInfo: device_info_columns,  # first: the weight is known before the rates are converted
+    PumpStatus: pump_status_columns,  # then the pumps: a remifentanil pump makes the room a two-drug one
     PatientState: patient_columns, BisMeasurement: bis_columns, ControllerState: controller_columns,
-    PumpStatus: pump_status_columns, Alarm: alarm_columns, PumpAnswer: pump_answer_columns,
+    Alarm: alarm_columns, PumpAnswer: pump_answer_columns,
     OperatorCommand: operator_columns, FaultInjection: fault_columns, CaseEvent: case_event_columns,
     RecorderEvent: recorder_event_columns,
 }
@@ -656,8 +735,8 @@ def presence_columns(b: Batch, changes: Sequence[PresenceChange], ctx: Context) 
         b.texts[layout.RECORDER_EVENTS].add(c, ch.wall_ns, f"{clock_text(c)}  "
                                             f"{PRESENCE_CHANGES[0] if ch.alive else PRESENCE_CHANGES[1]} {ch.key}", "INFO")
         room = ctx.present.setdefault(ch.device.room, {})
-        room[ctx.label(ch.device)] = ch.alive
-        absent = sorted(d for d, alive in room.items() if not alive)
+        room[ch.device] = ch.alive
+        absent = sorted(ctx.device_text(d) for d, alive in room.items() if not alive)
         if not absent:
             state, color = f"{len(room)} device{'s' if len(room) > 1 else ''} present", (44, 160, 44)
         elif len(absent) == len(room):
@@ -738,8 +817,14 @@ def case_header(ctx: Context, room: str) -> str:
              f"seed {seed}" if seed not in (None, "", "None") else "off")
     disturbance = meta.get("disturbance") or p.get("disturbance") or (monitor.detail.get("disturbance") if monitor else None)
     stim = f"disturbance **{disturbance or '—'}**, noise {noise}"
-    drug = (f"{pump.drug or 'drug —'} {pump.concentration_mg_per_ml:g} mg/mL, pump max {pump.max_rate_ml_per_h:g} mL/h"
-            if pump else "pump —")
+    pumps = sorted((d for d in ctx.setup if d.room == room and d.kind == "pump"), key=lambda d: d.id)
+    if len(pumps) > 1 or room in ctx.remifentanil_rooms:  # each pump with its drug (a two-drug case)
+        drug = "; ".join(f"{ctx.drugs.get(d) or ctx.setup[d].drug or 'drug —'} "
+                         f"{concentration_text(ctx.drugs.get(d) or ctx.setup[d].drug, ctx.setup[d].concentration_mg_per_ml)}"
+                         f" ({ctx.label(d)}, max {ctx.setup[d].max_rate_ml_per_h:g} mL/h)" for d in pumps) or "pump —"
+    else:
+        drug = (f"{pump.drug or 'drug —'} {pump.concentration_mg_per_ml:g} mg/mL, pump max {pump.max_rate_ml_per_h:g} mL/h"
+                if pump else "pump —")
     clock = meta.get("clock") or next((i.clock for i in (patient, pump, ctl) if i is not None), "—")
     clock_txt = "lockstep (sim clock)" if clock == "sim" else f"{clock} clock"
     dur = meta.get("duration_min")

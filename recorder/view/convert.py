@@ -157,7 +157,7 @@ def convert(recording_or_path: Recording | str | Path, rrd_path: str | Path | No
     rec = recording_or_path if isinstance(recording_or_path, Recording) else load(recording_or_path)
     batch = build(rec)
     stream = rr.RecordingStream(APP_ID, recording_id=_recording_id(rec))
-    bp = blueprint(several_rooms(rec))
+    bp = blueprint(several_rooms(rec), two_drugs=layout.has_remifentanil([*batch.scalars, *batch.docs]))
     if rrd_path is not None and spawn:
         spawn_viewer(stream, bp, connect=False)
         stream.set_sinks(rr.FileSink(str(rrd_path)), rr.GrpcSink(viewer_url(VIEWER_PORT)), default_blueprint=bp)

@@ -13,10 +13,16 @@ One entity per device, so several monitors or pumps show as several lines:
     concentration/cp|ce/<patient>,
     concentration/target_ce|model_ce/<controller>  ug/mL
     innovation/<controller>, stimulation/<patient> each on an axis of its own
+    remifentanil/rate_ml_per_h/<pump>,             a remifentanil pump's rate (mL/h), its delivery and the
+    remifentanil/ug_per_kg_per_min/delivered/<pump>,  controller's request in ug/kg/min, the cumulative dose
+    remifentanil/ug_per_kg_per_min/requested/<controller>,  (ug) and the two-drug patient's remifentanil Cp
+    remifentanil/dose_ug/<pump>,                   and Ce (ng/mL); only in a two-drug case (`has_remifentanil`:
+    remifentanil/concentration/cp|ce/<patient>     a propofol-only view has no remifentanil entity or panel)
     controller_mode/<controller>,                  lanes (state timelines): the controller's mode, the BIS
     bis_signal/<monitor>, alarms/<room>            signal, the room's highest active alarm;
     devices/<room>                                 the device strip (all present, which are absent)
-    numerics/bis|controller|infusion|ce/<device>   the current numbers (markdown, at the time cursor)
+    numerics/bis|controller|infusion|remifentanil|ce/<device>   the current numbers (markdown, at the time
+                                                   cursor; infusion: propofol's pump, remifentanil: its own)
     header/<room>                                  the case header (static markdown)
     metrics                                        the case metrics and their basis (static markdown)
     events/alarms|case|operator|pumps|signal|data  clinical text logs; events/recorder: housekeeping
@@ -31,6 +37,7 @@ receive time: the recorder's `log_time`, or the live view's own).
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import rerun.blueprint as rrb
@@ -60,6 +67,13 @@ TARGET_CE = "concentration/target_ce"
 MODEL_CE = "concentration/model_ce"
 INNOVATION = "innovation"
 STIMULATION = "stimulation"
+REMIFENTANIL = "remifentanil"  # every remifentanil signal is under it (a two-drug case)
+REMI_RATE_ML_PER_H = "remifentanil/rate_ml_per_h"
+REMI_DELIVERED_UG_KG_MIN = "remifentanil/ug_per_kg_per_min/delivered"
+REMI_REQUESTED_UG_KG_MIN = "remifentanil/ug_per_kg_per_min/requested"
+REMI_INFUSED_UG = "remifentanil/dose_ug"
+REMI_CP = "remifentanil/concentration/cp"
+REMI_CE = "remifentanil/concentration/ce"
 PRESENCE = "presence"  # (kept for entity_path: the kind is part of a presence path)
 
 # lanes: `<lane>/<device>`, or `<lane>/<room>` for the room's own (room_lane)
@@ -73,6 +87,7 @@ LANES = (LANE_MODE, LANE_SIGNAL, LANE_ALARMS)  # (faults: markers, and the signa
 NUM_BIS = "numerics/bis"
 NUM_CONTROLLER = "numerics/controller"
 NUM_INFUSION = "numerics/infusion"
+NUM_REMIFENTANIL = "numerics/remifentanil"
 NUM_CE = "numerics/ce"
 HEADER = "header"
 METRICS = "metrics"  # the case metrics (static markdown: the converter's, from the recording)
@@ -124,6 +139,12 @@ def entity_path(signal: str, device: Device, several_rooms: bool) -> str:
     return f"{signal}/{label}"
 
 
+def has_remifentanil(entities: Iterable[str]) -> bool:
+    """Whether a view holds a remifentanil signal (then its blueprint has the remifentanil panels)."""
+    return any(e == REMIFENTANIL or e.startswith(REMIFENTANIL + "/") or e.startswith(NUM_REMIFENTANIL + "/")
+               for e in entities)
+
+
 def room_lane(signal: str, room: str) -> str:
     """The entity of a room's own row (its alarm lane, its device strip, its header): `<signal>/<room>`."""
     return f"{signal}/{room}"
@@ -165,37 +186,63 @@ def _numbers(origin: str, name: str) -> rrb.TextDocumentView:
 
 # rows of the main column; the numerics column beside it shares them, so each number sits by its plot
 _ROWS = [4.1, 2.8, 1.5, 1.6]
+_ROWS_TWO_DRUGS = [4.1, 2.6, 1.4, 1.4, 1.6]  # a remifentanil row below propofol's infusion
 
 
-def blueprint(several_rooms: bool = False) -> rrb.Blueprint:
+def blueprint(several_rooms: bool = False, two_drugs: bool = False) -> rrb.Blueprint:
     """A clinical display: the case header on top; BIS (target, band, gaps where the signal is lost, event
     markers), the lanes (mode, BIS signal, alarm), infusion (mL/h, mg/kg/h, dose) and
     concentrations (Cp, Ce, model and target Ce; innovation and stimulation apart), on one linked
     case-time axis from 0, with the current numbers beside them; the clinical events below (the recorder's
-    housekeeping in a tab behind them) beside the device strip and the case metrics."""
+    housekeeping in a tab behind them) beside the device strip and the case metrics.
+
+    With `two_drugs` (a case with a remifentanil pump: `has_remifentanil`) the propofol panels say propofol,
+    and remifentanil has panels of its own beside them: a row below propofol's infusion (mL/h, ug/kg/min
+    delivered and requested, cumulative dose in ug) with its numeric, and its Cp and Ce (ng/mL) beside
+    propofol's concentrations. Without it the display is the propofol-only one, panel for panel."""
     legend = several_rooms
-    main = rrb.Vertical(
+    drug = "Propofol " if two_drugs else ""
+    infusion = rrb.Horizontal(
+        _plot(f"/{RATE_ML_PER_H}", f"{drug}infusion mL/h (pump)" if two_drugs else "Infusion mL/h (pump)", legend=legend),
+        _plot("/infusion/mg_per_kg_per_h", f"{drug}mg/kg/h: delivered blue, requested orange", legend=legend),
+        _plot("/dose", f"{drug}cumulative dose mg" if two_drugs else "Cumulative dose mg", legend=legend),
+    )
+    concentration = _plot("/concentration", f"{drug}ug/mL — Ce (orange, wide) · model Ce (purple) · Cp (red) · "
+                                            "target Ce (green)", legend=legend)
+    rows: list[rrb.Container | rrb.View] = [
         _plot("/bis", "BIS — measured (blue, gaps: signal lost or no reading) · target (green) · band target ± 5 (grey) · simulation "
               "truth (light grey) · ▼ alarm ◆ operator ■ fault ▲ target/limit", BIS_RANGE, legend=legend),
         rrb.StateTimelineView(origin="/", contents=[f"+ /{lane}/**" for lane in LANES],
                               name="Controller mode · BIS signal · highest active alarm", time_view=_axis()),
-        rrb.Horizontal(
-            _plot(f"/{RATE_ML_PER_H}", "Infusion mL/h (pump)", legend=legend),
-            _plot("/infusion/mg_per_kg_per_h", "mg/kg/h: delivered blue, requested orange", legend=legend),
-            _plot("/dose", "Cumulative dose mg", legend=legend),
-        ),
-        rrb.Horizontal(
-            _plot("/concentration", "ug/mL — Ce (orange, wide) · model Ce (purple) · Cp (red) · target Ce (green)",
+        infusion,
+    ]
+    numbers: list[rrb.Container | rrb.View] = [_numbers(f"/{NUM_BIS}", "BIS now"), _numbers(f"/{NUM_CONTROLLER}", "Mode, target"),
+               _numbers(f"/{NUM_INFUSION}", "Infusion now")]
+    if two_drugs:
+        rows.append(rrb.Horizontal(
+            _plot(f"/{REMI_RATE_ML_PER_H}", "Remifentanil infusion mL/h (pump)", legend=legend),
+            _plot("/remifentanil/ug_per_kg_per_min", "Remifentanil ug/kg/min: delivered violet, requested orange",
                   legend=legend),
+            _plot(f"/{REMI_INFUSED_UG}", "Remifentanil cumulative dose ug", legend=legend),
+        ))
+        numbers.append(_numbers(f"/{NUM_REMIFENTANIL}", "Remifentanil now"))
+        rows.append(rrb.Horizontal(
+            concentration,
+            _plot("/remifentanil/concentration", "Remifentanil ng/mL — Ce (wide) · Cp", legend=legend),
+            _plot(f"/{INNOVATION}", "Innovation ug/mL", legend=legend),
+            _plot(f"/{STIMULATION}", "Stimulation +BIS", legend=legend),
+            column_shares=[2.2, 1.6, 1.0, 1.0],
+        ))
+    else:
+        rows.append(rrb.Horizontal(
+            concentration,
             _plot(f"/{INNOVATION}", "Innovation ug/mL", legend=legend),
             _plot(f"/{STIMULATION}", "Stimulation +BIS", legend=legend),
             column_shares=[3, 1.3, 1.3],
-        ),
-        row_shares=_ROWS,
-    )
-    numbers = rrb.Vertical(_numbers(f"/{NUM_BIS}", "BIS now"), _numbers(f"/{NUM_CONTROLLER}", "Mode, target"),
-                           _numbers(f"/{NUM_INFUSION}", "Infusion now"), _numbers(f"/{NUM_CE}", "Ce now"),
-                           row_shares=_ROWS)
+        ))
+    numbers.append(_numbers(f"/{NUM_CE}", "Ce now"))
+    shares = _ROWS_TWO_DRUGS if two_drugs else _ROWS
+    main = rrb.Vertical(*rows, row_shares=shares)
     events = rrb.Tabs(
         _log("Clinical events", [f"+ /{e}" for e in CLINICAL_EVENTS]),
         _log("Recorder and devices (housekeeping)", [f"+ /{e}" for e in HOUSEKEEPING_EVENTS]),
@@ -205,7 +252,7 @@ def blueprint(several_rooms: bool = False) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Vertical(
             _numbers(f"/{HEADER}", "Case"),
-            rrb.Horizontal(main, numbers, column_shares=[5, 1]),
+            rrb.Horizontal(main, rrb.Vertical(*numbers, row_shares=shares), column_shares=[5, 1]),
             rrb.Horizontal(events, devices, metrics, column_shares=[2.2, 0.8, 2.0]),
             row_shares=[0.5, 9.2, 2.6],
         ),

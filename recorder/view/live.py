@@ -132,6 +132,7 @@ class LiveView:
         self.stop = StopEvent()
         self.rows = LiveRows(several_rooms=cfg.room == "*")
         self._styles: dict[str, AnyStyle] = {}
+        self.two_drugs = False  # the remifentanil panels are shown (from the first remifentanil signal on)
         self.stream = rr.RecordingStream(APP_ID, recording_id=f"live-{cfg.room}-{time.strftime('%Y%m%d-%H%M%S')}")
         bp = blueprint(several_rooms=cfg.room == "*")
         if cfg.save is not None:
@@ -179,7 +180,12 @@ class LiveView:
             for key, payload, _ in items:
                 if payload is True:
                     self._ask_info(key)
-            send(self.stream, self.rows.handle(items), self._styles)
+            batch = self.rows.handle(items)
+            if not self.two_drugs and layout.has_remifentanil([*batch.scalars, *batch.docs]):
+                self.two_drugs = True  # a remifentanil pump (or a two-drug patient) came: its panels beside propofol's
+                self.stream.send_blueprint(blueprint(several_rooms=self.cfg.room == "*", two_drugs=True),
+                                           make_active=True, make_default=True)
+            send(self.stream, batch, self._styles)
         return len(items)
 
     def _counts(self) -> tuple[int, int, int]:

@@ -156,12 +156,21 @@ def _non_negative(name: str, v: float) -> float:
     return float(v)
 
 
-# Defaults: ekf_mpc.py's, tuned on the 13 Table 1 patients in the two-drug case (see tests/test_miso_mpc.py)
+# Defaults: ekf_mpc.py's but for four, chosen on the 13 Table 1 patients in the two-drug case (Minto, Bouillon
+# C50r 19.3 ng/mL, beta 0) by `mcps.app.twodrug_sim.score`'s objective (30 min noise-free, and with noise std 3 seed 1
+# and the +10 BIS step) over rate_weight {1e4, 3e4, 1e5, 3e5} x low_weight {16, 32, 64, 128} x q_log_ce50
+# {1e-5, 3e-5, 1e-4} x decision_every_s {15, 30}: rate_weight 3e4 (ekf_mpc's 1e5), low_weight 128 (32),
+# q_log_ce50 1e-4 (1e-5), decision_every_s 15 (30). Noise-free: mean IAE 58 BIS min, worst nadir 49.8, worst TT
+# 2.3 min, worst final error 0.05 (miso-pid: 126, 45.9, 2.8, 0.28); noisy step case: mean IAE 145 (miso-pid 182).
+# Beside miso-pid on cases not tuned on: the 13 patients for 60 min with the Struys stimulation and noise seed 2,
+# mean IAE 376 vs 398, worst TT 3.7 vs 2.8 min, lowest BIS after minute 5 34.3 vs 33.7; `mcps trial` of 40 drawn
+# patients (seed 1, schnider-bouillon, Struys, 60 min, noise), medians: time below 40 97 vs 291 s, IAE 407 vs 427,
+# infusion TV 762 vs 6473 mg/min, in 40-60 75.7 vs 73.9 %, all induced within 5 min (miso-pid 37 of 40).
 DEFAULTS: Final[dict[str, float]] = {
-    "horizon_s": 300.0, "block_s": 30.0, "eval_every_s": 5.0, "rate_weight": 1e5, "plan_weight": 50.0,
-    "low_weight": 32.0, "measurement_var_bis2": 36.0, "q_log_ke0": 1e-6, "q_log_ce50": 1e-5,
+    "horizon_s": 300.0, "block_s": 30.0, "eval_every_s": 5.0, "rate_weight": 3e4, "plan_weight": 50.0,
+    "low_weight": 128.0, "measurement_var_bis2": 36.0, "q_log_ke0": 1e-6, "q_log_ce50": 1e-4,
     "prior_var_log_ke0": 0.2, "prior_var_log_ce50": 0.25, "prior_var_log_gamma": 0.16, "q_log_gamma": 0.0,
-    "decision_every_s": 30.0, "induction_rate_weight": 3000.0, "induction_band_bis": 5.0,
+    "decision_every_s": 15.0, "induction_rate_weight": 3000.0, "induction_band_bis": 5.0,
     "induction_q_log_ce50": 3e-4,
 }
 

@@ -58,8 +58,10 @@ def trial(
                                  "patient's demographics (no drawn PK-PD variability)."),
     controller: list[str] = typer.Option(list(DEFAULT_CONTROLLERS), "--controller", "-c",
                                          help="A controller to run on the patients; repeat for several "
-                                              "(side by side). miso-pid gives propofol and remifentanil (MISO "
-                                              "PID, Bouillon 2004 surface, Minto remifentanil PK; needs --truth "
+                                              "(side by side). miso-pid and miso-mpc give propofol and "
+                                              "remifentanil (MISO PID; EKF-MPC on Schnider + Minto models from "
+                                              "the demographics; Bouillon 2004 surface, Minto remifentanil PK; "
+                                              "per-drug columns; needs --truth "
                                               "schnider-bouillon or schnider: the eleveld truth's split Hill "
                                               "slope has no two-drug surface).",
                                          show_default=", ".join(DEFAULT_CONTROLLERS)),

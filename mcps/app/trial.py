@@ -17,7 +17,8 @@ effect plus stimulation, what the patient's state is, not the monitor's noise):
 Per drug: the propofol dose (mg) and mean rate (mg/kg/h) of every controller; the remifentanil dose (ug) and
 mean rate (ug/kg/min) of a two-drug controller, blank (`mcps.app.report.BLANK`) for a propofol-only one.
 
-Two drugs: `TWO_DRUG_CONTROLLERS` ("miso-pid", `controller.miso_pid.MisoPID`) are trial controller names beside
+Two drugs: `TWO_DRUG_CONTROLLERS` (`controller.miso.MISO_CONTROLLERS`: "miso-pid", `controller.miso_pid.MisoPID`, and
+"miso-mpc", `controller.miso_mpc.MisoMPC`, given each patient's demographics) are trial controller names beside
 the registered propofol-only ones, run by `mcps.app.twodrug_sim.run_twodrug_case` on the same drawn patients
 and seeds (noise stream i for patient i, the same stimulation): each patient's propofol truth as its PK and
 Hill curve inside the Bouillon 2004 response surface (`mcps.core.twodrug`), remifentanil PK Minto 1997 from
@@ -31,6 +32,7 @@ pumps' limits (the propofol limit is the pump core's default).
 from __future__ import annotations
 
 import csv
+import inspect
 import io
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -39,6 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from controller.miso import MISO_CONTROLLERS
+from controller.miso_mpc import demographics_of
 from devices.patient.model import TRUTH_MODELS, PatientBatch, PatientTraits, VariedPatient, truth_patient
 from mcps.app.population import ADULTS, AdultPopulation, draw_demographics, patient_rng
 from mcps.app.report import BLANK
@@ -51,7 +55,7 @@ INDUCED_WITHIN_MIN = 5.0
 LOW_BIS = 40.0
 LOW_BIS_LIMIT_S = 60.0
 BAND_BIS = (40.0, 60.0)
-TWO_DRUG_CONTROLLERS = ("miso-pid",)  # trial controllers of propofol and remifentanil (module docstring)
+TWO_DRUG_CONTROLLERS = tuple(MISO_CONTROLLERS)  # trial controllers of propofol and remifentanil (module docstring)
 
 
 class TrialError(McpsError, ValueError):
@@ -234,7 +238,7 @@ def run_trial(cfg: TrialConfig, controllers: Sequence[ControllerSpec] = ("model-
         taken.add(label)
         cb = None if progress is None else (lambda done, total, lb=label: progress(lb, done, total))
         if name in TWO_DRUG_CONTROLLERS:
-            runs.append(_two_drug_run(cfg, label, params, patients, cb))
+            runs.append(_two_drug_run(cfg, name, label, params, patients, cb))
             continue
         params = {"target_bis": cfg.target_bis, **params} if name != "tci" else params
         case_cfg = CaseConfig(patient_ids=(), controller=name, controller_params=params, duration_s=cfg.duration_s,
@@ -265,17 +269,20 @@ def check_two_drug(cfg: TrialConfig, names: Sequence[str]) -> None:
             "'schnider') for a trial with a two-drug controller")
 
 
-def _two_drug_run(cfg: TrialConfig, label: str, params: dict[str, Any], patients: list[VariedPatient],
+def _two_drug_run(cfg: TrialConfig, name: str, label: str, params: dict[str, Any], patients: list[VariedPatient],
                   progress: Callable[[int, int], None] | None) -> ControllerRun:
     """A two-drug controller on the trial's patients: their propofol truth (PK and Hill PD; one slope, as
-    `check_two_drug` ensures) in the response surface, Minto remifentanil PK from their demographics."""
+    `check_two_drug` ensures) in the response surface, Minto remifentanil PK from their demographics. A model-based
+    two-drug controller (one taking `demographics`, as miso-mpc) is given the patients' demographics, never
+    their PK or PD."""
     from mcps.app.twodrug_sim import TwoDrugCase, run_twodrug_case
     from mcps.core.twodrug import TwoDrugBatch
     params = {"target_bis": cfg.target_bis, **params}
     target = float(params.pop("target_bis"))
     case = TwoDrugCase(patient_ids=tuple(range(1, len(patients) + 1)), duration_s=cfg.duration_s, dt_s=cfg.dt_s,
                        target_bis=target, noise_seed=cfg.seed if cfg.noise else None,
-                       noise_std_bis=cfg.noise_std_bis, disturbance=cfg.disturbance, controller_params=params)
+                       noise_std_bis=cfg.noise_std_bis, disturbance=cfg.disturbance, controller=name,
+                       controller_params=_with_demographics(name, params, patients))
     batch = TwoDrugBatch(tuple(p.traits for p in patients), cfg.dt_s, pks=tuple(p.pk for p in patients))
     r = run_twodrug_case(case, batch, progress)
     nan = np.full_like(r.ce_ug_per_ml, np.nan)
@@ -288,6 +295,13 @@ def _two_drug_run(cfg: TrialConfig, label: str, params: dict[str, Any], patients
     outcomes = [criteria(label, p.traits, r.t_s, bis[:, i], r.propofol_mg_per_s[:, i], cfg, p.truth,
                          r.remifentanil_ug_per_s[:, i]) for i, p in enumerate(patients)]
     return ControllerRun(label, outcomes, as_case, r.remifentanil_ug_per_s)
+
+
+def _with_demographics(name: str, params: dict[str, Any], patients: list[VariedPatient]) -> dict[str, Any]:
+    """The two-drug controller's keyword arguments, with the patients' demographics if it takes them."""
+    if "demographics" in params or "demographics" not in inspect.signature(MISO_CONTROLLERS[name]).parameters:
+        return params
+    return {**params, "demographics": demographics_of([p.traits for p in patients])}
 
 
 # ---- summary -----------------------------------------------------------------------------------------------

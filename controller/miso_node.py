@@ -67,7 +67,7 @@ from controller.inputs import InputLimits, SampleGate, Verdict
 from controller.lease import Lease
 from controller.miso import MISO_CONTROLLERS, MisoController, make_miso
 from controller.miso_pid import REMIFENTANIL_CONCENTRATION_UG_PER_ML
-from controller.pairing import WINDOW_STEPS, Arrival
+from controller.pairing import WINDOW_STEPS, Arrival, LockstepPairing
 from mcps.core import keys
 from mcps.core.messages import (
     DEFAULT_TTL_S,
@@ -198,11 +198,15 @@ class PumpRoutes:
 class MisoPairing:
     """Lockstep pairing of two pumps (pure): step k is decided on the BIS sample of step k and, for every drug
     whose pump is in the loop, its delivery of step k - 1 (none before step 0), in step order, each step once.
-    Bounded like `controller.pairing.LockstepPairing` (`WINDOW_STEPS`)."""
+    The BIS samples are kept as `controller.pairing.LockstepPairing` keeps them (re-sent, stale, ahead), the
+    deliveries within the same window (`WINDOW_STEPS`)."""
 
-    k_next: int = 0
-    bis_wait: dict[int, BisMeasurement] = field(default_factory=dict)
+    samples: LockstepPairing = field(default_factory=LockstepPairing)  # its BIS half (its deliveries unused)
     delivered: dict[str, dict[int, float]] = field(default_factory=lambda: {d: {} for d in DRUGS})
+
+    @property
+    def k_next(self) -> int:
+        return self.samples.k_next
 
     def on_delivery(self, drug: str, step: int, delivered_mg_per_s: float) -> Arrival:
         if step < self.k_next - 1:
@@ -213,25 +217,20 @@ class MisoPairing:
         return Arrival.NEW
 
     def on_bis(self, m: BisMeasurement) -> Arrival:
-        if m.step < self.k_next:
-            return Arrival.RESENT if m.step == self.k_next - 1 else Arrival.STALE
-        if m.step > self.k_next + WINDOW_STEPS:
-            return Arrival.AHEAD
-        self.bis_wait[m.step] = m
-        return Arrival.NEW
+        return self.samples.on_bis(m)
 
     def ready(self, drugs: tuple[str, ...]) -> Iterator[tuple[BisMeasurement, dict[str, float]]]:
         """The steps that can be decided now with the pumps of `drugs` in the loop, in order: (BIS sample,
         delivered mg/s per drug over the step before; 0.0 for a drug not in the loop). Each is consumed."""
-        while self.k_next in self.bis_wait and (self.k_next == 0
-                                                or all(self.k_next - 1 in self.delivered[d] for d in drugs)):
-            k = self.k_next
-            m = self.bis_wait.pop(k)
+        s = self.samples
+        while s.k_next in s.bis_wait and (s.k_next == 0 or all(s.k_next - 1 in self.delivered[d] for d in drugs)):
+            k = s.k_next
+            m = s.bis_wait.pop(k)
             got = {d: 0.0 if k == 0 or d not in drugs else self.delivered[d][k - 1] for d in DRUGS}
             for d in DRUGS:
-                for old in [s for s in self.delivered[d] if s < k]:
+                for old in [j for j in self.delivered[d] if j < k]:
                     del self.delivered[d][old]
-            self.k_next = k + 1
+            s.k_next = k + 1
             yield m, got
 
 
@@ -334,6 +333,7 @@ class MisoNode:
         self.last_status_s: dict[str, float] = {d: 0.0 for d in DRUGS}  # monotonic s of its latest status
         self.last_delivered: dict[str, float] = {d: 0.0 for d in DRUGS}
         self.lost_alarm: dict[str, bool] = {d: False for d in DRUGS}
+        self.clock_pump = PROPOFOL  # whose status times the BIS gate (wall clock)
         self.incompatible: dict[str, str] = {}
         self.mode: Mode = Modes.WAITING_FOR_DEVICES
         self.published_mode: Mode | None = None
@@ -515,7 +515,11 @@ class MisoNode:
         self.last_status_s[drug] = time.monotonic()
         self.last_delivered[drug] = st.delivered_mg_per_s
         self.leases[drug].on_status(st.lease_holder)
-        if drug == PROPOFOL:
+        clock = PROPOFOL if self.in_loop[PROPOFOL] else REMIFENTANIL  # the loop's clock: its propofol pump's,
+        if drug == clock:  # while that is lost the remifentanil pump's (another clock: the BIS lead is taken afresh)
+            if clock != self.clock_pump:
+                self.clock_pump = clock
+                self.gate.reset()
             self.gate.on_pump_clock(st.t_s)
         if self.cfg.clock == "sim":
             if self.pairing.on_delivery(drug, st.step, st.delivered_mg_per_s) is Arrival.AHEAD:
@@ -523,9 +527,9 @@ class MisoNode:
                          drug, st.step, self.pairing.k_next)
             self._run_sim()
             return
-        if drug != PROPOFOL:
+        if drug != clock:
             return
-        # wall clock: the propofol pump's status stream is the fallback clock when BIS stops coming
+        # wall clock: the clock pump's status stream is the fallback clock when BIS stops coming
         self.status_since_bis += 1
         if self.ready and self.status_since_bis >= 3 and self.last_bis is not None:
             b = self.last_bis

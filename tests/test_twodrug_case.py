@@ -1,0 +1,160 @@
+"""The whole two-drug case on real processes (patient on both pumps, monitor, pump1 propofol, pump2 remifentanil,
+the MISO controller node, recorder): lockstep equals the in-process run bit for bit; kill -9 of either pump falls
+back as the MISO law says (alarm recorded); a pump of the wrong drug or concentration is refused with an alarm."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mcps.app.twodrug_sim import TwoDrugCase, run_twodrug_case
+from mcps.app.up import CaseRunner, CaseSpec
+from mcps.core import keys
+from mcps.core.messages import Alarm, BisMeasurement, ControllerState, PatientState, PumpCommand, PumpStatus
+from recorder.reading import load
+from tests.conftest import Inbox, wait_alive
+
+ROOM = keys.DEFAULT_ROOM
+PATIENT = 13
+
+
+def by_step(rec, msg_type, source: str | None = None) -> dict:
+    """The first recorded message of each step (a re-send repeats it), per type and (optionally) source."""
+    out: dict = {}
+    for d in rec.typed(msg_type):
+        if (source is None or d.msg.source == source) and d.msg.step >= 0:
+            out.setdefault(d.msg.step, d.msg)
+    return out
+
+
+def test_lockstep_two_drug_case_equals_the_in_process_run_bit_for_bit(tmp_path):
+    minutes, seed = 4.0, 3
+    r = CaseRunner(CaseSpec(out_dir=tmp_path, patient=PATIENT, miso="miso-pid", duration_min=minutes,
+                            noise_seed=seed, disturbance="step"))
+    try:
+        r.start()
+        r.wait_end(timeout_s=240)
+    finally:
+        codes = r.stop()
+    assert all(c == 0 for c in codes), f"exit codes {codes}"
+    rec = load(r.mcap_path)
+    ref = run_twodrug_case(TwoDrugCase((PATIENT,), minutes * 60.0, noise_seed=seed, disturbance="step", pumps=True))
+    n = len(ref.t_s)
+    p1, p2 = by_step(rec, PumpStatus, "pump1"), by_step(rec, PumpStatus, "pump2")
+    assert {p1[0].drug, p2[0].drug} == {"propofol", "remifentanil"} and p2[0].concentration_mg_per_ml == 0.05
+    propofol = np.array([p1[k].delivered_mg_per_s for k in range(n)])
+    remifentanil_ug = np.array([p2[k].delivered_mg_per_s for k in range(n)]) * 1000.0
+    np.testing.assert_array_equal(propofol, ref.propofol_mg_per_s[:, 0])
+    np.testing.assert_array_equal(remifentanil_ug, ref.remifentanil_ug_per_s[:, 0])
+    assert propofol.max() > 0 and remifentanil_ug.max() > 0
+    bis = by_step(rec, BisMeasurement)
+    np.testing.assert_array_equal([bis[k].bis for k in range(n)], ref.bis_measured[:, 0])
+    pat = by_step(rec, PatientState)
+    for field, col in (("cp_ug_per_ml", ref.cp_ug_per_ml), ("ce_ug_per_ml", ref.ce_ug_per_ml),
+                       ("cp_remifentanil_ng_per_ml", ref.cp_remifentanil_ng_per_ml),
+                       ("ce_remifentanil_ng_per_ml", ref.ce_remifentanil_ng_per_ml)):
+        np.testing.assert_array_equal([getattr(pat[k], field) for k in range(n)], col[:, 0], err_msg=field)
+    # the controller's states carry both requests and both deliveries it acted on (what audit re-runs)
+    st = by_step(rec, ControllerState, "controller1")
+    assert all(st[k].algorithm == "miso-pid" for k in range(n))
+    for k in range(1, n):
+        assert st[k].input_delivered_mg_per_s == propofol[k - 1]
+        assert st[k].input_remifentanil_delivered_mg_per_s == p2[k - 1].delivered_mg_per_s
+    assert max(st[k].requested_remifentanil_rate_mg_per_s for k in range(n)) > 0
+
+
+# -- losing a pump (wall clock, real processes) --------------------------------------------------------------
+def _start_case(procs, hub_session, tmp_path: Path, *, minutes: float = 10.0, pump2: tuple[str, ...] = ()) -> dict:
+    """Recorder, monitor, both pumps, the MISO controller and the patient in wall clock (x10); inboxes of the
+    room's alarms, controller states and pump statuses."""
+    wall = ("--clock", "wall")
+    inbox = {"alarm": Inbox(hub_session, keys.any_of(ROOM, "*", "alarm"), Alarm),
+             "state": Inbox(hub_session, keys.controller_state(ROOM, "controller1"), ControllerState),
+             "status": Inbox(hub_session, keys.any_of(ROOM, "pump", "status"), PumpStatus)}
+    procs.start("recorder", "record", *wall, "--out", str(tmp_path / "case.mcap"))
+    wait_alive(hub_session, keys.alive(ROOM, "recorder", "*"), proc=procs.procs["recorder"])
+    procs.start("monitor", "monitor", *wall, "--patient", "patient1")
+    procs.start("pump1", "pump", *wall, "--speed", "10", "--id", "pump1")
+    procs.start("pump2", "pump", *wall, "--speed", "10", "--id", "pump2", *(pump2 or ("--drug", "remifentanil")))
+    procs.start("controller", "controller", *wall, "--algorithm", "miso-pid", "--patient", "patient1",
+                "--monitor", "monitor1", "--pump", "pump1", "--remifentanil-pump", "pump2")
+    for kind, dev in (("monitor", "monitor1"), ("pump", "pump1"), ("pump", "pump2"), ("controller", "controller1")):
+        wait_alive(hub_session, keys.alive(ROOM, kind, dev), proc=procs.procs[kind if kind != "pump" else dev])
+    procs.start("patient", "patient", *wall, "--speed", "10", "--patient", str(PATIENT), "--duration-min",
+                str(minutes), "--pump", "pump1", "--remifentanil-pump", "pump2")
+    return inbox
+
+
+def _recorded_alarms(procs, tmp_path: Path) -> list[Alarm]:
+    """Stop the case (the recorder last) and read the alarms it recorded."""
+    for name, p in procs.procs.items():
+        if name != "recorder" and p.poll() is None:
+            procs.stop(name)
+    procs.stop("recorder")
+    return [d.msg for d in load(tmp_path / "case.mcap").typed(Alarm)]
+
+
+def test_kill9_of_the_remifentanil_pump_leaves_propofol_alone_with_an_alarm(procs, hub, tmp_path):
+    inbox = _start_case(procs, hub[1], tmp_path)
+    before = inbox["state"].wait(lambda s: s.t_s > 60 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0,
+                                 timeout_s=90, what="both drugs given for a minute")
+    procs.kill9("pump2")
+    alarm = inbox["alarm"].wait(lambda a: a.alarm_id == "controller1.pump-absent-remifentanil" and a.active,
+                                timeout_s=30, what="the remifentanil pump's absence alarm")
+    assert alarm.priority == "medium" and "pump2" in alarm.text and "propofol alone" in alarm.text
+    # propofol goes on alone: its requests keep coming (case time goes on), remifentanil asked for no more
+    since = len(inbox["state"])
+    after = inbox["state"].wait(lambda s: s.t_s > before.t_s + 30, since=since, timeout_s=60,
+                                what="30 s more of the loop after the kill")
+    later = inbox["state"].items[since:]
+    assert all(s.requested_remifentanil_rate_mg_per_s == 0.0 for s in later[1:])
+    assert any(s.requested_rate_mg_per_s > 0 for s in later) and after.mode == "closed-loop"
+    n = len(inbox["status"])
+    inbox["status"].wait(lambda s: s.source == "pump1" and s.t_s > before.t_s + 30, since=n, timeout_s=30,
+                         what="the propofol pump still delivering")
+    recorded = _recorded_alarms(procs, tmp_path)
+    assert any(a.alarm_id == "controller1.pump-absent-remifentanil" and a.active for a in recorded)
+
+
+def test_kill9_of_the_propofol_pump_stops_remifentanil_with_a_high_alarm(procs, hub, tmp_path):
+    inbox = _start_case(procs, hub[1], tmp_path)
+    before = inbox["state"].wait(lambda s: s.t_s > 60 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0,
+                                 timeout_s=90, what="both drugs given for a minute")
+    procs.kill9("pump1")
+    alarm = inbox["alarm"].wait(lambda a: a.alarm_id == "controller1.pump-absent-propofol" and a.active,
+                                timeout_s=30, what="the propofol pump's absence alarm")
+    assert alarm.priority == "high" and "pump1" in alarm.text and "remifentanil stopped" in alarm.text
+    since = len(inbox["state"])
+    inbox["state"].wait(lambda s: s.t_s > before.t_s + 20, since=since, timeout_s=60, what="20 s more of decisions")
+    later = inbox["state"].items[since + 1:]
+    assert later and all(s.requested_rate_mg_per_s == 0.0 and s.requested_remifentanil_rate_mg_per_s == 0.0
+                         for s in later)
+    assert all(s.mode == "waiting-for-devices" for s in later)
+    n = len(inbox["status"])
+    inbox["status"].wait(lambda s: s.source == "pump2" and s.rate_ml_per_h == 0.0 and s.delivered_mg_per_s == 0.0,
+                         since=n, timeout_s=30, what="the remifentanil pump at 0")
+    recorded = _recorded_alarms(procs, tmp_path)
+    assert any(a.alarm_id == "controller1.pump-absent-propofol" and a.active and a.priority == "high"
+               for a in recorded)
+
+
+@pytest.mark.parametrize("pump2, words", [
+    (("--drug", "remifentanil", "--concentration-mg-per-ml", "0.5"),
+     ("pump2", "remifentanil at 0.5 mg/mL", "expects remifentanil at 0.05 mg/mL")),
+    ((), ("pump2", "configured as the remifentanil pump but announces 'propofol'")),
+], ids=["wrong-concentration", "wrong-drug"])
+def test_a_pump_of_the_wrong_drug_or_concentration_is_refused_with_an_alarm(procs, hub, pump2, words):
+    session = hub[1]
+    alarms = Inbox(session, keys.any_of(ROOM, "controller", "alarm"), Alarm)
+    commands = Inbox(session, keys.pump_command(ROOM, "pump2"), PumpCommand)
+    sim = ("--clock", "sim")
+    procs.start("pump1", "pump", *sim, "--id", "pump1")
+    procs.start("pump2", "pump", *sim, "--id", "pump2", *(pump2 or ("--drug", "propofol")))
+    procs.start("controller", "controller", *sim, "--algorithm", "miso-pid", "--pump", "pump1",
+                "--remifentanil-pump", "pump2")
+    a = alarms.wait(lambda a: a.condition == "incompatible-device" and a.active, timeout_s=30,
+                    what="the incompatible-device alarm")
+    assert all(w in a.text for w in words), a.text
+    assert "refusing pump pump2" in procs.log("controller")
+    assert len(commands) == 0  # never commanded

@@ -38,11 +38,12 @@ patient's `case-end`) ends it as it ends the single-drug controller.
 """
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import json
 import logging
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, cast
 
@@ -54,6 +55,7 @@ from controller import modes
 from controller import operator as ops
 from controller.base import ControllerError, Observation, encode_state
 from controller.discovery import (
+    DEFAULT_TRAITS,
     NEEDS,
     Binding,
     Choice,
@@ -62,10 +64,12 @@ from controller.discovery import (
     LoopNeeds,
     check_compatible,
     monitor_range,
+    traits_from_record,
 )
 from controller.inputs import InputLimits, SampleGate, Verdict
 from controller.lease import Lease
 from controller.miso import MISO_CONTROLLERS, MisoController, make_miso
+from controller.miso_mpc import demographics_of
 from controller.miso_pid import REMIFENTANIL_CONCENTRATION_UG_PER_ML
 from controller.pairing import WINDOW_STEPS, Arrival, LockstepPairing
 from mcps.core import keys
@@ -86,7 +90,7 @@ from mcps.core.messages import (
     now_us,
 )
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
-from mcps.core.pkpd import DEFAULT_CONCENTRATION_MG_PER_ML, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
+from mcps.core.pkpd import DEFAULT_CONCENTRATION_MG_PER_ML, PatientTraits, mg_per_s_to_ml_per_h, ml_per_h_to_mg_per_s
 from mcps.core.ratelimit import RateLimitedLog
 from mcps.core.signing import SigningKey, Verifier
 
@@ -257,6 +261,15 @@ def limits_parameters(ctrl_cls: type[Any], propofol: PumpLimits, remifentanil: P
     return {k: float(v) for k, v in given.items() if k in accepted}
 
 
+def patient_parameters(ctrl_cls: type[Any], traits: Sequence[Any]) -> dict[str, Any]:
+    """The patient-derived keyword arguments of a MISO controller class: the patients' demographics for a law
+    built on models of them (one taking `demographics`, as miso-mpc), from records with age_yr, weight_kg,
+    height_cm and sex; {} for one that takes none (miso-pid)."""
+    if "demographics" not in inspect.signature(ctrl_cls).parameters:
+        return {}
+    return {"demographics": demographics_of(traits)}
+
+
 def pump_rates_ml_per_h(propofol_mg_per_s: float, remifentanil_ug_per_s: float, propofol: PumpLimits,
                         remifentanil: PumpLimits) -> tuple[float, float]:
     """The commanded rates (mL/h) of both pumps for the law's rates: mg/s at each pump's concentration (the
@@ -306,7 +319,9 @@ class MisoNodeConfig:
     def __post_init__(self) -> None:
         if self.algorithm not in MISO_CONTROLLERS:
             raise MisoNodeError(f"unknown two-drug law {self.algorithm!r}; known: {', '.join(sorted(MISO_CONTROLLERS))}")
-        make_miso(self.algorithm, 1, self.dt_s, **self.params)  # its parameters are checked before any network
+        # its parameters are checked before any network (a model-based law on a placeholder patient)
+        make_miso(self.algorithm, 1, self.dt_s,
+                  **{**patient_parameters(MISO_CONTROLLERS[self.algorithm], [DEFAULT_TRAITS]), **self.params})
 
 
 class MisoNode:
@@ -329,6 +344,7 @@ class MisoNode:
         self.pairing = MisoPairing()
         self.ctrl: MisoController | None = None
         self.pumps: dict[str, PumpLimits] = {}  # drug -> the limits the law was built with
+        self.traits: PatientTraits | None = None  # the patient the law was built for (its record's demographics)
         self.in_loop: dict[str, bool] = {d: False for d in DRUGS}  # the pump is there (alive, not silent)
         self.last_status_s: dict[str, float] = {d: 0.0 for d in DRUGS}  # monotonic s of its latest status
         self.last_delivered: dict[str, float] = {d: 0.0 for d in DRUGS}
@@ -486,7 +502,9 @@ class MisoNode:
         self.pumps = {d: PumpLimits(i.concentration_mg_per_ml, i.max_rate_ml_per_h) for d, i in ((PROPOFOL, p),
                                                                                                 (REMIFENTANIL, r))}
         cls = MISO_CONTROLLERS[self.cfg.algorithm]
-        params = {**limits_parameters(cls, self.pumps[PROPOFOL], self.pumps[REMIFENTANIL]), **self.cfg.params}
+        traits = self.traits = traits_from_record(self.discovery.selected["patient"])  # (checked when chosen)
+        params = {**limits_parameters(cls, self.pumps[PROPOFOL], self.pumps[REMIFENTANIL]),
+                  **patient_parameters(cls, [traits]), **self.cfg.params}
         self.ctrl = make_miso(self.cfg.algorithm, 1, self.cfg.dt_s, **params)
         log.info("two-drug loop built: %s, propofol pump %s, remifentanil pump %s", self.cfg.algorithm, p.source,
                  r.source)
@@ -497,6 +515,7 @@ class MisoNode:
         self.node.set_detail({
             "algorithm": self.cfg.algorithm, "drugs": ",".join(DRUGS),
             "parameters": json.dumps(self.ctrl.parameters(), sort_keys=True), "dt_s": repr(self.cfg.dt_s),
+            **({"patient": json.dumps(dataclasses.asdict(self.traits))} if self.traits is not None else {}),
             "pump": self.routes.source(PROPOFOL) or "-", "remifentanil_pump": self.routes.source(REMIFENTANIL) or "-",
             "monitor": self.discovery.source("monitor") or "-",
             **{f"{d}_concentration_mg_per_ml": repr(lp.concentration_mg_per_ml) for d, lp in self.pumps.items()},

@@ -15,6 +15,7 @@ from controller.miso_node import (
     PumpLimits,
     PumpRoutes,
     limits_parameters,
+    patient_parameters,
     pump_lost,
     pump_rates_ml_per_h,
 )
@@ -149,6 +150,15 @@ def test_the_law_is_built_with_both_pumps_limits():
 
     assert limits_parameters(Narrow, PumpLimits(10.0, 600.0), PumpLimits(0.05, 300.0)) == {
         "propofol_max_ml_per_h": 600.0}
+
+
+def test_a_model_based_law_is_given_the_patients_demographics_and_a_pid_none():
+    from controller.miso_mpc import MisoMPC
+    from devices.patient.model import patient_by_id
+    t = patient_by_id(13)
+    assert patient_parameters(MisoPID, [t]) == {}
+    assert patient_parameters(MisoMPC, [t]) == {"demographics": ((t.age_yr, t.weight_kg, t.height_cm, t.sex),)}
+    MisoNodeConfig(algorithm="miso-mpc")  # checked on a placeholder patient before its record is known
 
 
 def test_lost_pump_alarms():

@@ -25,7 +25,7 @@ import numpy as np
 
 from controller.base import Observation
 from controller.miso import MISO_CONTROLLERS, make_miso
-from controller.miso_node import DRUGS, PumpLimits, limits_parameters, pump_rates_ml_per_h
+from controller.miso_node import DRUGS, PumpLimits, limits_parameters, patient_parameters, pump_rates_ml_per_h
 from devices.monitor.model import BandLimitedNoise, disturbance_by_name, measured_bis, noise_rng
 from devices.patient.model import DEFAULT_PATIENT_ID, PatientTraits, patient_by_id
 from devices.pump.model import DrugLibraryEntry, PumpCore
@@ -131,7 +131,8 @@ def run_twodrug_case(case: TwoDrugCase, patients: TwoDrugBatch | None = None,
     if case.pumps:
         entries = _library()
         lims = tuple(PumpLimits(e.concentration_mg_per_ml, e.max_rate_ml_per_h) for e in entries)
-        params = {**limits_parameters(MISO_CONTROLLERS[case.controller], lims[0], lims[1]), **params}
+        cls = MISO_CONTROLLERS[case.controller]
+        params = {**limits_parameters(cls, lims[0], lims[1]), **patient_parameters(cls, batch.traits), **params}
         pumps = (PumpCore(entries[0], n, case.syringe_ml), PumpCore(entries[1], n, case.syringe_ml))
     ctrl = make_miso(case.controller, n, dt, target_bis=case.target_bis, **params)
     t = np.arange(steps) * dt

@@ -21,6 +21,7 @@ from controller.node import ControllerNode, ControllerNodeConfig
 from devices.monitor.node import MonitorNode, MonitorNodeConfig
 from devices.patient.model import DEFAULT_PATIENT_ID, patient_by_id
 from devices.patient.node import DEFAULT_DURATION_S, PatientNode, PatientNodeConfig
+from devices.pump.library import DRUG_LIBRARY
 from devices.pump.model import DrugLibraryEntry
 from devices.pump.node import PumpNode, PumpNodeConfig
 from devices.pump.safety import SafetyConfig
@@ -246,9 +247,11 @@ def test_every_default_is_the_configurations_own():
     assert param_default("patient", "--duration-min") == param_default("up", "--duration-min") == minutes
     assert param_default("simulate", "--duration-min") == SimulateConfig().duration_min == minutes
     drug, safety, pump = DrugLibraryEntry(), SafetyConfig(), PumpNodeConfig()
-    for option, value in (("--max-rate-ml-per-h", drug.max_rate_ml_per_h), ("--max-bolus-ml", drug.max_bolus_ml),
-                          ("--concentration-mg-per-ml", drug.concentration_mg_per_ml),
-                          ("--max-dose-mg-per-h", drug.max_dose_mg_per_h), ("--syringe-ml", pump.syringe_ml),
+    # the drug limits default to the --drug's library entry, and propofol's entry is the default one
+    assert param_default("pump", "--drug") == drug.drug and DRUG_LIBRARY[drug.drug] == drug
+    for option in ("--max-rate-ml-per-h", "--max-bolus-ml", "--concentration-mg-per-ml", "--max-dose-mg-per-h"):
+        assert param_default("pump", option) is None, option
+    for option, value in (("--syringe-ml", pump.syringe_ml),
                           ("--lease-s", safety.lease_s), ("--watchdog-s", safety.watchdog_s),
                           ("--hold-s", safety.hold_s), ("--fallback-ml-per-h", safety.fallback_rate_ml_per_h),
                           ("--id", pump.dev_id), ("--room", pump.room), ("--dt", pump.dt_s)):

@@ -19,6 +19,7 @@ from controller.operator import ClinicalLimits
 from devices.monitor.node import MonitorNodeConfig
 from devices.patient.model import DEFAULT_PATIENT_ID
 from devices.patient.node import PatientNodeConfig
+from devices.pump.library import DRUG_LIBRARY, library_default
 from devices.pump.model import DrugLibraryEntry
 from devices.pump.node import PumpNodeConfig
 from devices.pump.safety import SafetyConfig
@@ -51,6 +52,8 @@ ROUTER_LISTEN = "tcp/0.0.0.0:7447"  # what `mcps router` listens on unless told 
 TRUTH_HELP = ("The patient's PK-PD (the controller keeps its own model): schnider (Schnider PK, the Table 1 "
               "patient's Hill PD), eleveld (Eleveld 2018 PK and BIS) or schnider-bouillon (Schnider PK, "
               "Bouillon 2004 BIS); the last two typical unless --truth-seed draws them.")
+
+
 DISTURBANCE_HELP = ("Surgical stimulation added to the BIS: none, step (+10 from minute 10 to 20), struys (Struys "
                     "et al. 2004, 56 min) or struys-repeat (the same every 60 min).")
 
@@ -120,13 +123,18 @@ def pump(
     dev_id: str = typer.Option(PumpNodeConfig.dev_id, "--id", help="The pump's device id."), room: str = RoomOpt,
     clock: str = ClockOpt,
     speed: float = SpeedOpt, dt: float = DtOpt,
-    max_rate: float = typer.Option(DrugLibraryEntry.max_rate_ml_per_h, "--max-rate-ml-per-h",
-                                   help="Drug library maximum rate (mL/h)."),
-    concentration: float = typer.Option(DrugLibraryEntry.concentration_mg_per_ml, "--concentration-mg-per-ml",
-                                        help="Propofol concentration of the syringe (mg/mL)."),
-    max_bolus: float = typer.Option(DrugLibraryEntry.max_bolus_ml, "--max-bolus-ml", help="Largest bolus (mL)."),
-    max_dose: float = typer.Option(DrugLibraryEntry.max_dose_mg_per_h, "--max-dose-mg-per-h",
-                                   help="Rolling one-hour dose limit (mg)."),
+    drug_name: str = typer.Option(DrugLibraryEntry.drug, "--drug", help="The drug library entry: propofol (10 mg/mL) "
+                                  "or remifentanil (50 ug/mL = 0.05 mg/mL); the four limits below default to it "
+                                  "(devices.pump.library)."),
+    max_rate: Optional[float] = typer.Option(None, "--max-rate-ml-per-h", help="Drug library maximum rate (mL/h).",
+                                             show_default=library_default("max_rate_ml_per_h")),
+    concentration: Optional[float] = typer.Option(None, "--concentration-mg-per-ml",
+                                                  help="Drug concentration of the syringe (mg/mL).",
+                                                  show_default=library_default("concentration_mg_per_ml")),
+    max_bolus: Optional[float] = typer.Option(None, "--max-bolus-ml", help="Largest bolus (mL).",
+                                              show_default=library_default("max_bolus_ml")),
+    max_dose: Optional[float] = typer.Option(None, "--max-dose-mg-per-h", help="Rolling one-hour dose limit (mg).",
+                                             show_default=library_default("max_dose_mg_per_h")),
     syringe: float = typer.Option(PumpNodeConfig.syringe_ml, "--syringe-ml", help="Syringe volume at the start (mL)."),
     lease_s: float = typer.Option(SafetyConfig.lease_s, "--lease-s", help="Control lease (case s): the holder keeps "
                                   "it by commanding at least this often."),
@@ -147,12 +155,18 @@ def pump(
                                   "holder's death before any other controller may take the lease (high alarm)."),
     verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt, *, net: ZenohOptions,
 ) -> None:
-    """Run the infusion pump device (propofol 10 mg/mL by default)."""
+    """Run the infusion pump device (propofol 10 mg/mL by default; --drug remifentanil for the remifentanil pump)."""
     from devices.pump.node import main
     setup_logging(verbose)
     check_clock(clock, speed)
-    drug = DrugLibraryEntry(concentration_mg_per_ml=concentration, max_rate_ml_per_h=max_rate, max_bolus_ml=max_bolus,
-                            max_dose_mg_per_h=max_dose)
+    if drug_name not in DRUG_LIBRARY:
+        fail(f"--drug {drug_name!r} is not in the pump's drug library: choose one of {', '.join(DRUG_LIBRARY)}")
+    entry = DRUG_LIBRARY[drug_name]
+    drug = dataclasses.replace(
+        entry, concentration_mg_per_ml=entry.concentration_mg_per_ml if concentration is None else concentration,
+        max_rate_ml_per_h=entry.max_rate_ml_per_h if max_rate is None else max_rate,
+        max_bolus_ml=entry.max_bolus_ml if max_bolus is None else max_bolus,
+        max_dose_mg_per_h=entry.max_dose_mg_per_h if max_dose is None else max_dose)
     safety = SafetyConfig(lease_s=lease_s, watchdog_s=watchdog_s, hold_s=hold_s, fallback_rate_ml_per_h=fallback,
                           standby_controllers=tuple(standby or ()), takeover_grace_s=grace_s)
     main(PumpNodeConfig(room=room, dev_id=dev_id, drug=drug, safety=safety, syringe_ml=syringe, dt_s=dt, clock=clock,

@@ -33,6 +33,9 @@ Volume = Annotated[float, Meta(ge=0.0, le=100000.0, description="volume in mL")]
 Dose = Annotated[float, Meta(ge=0.0, le=1.0e7, description="drug mass in mg")]
 ConcNg = Annotated[float, Meta(ge=0.0, le=1.0e6, description="concentration in ng/mL (= ug/L)")]
 DrugName = Annotated[str, Meta(max_length=64, description="the drug's name in the pump's drug library")]
+# drug names on the wire (PumpStatus.drug, DeviceInfo.drug): the two drugs a room's patient takes
+PROPOFOL: Final = "propofol"
+REMIFENTANIL: Final = "remifentanil"
 TimeS = Annotated[float, Meta(ge=0.0, le=1.0e9, description="case time in seconds since the case started")]
 Step = Annotated[int, Meta(ge=-1, le=1 << 40, description="simulation step index (sim clock); -1 when not stepped")]
 # A pump's answer to every command after its patient's case has ended: normal at every end of case (the

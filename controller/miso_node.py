@@ -270,6 +270,12 @@ def patient_parameters(ctrl_cls: type[Any], traits: Sequence[Any]) -> dict[str, 
     return {"demographics": demographics_of(traits)}
 
 
+def takes_remifentanil_delivery(ctrl: Any) -> bool:
+    """Whether a MISO law's step takes the remifentanil delivered over the last period (ug/s, keyword
+    `remifentanil_delivered_ug_per_s`, as miso-mpc's internal model does): then the node gives it the pump's."""
+    return "remifentanil_delivered_ug_per_s" in inspect.signature(ctrl.step).parameters
+
+
 def pump_rates_ml_per_h(propofol_mg_per_s: float, remifentanil_ug_per_s: float, propofol: PumpLimits,
                         remifentanil: PumpLimits) -> tuple[float, float]:
     """The commanded rates (mL/h) of both pumps for the law's rates: mg/s at each pump's concentration (the
@@ -344,6 +350,7 @@ class MisoNode:
         self.pairing = MisoPairing()
         self.ctrl: MisoController | None = None
         self.pumps: dict[str, PumpLimits] = {}  # drug -> the limits the law was built with
+        self.takes_remifentanil = False  # the law's step takes the remifentanil delivery (takes_remifentanil_delivery)
         self.traits: PatientTraits | None = None  # the patient the law was built for (its record's demographics)
         self.in_loop: dict[str, bool] = {d: False for d in DRUGS}  # the pump is there (alive, not silent)
         self.last_status_s: dict[str, float] = {d: 0.0 for d in DRUGS}  # monotonic s of its latest status
@@ -506,6 +513,7 @@ class MisoNode:
         params = {**limits_parameters(cls, self.pumps[PROPOFOL], self.pumps[REMIFENTANIL]),
                   **patient_parameters(cls, [traits]), **self.cfg.params}
         self.ctrl = make_miso(self.cfg.algorithm, 1, self.cfg.dt_s, **params)
+        self.takes_remifentanil = takes_remifentanil_delivery(self.ctrl)
         log.info("two-drug loop built: %s, propofol pump %s, remifentanil pump %s", self.cfg.algorithm, p.source,
                  r.source)
         self._publish_parameters()
@@ -614,8 +622,10 @@ class MisoNode:
         assert ctrl is not None
         self.mode = modes.on_ready(self.mode)
         have_p, have_r = self.in_loop[PROPOFOL], self.in_loop[REMIFENTANIL]
+        extra = ({"remifentanil_delivered_ug_per_s": np.array([delivered[REMIFENTANIL] * 1000.0])}
+                 if self.takes_remifentanil else {})
         cmd = ctrl.step(Observation(m.t_s, np.array([m.bis]), np.array([m.valid]), np.array([delivered[PROPOFOL]])),
-                        propofol_pump=have_p, remifentanil_pump=have_r)
+                        propofol_pump=have_p, remifentanil_pump=have_r, **extra)
         up, ur = float(cmd.propofol_mg_per_s[0]), float(cmd.remifentanil_ug_per_s[0])
         d = modes.on_sample(self.mode, cmd.mode, m.valid, False, False, self.cfg.algorithm)
         self.mode = d.loop_mode

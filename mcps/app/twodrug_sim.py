@@ -25,7 +25,14 @@ import numpy as np
 
 from controller.base import Observation
 from controller.miso import MISO_CONTROLLERS, make_miso
-from controller.miso_node import DRUGS, PumpLimits, limits_parameters, patient_parameters, pump_rates_ml_per_h
+from controller.miso_node import (
+    DRUGS,
+    PumpLimits,
+    limits_parameters,
+    patient_parameters,
+    pump_rates_ml_per_h,
+    takes_remifentanil_delivery,
+)
 from devices.monitor.model import BandLimitedNoise, disturbance_by_name, measured_bis, noise_rng
 from devices.patient.model import DEFAULT_PATIENT_ID, PatientTraits, patient_by_id
 from devices.pump.model import DrugLibraryEntry, PumpCore
@@ -144,6 +151,8 @@ def run_twodrug_case(case: TwoDrugCase, patients: TwoDrugBatch | None = None,
     loops: list[tuple[str, ...]] = []
     valid = np.ones(n, dtype=bool)
     up = np.zeros(n)
+    ur = np.zeros(n)  # (with `pumps`, what a law that takes it is given: the delivery of the step before)
+    takes_r = takes_remifentanil_delivery(ctrl)
     r_lost = np.inf if case.remifentanil_pump_lost_at_s is None else case.remifentanil_pump_lost_at_s
     p_lost = np.inf if case.propofol_pump_lost_at_s is None else case.propofol_pump_lost_at_s
     for k in range(steps):
@@ -151,7 +160,8 @@ def run_twodrug_case(case: TwoDrugCase, patients: TwoDrugBatch | None = None,
         bis_true = batch.bis()
         y = measured_bis(bis_true, dist[k], noise[k])
         pr_ok, pp_ok = bool(tk < r_lost), bool(tk < p_lost)
-        cmd = ctrl.step(Observation(tk, y, valid, up), propofol_pump=pp_ok, remifentanil_pump=pr_ok)
+        extra = {"remifentanil_delivered_ug_per_s": ur} if pumps is not None and takes_r else {}
+        cmd = ctrl.step(Observation(tk, y, valid, up), propofol_pump=pp_ok, remifentanil_pump=pr_ok, **extra)
         if pumps is None:
             up = cmd.propofol_mg_per_s if pp_ok else np.zeros(n)
             ur = cmd.remifentanil_ug_per_s if pr_ok else np.zeros(n)

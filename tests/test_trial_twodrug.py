@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 import re
 import subprocess
 import sys
@@ -158,3 +159,65 @@ def test_mcps_trial_runs_miso_pid_and_refuses_it_under_eleveld(tmp_path):
     unknown = subprocess.run([sys.executable, "-m", "mcps.app.cli", "trial", "-n", "2", "-c", "miso"],
                              capture_output=True, text=True, timeout=120)
     assert unknown.returncode == 2 and "'miso-pid'" in unknown.stderr
+
+
+@pytest.fixture(scope="module")
+def mpc_trial():
+    return run_trial(CFG, ("miso-pid", "miso-mpc"))
+
+
+def test_miso_mpc_runs_on_the_trials_patients_given_their_demographics_only(mpc_trial):
+    """The trial's miso-mpc run is `run_twodrug_case` with the MISO EKF-MPC built from the drawn patients'
+    demographics (not their drawn PK or PD) on their two-drug truth, the same noise and stimulation."""
+    from controller.miso_mpc import demographics_of
+    from mcps.app.twodrug_sim import TwoDrugCase, run_twodrug_case
+    pid, mpc = mpc_trial.runs
+    assert (pid.name, mpc.name) == ("miso-pid", "miso-mpc") and mpc.two_drug
+    pts = trial_patients(CFG)
+    case = TwoDrugCase(patient_ids=tuple(range(1, 9)), duration_s=CFG.duration_s, dt_s=CFG.dt_s,
+                       noise_seed=CFG.seed, noise_std_bis=CFG.noise_std_bis, disturbance=CFG.disturbance,
+                       controller="miso-mpc", controller_params={"demographics": demographics_of([p.traits for p in pts])})
+    direct = run_twodrug_case(case, TwoDrugBatch(tuple(p.traits for p in pts), CFG.dt_s, pks=tuple(p.pk for p in pts)))
+    np.testing.assert_array_equal(direct.remifentanil_ug_per_s, mpc.remifentanil_ug_per_s)
+    np.testing.assert_array_equal(direct.propofol_mg_per_s, mpc.case.rate_mg_per_s)
+    assert not np.array_equal(pid.remifentanil_ug_per_s, mpc.remifentanil_ug_per_s)
+    assert "demographics" not in mpc.case.config.controller_params  # the label and the files stay short
+
+
+def test_miso_mpc_per_drug_columns_and_criteria(mpc_trial):
+    """Per-drug columns filled, remifentanil at 2 ug/mg (its pump never clips first here); every patient induced
+    within 5 min (miso-pid: 6 of 8, at 7.6 and 8.0 min the others). Measured beside miso-pid on these 8 patients
+    (medians): IAE 113 vs 156 BIS min, infusion TV 281 vs 2237 mg/min, time below 40 43 vs 21 s (at most 56 s: no
+    patient more than 60 s below 40, as for miso-pid). Asserted: the IAE lower, a fifth of the TV, none over 60 s."""
+    pid, mpc = mpc_trial.runs
+    rows = [r for r in csv.DictReader(io.StringIO(outcomes_csv(mpc_trial))) if r["controller"] == "miso-mpc"]
+    assert len(rows) == 8 and all(r["remifentanil_dose_ug"] != BLANK for r in rows)
+    for o in mpc.outcomes:
+        assert o.remifentanil_dose_ug == pytest.approx(2.0 * o.total_dose_mg, rel=1e-9)
+        assert o.induced_in_5_min and 0.15 < o.remifentanil_mean_ug_per_kg_per_min < 0.5
+        assert not o.over_60_s_below_40
+
+    def med(run, f):
+        return float(np.median([getattr(o, f) for o in run.outcomes]))
+    assert med(mpc, "iae_bis_min") < med(pid, "iae_bis_min")
+    assert med(mpc, "total_variation_mg_per_min") < 0.2 * med(pid, "total_variation_mg_per_min")
+    head, grid = summary_grid(mpc_trial)
+    assert head == ["criterion", "miso-pid", "miso-mpc"]
+    by = {r[0]: r[1:] for r in grid}
+    assert all(BLANK not in by[h] for h, _, _ in REMIFENTANIL_METRICS)
+
+
+def test_mcps_trial_runs_miso_mpc_with_a_parameter(tmp_path):
+    out = tmp_path / "t"
+    r = subprocess.run([sys.executable, "-m", "mcps.app.cli", "trial", "-n", "2", "--duration-min", "3",
+                        "--induction-min", "2", "--truth", "schnider-bouillon", "-c", "miso-mpc",
+                        "--param", "miso-mpc.rate_weight=100000", "--no-figures", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "remifentanil dose ug" in r.stdout
+    rows = list(csv.DictReader((out / "patients.csv").open()))
+    assert [x["controller"] for x in rows] == ["miso-mpc(rate_weight=100000)"] * 2
+    assert all(float(x["remifentanil_dose_ug"]) > 0 for x in rows)
+    help_text = subprocess.run([sys.executable, "-m", "mcps.app.cli", "trial", "--help"], capture_output=True,
+                               text=True, timeout=120, env={**os.environ, "COLUMNS": "200"}).stdout
+    assert "miso-mpc" in help_text

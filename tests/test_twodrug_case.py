@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import Inbox, wait_alive
 
 from mcps.app.twodrug_sim import TwoDrugCase, run_twodrug_case
 from mcps.app.up import CaseRunner, CaseSpec
 from mcps.core import keys
 from mcps.core.messages import Alarm, BisMeasurement, ControllerState, PatientState, PumpCommand, PumpStatus
 from recorder.reading import load
-from tests.conftest import Inbox, wait_alive
 
 ROOM = keys.DEFAULT_ROOM
 PATIENT = 13

@@ -32,7 +32,6 @@ pumps' limits (the propofol limit is the pump core's default).
 from __future__ import annotations
 
 import csv
-import inspect
 import io
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -42,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from controller.miso import MISO_CONTROLLERS
-from controller.miso_mpc import demographics_of
+from controller.miso_node import patient_parameters
 from devices.patient.model import TRUTH_MODELS, PatientBatch, PatientTraits, VariedPatient, truth_patient
 from mcps.app.population import ADULTS, AdultPopulation, draw_demographics, patient_rng
 from mcps.app.report import BLANK
@@ -282,7 +281,8 @@ def _two_drug_run(cfg: TrialConfig, name: str, label: str, params: dict[str, Any
     case = TwoDrugCase(patient_ids=tuple(range(1, len(patients) + 1)), duration_s=cfg.duration_s, dt_s=cfg.dt_s,
                        target_bis=target, noise_seed=cfg.seed if cfg.noise else None,
                        noise_std_bis=cfg.noise_std_bis, disturbance=cfg.disturbance, controller=name,
-                       controller_params=_with_demographics(name, params, patients))
+                       controller_params={**patient_parameters(MISO_CONTROLLERS[name], [p.traits for p in patients]),
+                                          **params})
     batch = TwoDrugBatch(tuple(p.traits for p in patients), cfg.dt_s, pks=tuple(p.pk for p in patients))
     r = run_twodrug_case(case, batch, progress)
     nan = np.full_like(r.ce_ug_per_ml, np.nan)
@@ -295,13 +295,6 @@ def _two_drug_run(cfg: TrialConfig, name: str, label: str, params: dict[str, Any
     outcomes = [criteria(label, p.traits, r.t_s, bis[:, i], r.propofol_mg_per_s[:, i], cfg, p.truth,
                          r.remifentanil_ug_per_s[:, i]) for i, p in enumerate(patients)]
     return ControllerRun(label, outcomes, as_case, r.remifentanil_ug_per_s)
-
-
-def _with_demographics(name: str, params: dict[str, Any], patients: list[VariedPatient]) -> dict[str, Any]:
-    """The two-drug controller's keyword arguments, with the patients' demographics if it takes them."""
-    if "demographics" in params or "demographics" not in inspect.signature(MISO_CONTROLLERS[name]).parameters:
-        return params
-    return {**params, "demographics": demographics_of([p.traits for p in patients])}
 
 
 # ---- summary -----------------------------------------------------------------------------------------------

@@ -11,6 +11,15 @@ Every message is read through the project's one typed decoder (`Recording.typed`
 much was verified: samples re-computed of the controller states recorded, and their case-time span. It
 is "verified" only when the file is whole and every recorded state of the controller was re-computed;
 a partial file, a state that does not decode, or the first divergence make it "not verified".
+
+A two-drug (MISO) controller (`controller.miso.MISO_CONTROLLERS`: its configuration names its algorithm, its
+propofol and remifentanil pumps, their concentrations and limits) is rebuilt with `controller.miso.make_miso`
+from its recorded parameters and re-run on each ControllerState/4's inputs (the BIS sample it names, both
+deliveries: checked against the pumps' recorded statuses in lockstep), with each pump in the loop when the
+controller commanded it at that sample (the node commands every pump in its loop, and only those). Both
+requested rates are compared bit for bit with the state (propofol mg/s, remifentanil mg/s), and each pump's
+recorded command with the rate the node makes of them (`controller.miso_node.pump_rates_ml_per_h`). A target
+change is the controller's recorded target-change CaseEvent, applied where it happened (stamp order).
 """
 from __future__ import annotations
 
@@ -21,11 +30,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.base import Controller, ControllerError, ControllerSetup, Observation, create, switch_algorithm
+from controller.miso import MISO_CONTROLLERS, MisoController, make_miso
+from controller.miso_node import PumpLimits, pump_rates_ml_per_h
 from controller.node import warm_start_detail
 from mcps.core import keys
 from mcps.core.errors import McpsError
 from mcps.core.messages import (
     BisMeasurement,
+    CaseEvent,
     ControllerState,
     DeviceInfo,
     Modes,
@@ -125,9 +137,14 @@ class _Run:
 
     def __init__(self, rec: Recording, controller_id: str) -> None:
         self.commands: dict[float, PumpCommand] = {}
+        self.pump_commands: dict[tuple[str, float], PumpCommand] = {}  # (pump id, t_s): a MISO controller's
         for c in rec.typed(PumpCommand):
             if c.msg.controller_id == controller_id and c.msg.action == "rate":
                 self.commands.setdefault(c.msg.t_s, c.msg)
+                self.pump_commands.setdefault((_topic_id(c.rec.topic)[1], c.msg.t_s), c.msg)
+        self.target_changes = [d.msg for d in rec.typed(CaseEvent)
+                               if d.msg.kind == "target-change" and d.msg.source == controller_id
+                               and _topic_id(d.rec.topic) == ("controller", controller_id)]
         self.bis: dict[tuple[str, int], BisMeasurement] = {(d.msg.source, d.msg.seq): d.msg
                                                             for d in rec.typed(BisMeasurement)}
         self.statuses = [d.msg for d in rec.typed(PumpStatus)]
@@ -143,6 +160,9 @@ class _Run:
         return AuditResult(verified and self.n > 0, self.n, why, states, self.first_t, self.last_t)
 
     def replay(self, configs: list[Decoded[DeviceInfo]], states: list[Decoded[ControllerState]]) -> None:
+        if configs and configs[0].msg.detail.get("algorithm") in MISO_CONTROLLERS:
+            self._replay_miso(configs, states)
+            return
         events: list[tuple[int, int, DeviceInfo | ControllerState]] = sorted(
             # in the controller's own order: its stamps (a lockstep file's publish times are case time, and a
             # configuration carries no case time of its own)
@@ -229,6 +249,64 @@ class _Run:
             raise _Divergence(f"{where}: recorded command {rc.rate_ml_per_h!r} mL/h, re-computed {expected!r} mL/h")
         self._count(d)
 
+    def _replay_miso(self, configs: list[Decoded[DeviceInfo]], states: list[Decoded[ControllerState]]) -> None:
+        """A two-drug controller (module docstring): configurations, target changes and states in the
+        controller's own order (its stamps)."""
+        events: list[tuple[int, int, DeviceInfo | CaseEvent | ControllerState]] = sorted(
+            [(d.msg.stamp_us, 0, d.msg) for d in configs] + [(m.stamp_us, 1, m) for m in self.target_changes]
+            + [(d.msg.stamp_us, 2, d.msg) for d in states], key=lambda e: (e[0], e[1]))
+        miso: _Miso | None = None
+        for _, _, m in events:
+            if isinstance(m, DeviceInfo):
+                try:
+                    miso = _miso_configure(miso, m.detail)
+                except (ControllerError, KeyError, TypeError, ValueError) as e:
+                    raise _Divergence("the recorded two-drug controller configuration cannot be rebuilt: "
+                                      f"{_why(e)}") from None
+                self.lockstep = m.clock == "sim"
+            elif miso is None:
+                raise _Divergence("controller state recorded before its configuration")
+            elif isinstance(m, CaseEvent):
+                try:
+                    miso.ctrl.set_target_bis(m.value)
+                except ControllerError as e:
+                    raise _Divergence(f"t={m.t_s:.1f} s: the recorded target change is refused: {e}") from None
+            else:
+                self._miso_sample(miso, m)
+
+    def _miso_sample(self, miso: _Miso, d: ControllerState) -> None:
+        where = f"t={d.t_s:.1f} s (step {d.step})"
+        b = self.bis.get((miso.monitor, d.input_bis_seq))
+        if b is None or b.bis != d.input_bis or (d.input_bis_valid and not b.valid):
+            raise _Divergence(f"{where}: the BIS the controller acted on ({d.input_bis!r}) is not the recorded sample "
+                              f"{d.input_bis_seq} ({'missing' if b is None else repr(b.bis)})")
+        remi_in = none_if_unset(d.input_remifentanil_delivered_mg_per_s)
+        requested_remi = none_if_unset(d.requested_remifentanil_rate_mg_per_s)
+        if remi_in is None or requested_remi is None:
+            raise _Divergence(f"{where}: the state of a two-drug controller lacks its remifentanil request or delivery")
+        if d.step > 0 and self.lockstep:
+            for drug, pump, used in (("propofol", miso.pumps[0], d.input_delivered_mg_per_s),
+                                     ("remifentanil", miso.pumps[1], remi_in)):
+                st = self.status.get((pump, d.step - 1))
+                if st is not None and st.delivered_mg_per_s != used:
+                    raise _Divergence(f"{where}: {drug} delivery used {used!r} mg/s differs from pump {pump}'s report "
+                                      f"{st.delivered_mg_per_s!r} mg/s")
+        cmds = [self.pump_commands.get((pump, d.t_s)) for pump in miso.pumps]
+        cmd = miso.ctrl.step(Observation(d.t_s, np.array([d.input_bis]), np.array([d.input_bis_valid]),
+                                         np.array([d.input_delivered_mg_per_s])),
+                             propofol_pump=cmds[0] is not None, remifentanil_pump=cmds[1] is not None)
+        up, ur = float(cmd.propofol_mg_per_s[0]), float(cmd.remifentanil_ug_per_s[0])
+        if up != d.requested_rate_mg_per_s or ur / 1000.0 != requested_remi:
+            raise _Divergence(f"{where}: recorded requests propofol {d.requested_rate_mg_per_s!r} mg/s, remifentanil "
+                              f"{requested_remi!r} mg/s; re-computed {up!r} mg/s, {ur / 1000.0!r} mg/s")
+        if none_if_unset(d.target_bis) not in (None, miso.ctrl.target_bis):
+            raise _Divergence(f"{where}: recorded target BIS {d.target_bis!r}, re-computed {miso.ctrl.target_bis!r} "
+                              "(a target change without its recorded event)")
+        for drug, c, rate in zip(("propofol", "remifentanil"), cmds, pump_rates_ml_per_h(up, ur, *miso.limits)):
+            if c is not None and c.rate_ml_per_h != rate:
+                raise _Divergence(f"{where}: recorded {drug} command {c.rate_ml_per_h!r} mL/h, re-computed {rate!r} mL/h")
+        self._count(d)
+
     def _count(self, d: ControllerState) -> None:
         self.n += 1
         if self.first_t is None:
@@ -260,6 +338,48 @@ def _configure(ctrl: Controller | None, algorithm: str, name: str, setup: Contro
     if ctrl.parameters() != params:
         raise ControllerError(f"{name} rebuilt with parameters {ctrl.parameters()!r}, recorded {params!r}")
     return ctrl
+
+
+@dataclass
+class _Miso:
+    """A two-drug controller being re-run: the law, its pumps' limits (propofol, remifentanil), their ids and
+    the monitor's, as its configuration names them."""
+
+    ctrl: MisoController
+    algorithm: str
+    params: dict
+    limits: tuple[PumpLimits, PumpLimits]
+    pumps: tuple[str, str]
+    monitor: str
+
+
+def _miso_configure(miso: _Miso | None, detail: dict[str, str]) -> _Miso:
+    """The two-drug controller after one recorded configuration: built from its parameters, or the same one
+    (its pumps and monitor as now named) when only its target differs (a target change, applied from its
+    event)."""
+    try:
+        params = json.loads(detail["parameters"])
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+    if not isinstance(params, dict):
+        raise ValueError(f"parameters are not an object: {params!r:.80}")
+    limits = (PumpLimits(float(detail["propofol_concentration_mg_per_ml"]), float(detail["propofol_max_rate_ml_per_h"])),
+              PumpLimits(float(detail["remifentanil_concentration_mg_per_ml"]),
+                         float(detail["remifentanil_max_rate_ml_per_h"])))
+    pumps, name = (detail["pump"], detail["remifentanil_pump"]), detail["algorithm"]
+    if miso is None:
+        miso = _Miso(make_miso(name, 1, float(detail["dt_s"]), **params), name, params, limits, pumps,
+                     detail.get("monitor", ""))
+        if miso.ctrl.parameters() != params:
+            raise ControllerError(f"{name} rebuilt with parameters {miso.ctrl.parameters()!r}, recorded {params!r}")
+        return miso
+    drop = {"target_bis"}  # (a target change: its event sets it)
+    if name != miso.algorithm or \
+            {k: v for k, v in params.items() if k not in drop} != {k: v for k, v in miso.params.items() if k not in drop}:
+        raise ControllerError(f"the two-drug controller was reconfigured mid-case ({miso.algorithm} -> {name}, "
+                              f"parameters {miso.params!r} -> {params!r}), which no operator command does")
+    miso.limits, miso.pumps, miso.monitor = limits, pumps, detail.get("monitor", miso.monitor)  # (a pump replaced)
+    return miso
 
 
 def _why(e: Exception) -> str:

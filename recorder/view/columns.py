@@ -548,20 +548,27 @@ def pump_status_columns(b: Batch, ch: Channel[PumpStatus], ctx: Context) -> None
         return
     case = _series(b, ch, ctx)
     dev = ctx.label(ch.device)
-    weight = ctx.weight_kg(ch.device.room)
-    delivered = _values(ch.msgs, "delivered_mg_per_s")
-    if weight is not None:
-        per_kg = mg_per_kg_per_h(delivered, weight)
-        _scalars(b, ctx, layout.DELIVERED_MG_KG_H, ch, case, per_kg,
-                 Style(f"delivered mg/kg/h ({dev})", BIS_COLOR, 3.0, step=True))
-        rates = [f"{r:.1f} mg/kg/h" for r in per_kg]
-    else:
-        rates = [f"{r:.2f} mg/s" for r in delivered]
+    rates = _delivered(b, ctx, ch, case, layout.DELIVERED_MG_KG_H, mg_per_kg_per_h,
+                       Style(f"delivered mg/kg/h ({dev})", BIS_COLOR, 3.0, step=True), "{:.1f} mg/kg/h", "{:.2f} mg/s")
     who = ctx.numerics_label(ch.device)
     drug = f"{ch.msgs[-1].drug} · " if ch.device.room in ctx.remifentanil_rooms else ""
     _doc(b, layout.NUM_INFUSION, ch.device, ctx, case, ch.wall_ns, [
         f"## {m.rate_ml_per_h:.0f} mL/h\n\n{drug}{r} · {m.infused_mg:.0f} mg in all"
         + ("" if m.state == "infusing" else f" · **{m.state}**") + who for m, r in zip(ch.msgs, rates)])
+
+
+def _delivered(b: Batch, ctx: Context, ch: Channel[PumpStatus], case: np.ndarray, signal: str,
+               per_kg: Callable[[np.ndarray, float], np.ndarray], style: Style, per_kg_text: str, raw_text: str,
+               raw_scale: float = 1.0) -> list[str]:
+    """A pump's delivery per kg of the patient's weight (`per_kg(mg/s, kg)`) plotted on `signal` when the
+    weight is known; the numeric's rate text of each status (per kg, else the raw rate times `raw_scale`)."""
+    delivered = _values(ch.msgs, "delivered_mg_per_s")
+    weight = ctx.weight_kg(ch.device.room)
+    if weight is None:
+        return [raw_text.format(r * raw_scale) for r in delivered]
+    values = per_kg(delivered, weight)
+    _scalars(b, ctx, signal, ch, case, values, style)
+    return [per_kg_text.format(r) for r in values]
 
 
 def _remifentanil_pump(b: Batch, ch: Channel[PumpStatus], ctx: Context) -> None:
@@ -575,15 +582,9 @@ def _remifentanil_pump(b: Batch, ch: Channel[PumpStatus], ctx: Context) -> None:
              Style(f"remifentanil rate mL/h ({dev})", REMI_COLOR, 2.0, step=True))
     _scalars(b, ctx, layout.REMI_INFUSED_UG, ch, case, _values(msgs, "infused_mg") * UG_PER_MG,
              Style(f"remifentanil infused ug ({dev})", REMI_COLOR, 2.0))
-    delivered = _values(msgs, "delivered_mg_per_s")
-    weight = ctx.weight_kg(ch.device.room)
-    if weight is not None:
-        per_kg = ug_per_kg_per_min(delivered, weight)
-        _scalars(b, ctx, layout.REMI_DELIVERED_UG_KG_MIN, ch, case, per_kg,
-                 Style(f"delivered remifentanil ug/kg/min ({dev})", REMI_COLOR, 3.0, step=True))
-        rates = [f"{r:.3f} ug/kg/min" for r in per_kg]
-    else:
-        rates = [f"{r * UG_PER_MG:.2f} ug/s" for r in delivered]
+    rates = _delivered(b, ctx, ch, case, layout.REMI_DELIVERED_UG_KG_MIN, ug_per_kg_per_min,
+                       Style(f"delivered remifentanil ug/kg/min ({dev})", REMI_COLOR, 3.0, step=True),
+                       "{:.3f} ug/kg/min", "{:.2f} ug/s", UG_PER_MG)
     who = ctx.numerics_label(ch.device)
     syringe = concentration_text(REMIFENTANIL, msgs[-1].concentration_mg_per_ml)
     _doc(b, layout.NUM_REMIFENTANIL, ch.device, ctx, case, ch.wall_ns, [

@@ -18,7 +18,7 @@ from typing import Any, cast
 import numpy as np
 import rerun as rr
 
-from mcps.core.messages import DeviceInfo, PatientState, RecorderEvent
+from mcps.core.messages import DeviceInfo, PatientState, PumpStatus, RecorderEvent
 from recorder.info import recorded_case
 from recorder.reading import Decoded, Recording, load
 from recorder.view import layout
@@ -112,6 +112,9 @@ def build(rec: Recording) -> Batch:
         clock = CaseClock(np.zeros(0, np.int64), np.zeros(0), w_lo)
     infos = device_infos(rec)
     ctx = Context(several_rooms(rec), clock, case_meta=rec.meta("case"), infos=dict(infos), setup=dict(infos))
+    for topic, items in decoded[PumpStatus].items():  # each pump's drug before any rate: a two-drug room is one
+        if (device := Device.of_key(topic)) is not None:  # from its first propofol row on
+            ctx.pump_drug(device, items[-1].msg.drug)
     batch = Batch()
     for msg_type, topics in decoded.items():
         for topic in sorted(topics):

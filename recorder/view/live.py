@@ -18,13 +18,14 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import rerun as rr
 import zenoh
 
 from mcps.core import keys
-from mcps.core.messages import MESSAGE_TYPES, Message, MessageError, PatientState, decode
+from mcps.core.messages import MESSAGE_TYPES, Message, MessageError, PatientState, PumpStatus, decode
 from mcps.core.net import StopEvent, ZenohOptions, install_stop_handlers, open_session
 from recorder.view import layout
 from recorder.view.columns import (
@@ -105,6 +106,9 @@ class LiveRows:
             self.ctx.clock = CaseClock(np.array([p[0] for p in pairs], np.int64), np.array([p[1] for p in pairs]), pairs[0][0])
             self._last_pair = [pairs[-1]]
         b = Batch()
+        for (msg_type, key), (msgs, _) in groups.items():  # each pump's drug before any rate (as the converter)
+            if msg_type is PumpStatus and (device := Device.of_key(key)) is not None:
+                self.ctx.pump_drug(device, cast(PumpStatus, msgs[-1]).drug)
         order = {t: i for i, t in enumerate(COLUMNS)}  # the converter's order: information before the rates
         for (msg_type, key), (msgs, recvs) in sorted(groups.items(), key=lambda g: order.get(g[0][0], len(order))):
             device = Device.of_key(key)

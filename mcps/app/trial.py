@@ -25,9 +25,9 @@ Hill curve inside the Bouillon 2004 response surface (`mcps.core.twodrug`), remi
 the same demographics. A name and not a scenario switch: the trial compares controllers side by side on one
 set of patients, and giving remifentanil is what the MISO controller does, not something a propofol-only
 controller could be asked to do. The surface takes one Hill slope: the "eleveld" truth's slope splits at
-Ce50, so a two-drug controller under it is refused (`TrialError`), not run on another truth. The two-drug loop
-has no pump core (`mcps.app.twodrug_sim`): its rates reach the patient as the controller clips them to the
-pumps' limits (the propofol limit is the pump core's default).
+Ce50, so a two-drug controller under it is refused (`TrialError`), not run on another truth. The trial's two-drug
+runs go without pump cores (`mcps.app.twodrug_sim.TwoDrugCase.pumps` off): their rates reach the patient as the
+controller clips them to the pumps' limits (the controllers' defaults: 1200 mL/h of each syringe).
 """
 from __future__ import annotations
 

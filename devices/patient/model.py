@@ -243,3 +243,14 @@ def truth_patient(traits: PatientTraits, truth: str = DEFAULT_TRUTH,
     if truth == "schnider-bouillon":
         return schnider_bouillon_truth(traits, rng)
     raise TruthError(f"unknown model {truth!r}; choose one of {', '.join(TRUTH_MODELS)}")
+
+
+def two_drug_truth(traits: PatientTraits, truth: str = DEFAULT_TRUTH,
+                   rng: np.random.Generator | int | None = None) -> VariedPatient:
+    """`truth_patient` for a patient under propofol and remifentanil (`mcps.core.twodrug.TwoDrugBatch`, which
+    takes this patient's propofol PK and Hill PD into the Bouillon 2004 response surface). The surface has one
+    Hill slope: the "eleveld" truth, whose slope splits at Ce50, is refused rather than run as another model."""
+    if truth == "eleveld":
+        raise TruthError("'eleveld' splits its Hill slope at Ce50 and has no two-drug response surface here; a "
+                         "patient given remifentanil takes 'schnider' or 'schnider-bouillon'")
+    return truth_patient(traits, truth, rng)

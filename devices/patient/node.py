@@ -9,9 +9,20 @@ sim clock: step k+1 only once the pump's status for step k has arrived (lockstep
 re-sent every 0.2 s while waiting, so late joiners catch up). wall clock: a timer at dt/speed
 uses the latest delivered rate (0 while no pump is present).
 
-It follows one pump (`--pump ID`, else the room's single pump: `PumpBinding`); statuses on any other
-pump's key, or naming another source, are ignored (counted, a rate-limited log line). Only statuses for
-steps from the next one to `DELIVERED_WINDOW_STEPS` ahead are kept: the network cannot grow its memory.
+It follows one pump per drug it takes (`PumpRoles`): a propofol pump (`--pump ID`, else the room's), and with
+`--remifentanil-pump ID` (or `any`: the room's) a remifentanil pump as well; pumps are told apart by the drug
+every PumpStatus names. Statuses on any other pump's key, naming another source, or naming another drug than
+the one their pump is followed for are ignored (counted, a rate-limited log line). Only statuses for steps
+from the next one to `DELIVERED_WINDOW_STEPS` ahead are kept: the network cannot grow its memory.
+
+Two drugs: which drugs the patient takes is settled when it starts (`--remifentanil-pump`; without it the
+patient is propofol-only and is today's patient, bit for bit: `PatientBatch`). With a remifentanil pump it
+steps `mcps.core.twodrug.TwoDrugBatch` (propofol mg/s as delivered, remifentanil ug/s = delivered mg/s x
+1000; BIS from the Bouillon 2004 surface around its own propofol Hill curve) and fills PatientState's
+remifentanil Cp and Ce (ng/mL). sim clock: step k+1 once every pump it follows has reported step k (a
+two-drug patient waits for both). wall clock: the latest delivered rate of each (0 while its pump is absent).
+At the case's end the end-of-case state waits for every pump it follows to report itself stopped. A
+restarted two-drug patient resumes from both pumps' delivery histories when both are named by id.
 """
 from __future__ import annotations
 
@@ -23,11 +34,13 @@ from types import TracebackType
 import numpy as np
 
 from devices.monitor.model import disturbance_by_name
-from devices.patient.model import DEFAULT_TRUTH, PatientBatch, PatientTraits, truth_patient
+from devices.patient.model import DEFAULT_TRUTH, PatientBatch, PatientTraits, truth_patient, two_drug_truth
 from mcps.core import keys
-from mcps.core.messages import CaseEvent, PatientState, PumpStatus
+from mcps.core.messages import PROPOFOL, REMIFENTANIL, CaseEvent, PatientState, PumpStatus
+from mcps.core.minto import DEFAULT_REMIFENTANIL_MODEL
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
 from mcps.core.ratelimit import RateLimitedLog
+from mcps.core.twodrug import TwoDrugBatch
 
 log = logging.getLogger("mcps.patient")
 
@@ -35,6 +48,8 @@ DEFAULT_DURATION_S = 1200.0  # a case's length unless told otherwise: the seed p
 DELIVERED_WINDOW_STEPS = 8  # sim: pump statuses kept for steps k .. k + this - 1 (the pump is at most one ahead)
 STIMULATION_TABLE_STEPS = 1_000_000  # steps whose stimulation is computed at start (8 MB at most)
 END_WAIT_S = 2.0  # wall s the end-of-case state waits after case-end for the pump's stopped status (then goes anyway)
+ANY_PUMP = "any"  # --remifentanil-pump any: the room's pump whose status names remifentanil
+UG_PER_MG = 1000.0  # remifentanil: the pump delivers mg/s, the two-drug core takes ug/s
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -51,10 +66,16 @@ class PatientNodeConfig:
     net: ZenohOptions = field(default_factory=ZenohOptions)
     await_recorder: bool = False
     resend_s: float = 0.2
-    pump_id: str = ""  # the pump it follows ("": the room's single pump)
+    pump_id: str = ""  # the propofol pump it follows ("": the room's)
+    remifentanil_pump: str = ""  # its remifentanil pump ("": none, propofol-only; ANY_PUMP: the room's; else an id)
+    remifentanil_model: str = DEFAULT_REMIFENTANIL_MODEL  # remifentanil PK of a two-drug patient (mcps.core.minto)
     disturbance: str = "none"  # the stimulation profile added to its BIS (devices.monitor.model.disturbance_by_name)
     truth: str = DEFAULT_TRUTH  # its PK-PD model (devices.patient.model.TRUTH_MODELS); schnider: Table 1's patient
     truth_seed: int | None = None  # draws the truth model's variability (None: its typical values)
+
+    @property
+    def two_drug(self) -> bool:
+        return bool(self.remifentanil_pump)
 
     def truth_text(self) -> str:
         """The truth model as its record names it: "eleveld (drawn, seed 3)", "eleveld (typical)", "schnider"."""
@@ -64,32 +85,69 @@ class PatientNodeConfig:
 
 
 @dataclass
-class PumpBinding:
-    """Which pump's delivery the patient follows: the configured id, else the room's single pump.
+class PumpRoles:
+    """Which pump the patient follows for each drug it takes: propofol always, remifentanil when two-drug.
 
-    Without a configured id it binds to a pump once that is the only one alive in the room and keeps it
-    (a second pump appearing later does not take it over); while two or more are there and none is
-    bound, it follows none. Without any pump token seen, the first pump whose status arrives is bound."""
+    A role with a configured id follows that pump alone (a status of it naming another drug is ignored). A
+    role without one binds, and keeps (a pump appearing later does not take it over):
+    - propofol: the room's single pump once it is the only one alive (a guess, dropped if a status of it
+      names another drug);
+    - either: the first pump whose status names the role's drug and that the other role does not follow
+      (with or without its liveliness token seen).
+    `named` keeps the drug of alive pumps only (forgotten with their token), so the presence guess never
+    takes a pump known to carry another drug; it is bounded by the room's pumps."""
 
-    configured: str = ""
+    propofol: str = ""  # configured propofol pump ("": the room's)
+    remifentanil: str | None = None  # None: propofol-only; ANY_PUMP: the room's; else an id
     alive: set[str] = field(default_factory=set)
-    bound: str = ""
+    named: dict[str, str] = field(default_factory=dict)  # alive pump -> the drug its last status named
+    bound: dict[str, str] = field(default_factory=dict)  # drug -> the pump followed for it
+    guessed: bool = False  # propofol bound by presence alone, before a status named its drug
 
     def __post_init__(self) -> None:
-        self.bound = self.configured
+        self.drugs: tuple[str, ...] = (PROPOFOL,) if self.remifentanil is None else (PROPOFOL, REMIFENTANIL)
+        self.configured = {PROPOFOL: self.propofol, REMIFENTANIL: "" if self.remifentanil in (None, ANY_PUMP)
+                           else str(self.remifentanil)}
+        self.bound = {d: c for d, c in self.configured.items() if c and d in self.drugs}
+
+    def following(self, drug: str = PROPOFOL) -> str:
+        return self.bound.get(drug, "")
 
     def presence(self, pump_id: str, is_alive: bool) -> str:
-        """A pump's liveliness; returns the id newly bound ("" when the binding did not change)."""
-        (self.alive.add if is_alive else self.alive.discard)(pump_id)
-        if not self.bound and len(self.alive) == 1:
-            self.bound = next(iter(self.alive))
-            return self.bound
+        """A pump's liveliness; returns the id newly bound for propofol ("" when no binding changed)."""
+        if is_alive:
+            self.alive.add(pump_id)
+        else:
+            self.alive.discard(pump_id)
+            self.named.pop(pump_id, None)
+        if PROPOFOL not in self.bound and len(self.alive) == 1:
+            (only,) = self.alive
+            if self.named.get(only, PROPOFOL) == PROPOFOL and only not in self.bound.values():
+                self.bound[PROPOFOL], self.guessed = only, True
+                return only
         return ""
 
-    def follows(self, pump_id: str) -> bool:
-        if not self.bound and not self.alive:
-            self.bound = pump_id
-        return bool(self.bound) and pump_id == self.bound
+    def role(self, pump_id: str, drug: str) -> tuple[str, str, str]:
+        """(the drug a status of `pump_id` naming `drug` is followed for, "", ""), or ("", the reason for the
+        log's count: "other pump" or "wrong drug", why it is not, for a person)."""
+        if self.bound.get(drug) == pump_id:
+            return drug, "", ""
+        if pump_id in self.alive:
+            self.named[pump_id] = drug
+        for d, p in list(self.bound.items()):
+            if p != pump_id:
+                continue
+            if d == PROPOFOL and self.guessed:  # the room's single pump was not the propofol pump
+                del self.bound[PROPOFOL]
+                self.guessed = False
+                continue
+            return "", "wrong drug", f"it names {drug[:64]!r} and is followed as the {d} pump"
+        if drug not in self.drugs:
+            return "", "wrong drug", f"it names {drug[:64]!r}, a drug this patient does not take"
+        if drug in self.bound:
+            return "", "other pump", f"following {self.bound[drug]} for {drug}"
+        self.bound[drug] = pump_id  # the first status naming the drug from a pump no other role follows
+        return drug, "", ""
 
 
 def demographics(t: PatientTraits) -> dict[str, str]:
@@ -98,8 +156,14 @@ def demographics(t: PatientTraits) -> dict[str, str]:
             "weight_kg": repr(t.weight_kg), "sex": t.sex}
 
 
-def patient_core(cfg: PatientNodeConfig) -> PatientBatch:
-    """The one-patient core of `cfg`: its traits under its truth model (as `mcps.app.trial` builds a batch)."""
+def patient_core(cfg: PatientNodeConfig) -> PatientBatch | TwoDrugBatch:
+    """The one-patient core of `cfg`: its traits under its truth model (as `mcps.app.trial` builds a batch);
+    with a remifentanil pump the two-drug core on the same propofol truth (an "eleveld" truth is refused:
+    `devices.patient.model.two_drug_truth`)."""
+    if cfg.two_drug:
+        p = two_drug_truth(cfg.traits, cfg.truth, cfg.truth_seed)
+        pks = None if cfg.truth == DEFAULT_TRUTH else (p.pk,)
+        return TwoDrugBatch((p.traits,), cfg.dt_s, pks=pks, remifentanil_model=cfg.remifentanil_model)
     if cfg.truth == DEFAULT_TRUTH and cfg.truth_seed is None:
         return PatientBatch((cfg.traits,), cfg.dt_s)
     return PatientBatch.from_population([truth_patient(cfg.traits, cfg.truth, cfg.truth_seed)], cfg.dt_s)
@@ -112,6 +176,8 @@ class PatientNode:
         self.cfg = cfg
         self.stimulation = disturbance_by_name(cfg.disturbance)
         self.core = patient_core(cfg)
+        self.one: PatientBatch | None = self.core if isinstance(self.core, PatientBatch) else None  # propofol-only
+        self.two: TwoDrugBatch | None = self.core if isinstance(self.core, TwoDrugBatch) else None
         self.told: set[str] = set()  # the case events sent (case-start, case-end: once each)
         self.k = 0
         self.k0 = 0  # first step of this process (a restarted patient resumes mid-case)
@@ -121,17 +187,22 @@ class PatientNode:
         k_s = np.arange(min(self.steps, STIMULATION_TABLE_STEPS) + 1, dtype=float)
         self.stimulation_bis: np.ndarray = self.stimulation.array(k_s * cfg.dt_s)  # [k]: at step k
         self.state_key = keys.patient_state(cfg.room, cfg.dev_id)
-        self.delivered: dict[int, float] = {}  # sim: step -> mg/s delivered over [k, k+1]
-        self.latest_rate = 0.0
+        self.delivered: dict[int, float] = {}  # sim: step -> propofol mg/s delivered over [k, k+1]
+        self.delivered_remi: dict[int, float] = {}  # sim, two-drug: step -> remifentanil mg/s over [k, k+1]
+        self.latest_rate = 0.0  # wall: propofol mg/s
+        self.latest_remi = 0.0  # wall, two-drug: remifentanil mg/s
         self.pumps_alive: set[str] = set()
-        self.binding = PumpBinding(cfg.pump_id)
+        self.roles = PumpRoles(cfg.pump_id, cfg.remifentanil_pump or None)
+        self.stopped: set[str] = set()  # the drugs whose pump reported itself stopped after case-end
+        self.pumps_followed_logged: set[str] = set()  # the drugs whose pump's first status was logged
         self.ignored = RateLimitedLog(log)  # statuses of another pump, or for steps out of the window
         self.t0 = time.monotonic()
         self.last_sent = 0.0
         self.end_wait_until: float | None = None  # case-end put: the end-of-case state waits until then at most
         self.ended = False  # the end-of-case state published
+        two = {"drugs": ",".join(self.roles.drugs), "remifentanil_model": cfg.remifentanil_model} if self.two else {}
         self.node = Node("patient", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s,
-                         detail=demographics(cfg.traits) | {"truth": cfg.truth_text()},
+                         detail=demographics(cfg.traits) | {"truth": cfg.truth_text()} | two,
                          await_recorder=cfg.await_recorder)
         with self.node.closing_on_error():
             self.node.subscribe(keys.any_of(cfg.room, "pump", "status"), PumpStatus, self._on_pump)
@@ -148,7 +219,9 @@ class PatientNode:
         self.node.close()
 
     def _rebuild_from_pump(self) -> None:
-        """A restarted patient process resumes the case: its drug state follows from what the pump delivered."""
+        """A restarted patient process resumes the case: its drug state follows from what the pump delivered
+        (a two-drug patient's from both pumps' histories, when both are named: a history does not name its
+        drug)."""
         # a fresh session knows no routes yet: wait (briefly) until a pump of the room is visible
         deadline = time.monotonic() + 2.0
         while time.monotonic() < deadline and not any(
@@ -157,37 +230,65 @@ class PatientNode:
         hist = self.node.query_history(keys.pump_history(self.cfg.room, self.cfg.pump_id or "*"), timeout_s=1.0)
         if hist is None or not any(hist.delivered_mg_per_s) or abs(hist.dt_s - self.cfg.dt_s) > 1e-9:
             return  # no case under way (nothing delivered yet)
-        for r in hist.delivered_mg_per_s:
-            self.core.step(np.array([r]))
+        if self.one is not None:
+            for r in hist.delivered_mg_per_s:
+                self.one.step(np.array([r]))
+        elif self.two is not None:
+            remi = self.roles.configured[REMIFENTANIL]
+            rh = self.node.query_history(keys.pump_history(self.cfg.room, remi), timeout_s=1.0) if (
+                remi and self.cfg.pump_id) else None
+            if rh is None or abs(rh.dt_s - self.cfg.dt_s) > 1e-9:
+                log.warning("not resuming the case: a two-drug patient resumes from both pumps' histories, and "
+                            "needs both pumps named (--pump, --remifentanil-pump) and answering")
+                return
+            r_mg = rh.delivered_mg_per_s
+            for i, p in enumerate(hist.delivered_mg_per_s):
+                self.two.step(np.array([p]), np.array([(r_mg[i] if i < len(r_mg) else 0.0) * UG_PER_MG]))
         self.k = len(hist.delivered_mg_per_s)
         self.k0 = self.k
         log.warning("resumed the case at step %d from the pump's delivery history", self.k)
 
     def _on_presence(self, key: str, alive: bool) -> None:
         dev = keys.parse(key)[2]
-        if bound := self.binding.presence(dev, alive):
+        if bound := self.roles.presence(dev, alive):
             log.info("following pump %s", bound)
         (self.pumps_alive.add if alive else self.pumps_alive.discard)(dev)
-        if self.binding.bound not in self.pumps_alive:
+        if self.roles.following(PROPOFOL) not in self.pumps_alive:
             self.latest_rate = 0.0  # a pump that is gone delivers nothing
+        if self.roles.following(REMIFENTANIL) not in self.pumps_alive:
+            self.latest_remi = 0.0
 
     def _on_pump(self, key: str, st: PumpStatus) -> None:
         dev = keys.parse(key)[2]
-        if not self.binding.follows(dev) or st.source != dev:
-            self.ignored("other pump", logging.WARNING, "ignoring the status of %s on %s (following %s)",
-                         st.source[:64], key[:200], self.binding.bound or "no pump yet")
+        if st.source != dev:
+            drug, reason, why = "", "other pump", "not its own key"
+        else:
+            drug, reason, why = self.roles.role(dev, st.drug)
+        if not drug:
+            self.ignored(reason, logging.WARNING, "ignoring the status of %s on %s (%s; following %s)",
+                         st.source[:64], key[:200], why,
+                         ", ".join(f"{p} for {d}" for d, p in self.roles.bound.items()) or "no pump yet")
             return
-        if self.end_wait_until is not None:  # case-end put: waiting for the pump to say it stopped
+        if drug not in self.pumps_followed_logged:
+            self.pumps_followed_logged.add(drug)
+            log.info("following pump %s for %s", dev, drug)
+        if self.end_wait_until is not None:  # case-end put: waiting for its pumps to say they stopped
             if st.state == "stopped":
-                self._finish()
+                self.stopped.add(drug)
+                if self.stopped >= set(self.roles.bound):
+                    self._finish()
             return
-        self.latest_rate = st.delivered_mg_per_s
+        remi = drug == REMIFENTANIL
+        if remi:
+            self.latest_remi = st.delivered_mg_per_s
+        else:
+            self.latest_rate = st.delivered_mg_per_s
         if self.cfg.clock == "sim" and st.step >= self.k:
             if st.step >= self.k + DELIVERED_WINDOW_STEPS:
-                self.ignored("out of window", logging.WARNING, "ignoring the pump's status for step %d (at step %d)",
-                             st.step, self.k)
+                self.ignored("out of window", logging.WARNING, "ignoring the %s pump's status for step %d (at step %d)",
+                             drug, st.step, self.k)
                 return
-            self.delivered[st.step] = st.delivered_mg_per_s
+            (self.delivered_remi if remi else self.delivered)[st.step] = st.delivered_mg_per_s
             self._advance_sim()
 
     def _stimulation(self, t_s: float) -> float:
@@ -198,10 +299,18 @@ class PatientNode:
     def _publish(self, end: bool = False) -> None:
         x = self.core.x[0].tolist()
         t_s = self.k * self.cfg.dt_s
-        self.node.publish(self.state_key, PatientState,
-                          t_s=t_s, step=self.k, cp_ug_per_ml=float(max(x[0], 0.0)),
-                          ce_ug_per_ml=float(max(x[3], 0.0)), bis_true=float(self.core.bis()[0]),
-                          stimulation_bis=self._stimulation(t_s), end_of_case=end)
+        if self.two is not None:
+            xr = self.two.xr[0].tolist()
+            self.node.publish(self.state_key, PatientState,
+                              t_s=t_s, step=self.k, cp_ug_per_ml=float(max(x[0], 0.0)),
+                              ce_ug_per_ml=float(max(x[3], 0.0)), bis_true=float(self.core.bis()[0]),
+                              stimulation_bis=self._stimulation(t_s), cp_remifentanil_ng_per_ml=float(max(xr[0], 0.0)),
+                              ce_remifentanil_ng_per_ml=float(max(xr[3], 0.0)), end_of_case=end)
+        else:
+            self.node.publish(self.state_key, PatientState,
+                              t_s=t_s, step=self.k, cp_ug_per_ml=float(max(x[0], 0.0)),
+                              ce_ug_per_ml=float(max(x[3], 0.0)), bis_true=float(self.core.bis()[0]),
+                              stimulation_bis=self._stimulation(t_s), end_of_case=end)
         self.last_sent = time.monotonic()
         if "case-start" not in self.told:
             t = self.cfg.traits
@@ -230,7 +339,8 @@ class PatientNode:
         if now < self.end_wait_until:
             return self.end_wait_until - now
         log.warning("no stopped status from pump %s within %g s of the case end: ending the case anyway",
-                    self.binding.bound or "(none bound)", END_WAIT_S)
+                    ", ".join(p for d, p in self.roles.bound.items() if d not in self.stopped) or "(none bound)",
+                    END_WAIT_S)
         self._finish()
         return 0.0
 
@@ -242,8 +352,15 @@ class PatientNode:
                           detail=detail[:64])
 
     def _advance_sim(self) -> None:
+        one, two = self.one, self.two
         while self.k in self.delivered and self.k < self.steps:
-            self.core.step(np.array([self.delivered.pop(self.k)]))
+            if one is not None:
+                one.step(np.array([self.delivered.pop(self.k)]))
+            elif two is not None and self.k in self.delivered_remi:  # a two-drug patient steps once both pumps delivered step k
+                two.step(np.array([self.delivered.pop(self.k)]),
+                         np.array([self.delivered_remi.pop(self.k) * UG_PER_MG]))
+            else:
+                return
             self.k += 1
             if self.k < self.steps:
                 self._publish()
@@ -262,7 +379,10 @@ class PatientNode:
         due = self.t0 + (self.k - self.k0) * period
         if now >= due:
             if self.k > self.k0:
-                self.core.step(np.array([self.latest_rate]))
+                if self.one is not None:
+                    self.one.step(np.array([self.latest_rate]))
+                elif self.two is not None:
+                    self.two.step(np.array([self.latest_rate]), np.array([self.latest_remi * UG_PER_MG]))
             if self.k >= self.steps:
                 self._begin_end()
                 return self._end_due(time.monotonic())

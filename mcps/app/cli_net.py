@@ -67,7 +67,16 @@ def patient(
     duration_min: float = typer.Option(PatientNodeConfig.duration_s / 60.0, "--duration-min",
                                        help="Length of the case in minutes (case time); the patient then ends it."),
     pump_id: str = typer.Option(PatientNodeConfig.pump_id, "--pump",
-                                help="Id of the pump whose delivery it follows (default: the room's single pump)."),
+                                help="Id of the propofol pump whose delivery it follows (default: the room's pump "
+                                     "whose status names propofol, or its single pump)."),
+    remifentanil_pump: str = typer.Option(PatientNodeConfig.remifentanil_pump, "--remifentanil-pump",
+                                          help="A two-drug patient: the id of its remifentanil pump, or 'any' for the "
+                                               "room's pump whose status names remifentanil. In lockstep it steps "
+                                               "once both pumps delivered the step.",
+                                          show_default="none: a propofol-only patient"),
+    remifentanil_model: str = typer.Option(PatientNodeConfig.remifentanil_model, "--remifentanil-model",
+                                           help="Remifentanil PK of a two-drug patient: minto (Minto 1997) or "
+                                                "eleveld (Eleveld 2017)."),
     disturbance: str = typer.Option(PatientNodeConfig.disturbance, "--disturbance",
                                     help=DISTURBANCE_HELP),
     truth: str = typer.Option(PatientNodeConfig.truth, "--truth", help=TRUTH_HELP),
@@ -77,16 +86,23 @@ def patient(
     verbose: bool = VerboseOpt, await_recorder: bool = AwaitRecOpt, *, net: ZenohOptions,
 ) -> None:
     """Run the virtual patient device (by default Schnider PK + Hill PD of its Table 1 patient; --truth for
-    another model), with the stimulation of --disturbance."""
+    another model), with the stimulation of --disturbance; with --remifentanil-pump a two-drug patient
+    (propofol and remifentanil, BIS from the Bouillon 2004 response surface)."""
     from devices.monitor.model import disturbance_by_name
-    from devices.patient.model import patient_by_id, truth_patient
+    from devices.patient.model import patient_by_id, truth_patient, two_drug_truth
     from devices.patient.node import main
+    from mcps.core.minto import REMIFENTANIL_MODELS
     setup_logging(verbose)
     check_clock(clock, speed)
     disturbance_by_name(disturbance)
     truth_patient(patient_by_id(patient_id), truth, truth_seed)  # a bad --truth / --truth-seed: its message
+    if remifentanil_pump:
+        two_drug_truth(patient_by_id(patient_id), truth, truth_seed)  # a truth with no two-drug surface: refused
+    if remifentanil_model not in REMIFENTANIL_MODELS:
+        fail(f"--remifentanil-model {remifentanil_model!r}: choose one of {', '.join(REMIFENTANIL_MODELS)}")
     main(PatientNodeConfig(patient_by_id(patient_id), room=room, dev_id=dev_id, dt_s=dt, clock=clock, speed=speed,
                            duration_s=duration_min * 60.0, net=net, await_recorder=await_recorder, pump_id=pump_id,
+                           remifentanil_pump=remifentanil_pump, remifentanil_model=remifentanil_model,
                            disturbance=disturbance, truth=truth, truth_seed=truth_seed))
 
 

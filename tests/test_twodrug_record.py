@@ -274,11 +274,14 @@ def test_the_view_gives_remifentanil_panels_of_its_own(two_drug_mcap):
     assert not [e for e in b.scalars if e.endswith("/pump2") and not e.startswith("remifentanil/")]
     assert len(b.scalars["infusion/rate_ml_per_h/pump1"].values) == 150
     # numerics and header: each pump with its drug
-    remi_now = b.docs["numerics/remifentanil/pump2"].text[-1]
-    assert "remifentanil 50 ug/mL" in remi_now and "ug/kg/min" in remi_now and "ug in all" in remi_now
-    assert b.docs["numerics/infusion/pump1"].text[-1].split("\n\n")[1].startswith("propofol · ")
+    last = remi[-1]
+    assert b.docs["numerics/remifentanil/pump2"].text[-1] == (
+        f"## remi {last.rate_ml_per_h:.1f} mL/h\n\n{last.delivered_mg_per_s * 6e4 / WEIGHT_KG:.3f} ug/kg/min · "  # type: ignore[attr-defined]
+        f"{last.infused_mg * 1000:.0f} ug")  # type: ignore[attr-defined]
+    assert b.docs["numerics/infusion/pump1"].text[-1].startswith("## propofol ")
+    assert b.docs["numerics/ce/patient1"].text[-1].split("\n\n")[1].startswith("remi Ce ")
     header = b.statics[layout.room_lane(layout.HEADER, ROOM)]
-    assert "propofol 10 mg/mL (pump1, max 1200 mL/h)" in header and "remifentanil 50 ug/mL (pump2" in header
+    assert "propofol 10 mg/mL (pump1), remifentanil 50 ug/mL (pump2), max 1200/1200 mL/h" in header
     assert layout.has_remifentanil(b.rows())
 
 
@@ -299,13 +302,14 @@ def _views(c: rrb.Container | rrb.View) -> list[str]:
 def test_the_blueprint_adds_the_remifentanil_panels_only_for_two_drugs():
     one, two = _views(blueprint().root_container), _views(blueprint(two_drugs=True).root_container)
     assert not [v for v in one if "emifentanil" in v or "Propofol" in v]
-    added = [v for v in two if v not in one]
-    assert sorted(added) == sorted([
-        "Propofol infusion mL/h (pump)", "Propofol mg/kg/h: delivered blue, requested orange",
-        "Propofol cumulative dose mg", "Propofol ug/mL — Ce (orange, wide) · model Ce (purple) · Cp (red) · target Ce (green)",
-        "Remifentanil infusion mL/h (pump)", "Remifentanil ug/kg/min: delivered violet, requested orange",
-        "Remifentanil cumulative dose ug", "Remifentanil ng/mL — Ce (wide) · Cp", "Remifentanil now"])
-    assert len(two) == len(one) + 5  # propofol's four renamed, remifentanil's five added
+    assert sorted(v for v in two if v not in one) == sorted([
+        "Propofol infusion mL/h (pump)", "Propofol mg/kg/h · orange: requested", "Propofol cumulative dose mg",
+        "Propofol ug/mL: Ce orange, Cp red, model purple, target green", "Remifentanil infusion mL/h (pump)",
+        "Remi ug/kg/min · orange: requested", "Remifentanil cumulative dose ug", "Remifentanil ng/mL: Ce violet, Cp red",
+        "Remifentanil now"])
+    assert sorted(v for v in one if v not in two) == sorted([
+        "Infusion mL/h (pump)", "mg/kg/h: delivered blue, requested orange", "Cumulative dose mg",
+        "ug/mL — Ce (orange, wide) · model Ce (purple) · Cp (red) · target Ce (green)", "Innovation ug/mL"])
 
 
 def test_the_live_view_shows_the_same_remifentanil_rows_as_the_converter(two_drug_mcap):

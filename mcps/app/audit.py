@@ -31,7 +31,7 @@ import numpy as np
 
 from controller.base import Controller, ControllerError, ControllerSetup, Observation, create, switch_algorithm
 from controller.miso import MISO_CONTROLLERS, MisoController, make_miso
-from controller.miso_node import PumpLimits, pump_rates_ml_per_h
+from controller.miso_node import PumpLimits, pump_rates_ml_per_h, takes_remifentanil_delivery
 from controller.node import warm_start_detail
 from mcps.core import keys
 from mcps.core.errors import McpsError
@@ -292,9 +292,11 @@ class _Run:
                     raise _Divergence(f"{where}: {drug} delivery used {used!r} mg/s differs from pump {pump}'s report "
                                       f"{st.delivered_mg_per_s!r} mg/s")
         cmds = [self.pump_commands.get((pump, d.t_s)) for pump in miso.pumps]
+        extra = ({"remifentanil_delivered_ug_per_s": np.array([remi_in * 1000.0])}
+                 if takes_remifentanil_delivery(miso.ctrl) else {})  # (as the node gives it: miso-mpc's model)
         cmd = miso.ctrl.step(Observation(d.t_s, np.array([d.input_bis]), np.array([d.input_bis_valid]),
                                          np.array([d.input_delivered_mg_per_s])),
-                             propofol_pump=cmds[0] is not None, remifentanil_pump=cmds[1] is not None)
+                             propofol_pump=cmds[0] is not None, remifentanil_pump=cmds[1] is not None, **extra)
         up, ur = float(cmd.propofol_mg_per_s[0]), float(cmd.remifentanil_ug_per_s[0])
         if up != d.requested_rate_mg_per_s or ur / 1000.0 != requested_remi:
             raise _Divergence(f"{where}: recorded requests propofol {d.requested_rate_mg_per_s!r} mg/s, remifentanil "
@@ -370,7 +372,7 @@ def _miso_configure(miso: _Miso | None, detail: dict[str, str]) -> _Miso:
     if miso is None:
         miso = _Miso(make_miso(name, 1, float(detail["dt_s"]), **params), name, params, limits, pumps,
                      detail.get("monitor", ""))
-        if miso.ctrl.parameters() != params:
+        if json.loads(json.dumps(miso.ctrl.parameters(), sort_keys=True)) != params:  # (as the node writes them)
             raise ControllerError(f"{name} rebuilt with parameters {miso.ctrl.parameters()!r}, recorded {params!r}")
         return miso
     drop = {"target_bis"}  # (a target change: its event sets it)

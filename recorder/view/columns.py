@@ -409,8 +409,9 @@ def patient_columns(b: Batch, ch: Channel[PatientState], ctx: Context) -> None:
         _scalars(b, ctx, layout.REMI_CE, ch, case, remi_ce,
                  Style(f"remifentanil Ce effect site ng/mL ({dev}, simulation)", REMI_COLOR, 6.0))
     _doc(b, layout.NUM_CE, ch.device, ctx, case, ch.wall_ns, [
-        f"## Ce {m.ce_ug_per_ml:.2f} ug/mL\n\nCp {m.cp_ug_per_ml:.2f} · stimulation {m.stimulation_bis:+.0f}"
-        + (f" · remifentanil Ce {m.ce_remifentanil_ng_per_ml:.1f} ng/mL" if two_drugs else "") + who
+        f"## Ce {m.ce_ug_per_ml:.2f} ug/mL\n\n" + (
+            f"remi Ce {m.ce_remifentanil_ng_per_ml:.1f} ng/mL · Cp {m.cp_ug_per_ml:.2f}"  # (stimulation: its plot)
+            if two_drugs else f"Cp {m.cp_ug_per_ml:.2f} · stimulation {m.stimulation_bis:+.0f}") + who
         for m in ch.msgs])
 
 
@@ -551,9 +552,10 @@ def pump_status_columns(b: Batch, ch: Channel[PumpStatus], ctx: Context) -> None
     rates = _delivered(b, ctx, ch, case, layout.DELIVERED_MG_KG_H, mg_per_kg_per_h,
                        Style(f"delivered mg/kg/h ({dev})", BIS_COLOR, 3.0, step=True), "{:.1f} mg/kg/h", "{:.2f} mg/s")
     who = ctx.numerics_label(ch.device)
-    drug = f"{ch.msgs[-1].drug} · " if ch.device.room in ctx.remifentanil_rooms else ""
+    two = ch.device.room in ctx.remifentanil_rooms  # (then the drug heads the numeric, the dose is shorter)
+    drug = f"{ch.msgs[-1].drug} " if two else ""
     _doc(b, layout.NUM_INFUSION, ch.device, ctx, case, ch.wall_ns, [
-        f"## {m.rate_ml_per_h:.0f} mL/h\n\n{drug}{r} · {m.infused_mg:.0f} mg in all"
+        f"## {drug}{m.rate_ml_per_h:.0f} mL/h\n\n{r} · {m.infused_mg:.0f} mg" + ("" if two else " in all")
         + ("" if m.state == "infusing" else f" · **{m.state}**") + who for m, r in zip(ch.msgs, rates)])
 
 
@@ -586,9 +588,8 @@ def _remifentanil_pump(b: Batch, ch: Channel[PumpStatus], ctx: Context) -> None:
                        Style(f"delivered remifentanil ug/kg/min ({dev})", REMI_COLOR, 3.0, step=True),
                        "{:.3f} ug/kg/min", "{:.2f} ug/s", UG_PER_MG)
     who = ctx.numerics_label(ch.device)
-    syringe = concentration_text(REMIFENTANIL, msgs[-1].concentration_mg_per_ml)
     _doc(b, layout.NUM_REMIFENTANIL, ch.device, ctx, case, ch.wall_ns, [
-        f"## {m.rate_ml_per_h:.1f} mL/h\n\nremifentanil {syringe} · {r} · {m.infused_mg * UG_PER_MG:.0f} ug in all"
+        f"## remi {m.rate_ml_per_h:.1f} mL/h\n\n{r} · {m.infused_mg * UG_PER_MG:.0f} ug"
         + ("" if m.state == "infusing" else f" · **{m.state}**") + who for m, r in zip(msgs, rates)])
 
 
@@ -819,10 +820,11 @@ def case_header(ctx: Context, room: str) -> str:
     disturbance = meta.get("disturbance") or p.get("disturbance") or (monitor.detail.get("disturbance") if monitor else None)
     stim = f"disturbance **{disturbance or '—'}**, noise {noise}"
     pumps = sorted((d for d in ctx.setup if d.room == room and d.kind == "pump"), key=lambda d: d.id)
-    if len(pumps) > 1 or room in ctx.remifentanil_rooms:  # each pump with its drug (a two-drug case)
-        drug = "; ".join(f"{ctx.drugs.get(d) or ctx.setup[d].drug or 'drug —'} "
-                         f"{concentration_text(ctx.drugs.get(d) or ctx.setup[d].drug, ctx.setup[d].concentration_mg_per_ml)}"
-                         f" ({ctx.label(d)}, max {ctx.setup[d].max_rate_ml_per_h:g} mL/h)" for d in pumps) or "pump —"
+    if room in ctx.remifentanil_rooms:  # each pump with its drug (a two-drug case), on one line
+        drugs = [ctx.drugs.get(d) or ctx.setup[d].drug for d in pumps]
+        drug = ", ".join(f"{name or 'drug —'} {concentration_text(name, ctx.setup[d].concentration_mg_per_ml)} "
+                         f"({ctx.label(d)})" for d, name in zip(pumps, drugs)) or "pump —"
+        drug += ", max " + "/".join(f"{ctx.setup[d].max_rate_ml_per_h:g}" for d in pumps) + " mL/h" if pumps else ""
     else:
         drug = (f"{pump.drug or 'drug —'} {pump.concentration_mg_per_ml:g} mg/mL, pump max {pump.max_rate_ml_per_h:g} mL/h"
                 if pump else "pump —")

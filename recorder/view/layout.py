@@ -186,7 +186,7 @@ def _numbers(origin: str, name: str) -> rrb.TextDocumentView:
 
 # rows of the main column; the numerics column beside it shares them, so each number sits by its plot
 _ROWS = [4.1, 2.8, 1.5, 1.6]
-_ROWS_TWO_DRUGS = [4.1, 2.6, 1.4, 1.4, 1.6]  # a remifentanil row below propofol's infusion
+_ROWS_TWO_DRUGS = [3.1, 2.4, 1.6, 1.6, 1.7]  # a remifentanil row below propofol's infusion (lanes and BIS give way)
 
 
 def blueprint(several_rooms: bool = False, two_drugs: bool = False) -> rrb.Blueprint:
@@ -199,16 +199,21 @@ def blueprint(several_rooms: bool = False, two_drugs: bool = False) -> rrb.Bluep
     With `two_drugs` (a case with a remifentanil pump: `has_remifentanil`) the propofol panels say propofol,
     and remifentanil has panels of its own beside them: a row below propofol's infusion (mL/h, ug/kg/min
     delivered and requested, cumulative dose in ug) with its numeric, and its Cp and Ce (ng/mL) beside
-    propofol's concentrations. Without it the display is the propofol-only one, panel for panel."""
+    propofol's concentrations, in the place of the innovation (a two-drug controller has none). Without it the
+    display is the propofol-only one, panel for panel."""
     legend = several_rooms
-    drug = "Propofol " if two_drugs else ""
+    if two_drugs:  # (titles short enough for a third of the width: each plot's title names its drug)
+        titles = ("Propofol infusion mL/h (pump)", "Propofol mg/kg/h · orange: requested", "Propofol cumulative dose mg",
+                  "Propofol ug/mL: Ce orange, Cp red, model purple, target green")
+    else:
+        titles = ("Infusion mL/h (pump)", "mg/kg/h: delivered blue, requested orange", "Cumulative dose mg",
+                  "ug/mL — Ce (orange, wide) · model Ce (purple) · Cp (red) · target Ce (green)")
     infusion = rrb.Horizontal(
-        _plot(f"/{RATE_ML_PER_H}", f"{drug}infusion mL/h (pump)" if two_drugs else "Infusion mL/h (pump)", legend=legend),
-        _plot("/infusion/mg_per_kg_per_h", f"{drug}mg/kg/h: delivered blue, requested orange", legend=legend),
-        _plot("/dose", f"{drug}cumulative dose mg" if two_drugs else "Cumulative dose mg", legend=legend),
+        _plot(f"/{RATE_ML_PER_H}", titles[0], legend=legend),
+        _plot("/infusion/mg_per_kg_per_h", titles[1], legend=legend),
+        _plot("/dose", titles[2], legend=legend),
     )
-    concentration = _plot("/concentration", f"{drug}ug/mL — Ce (orange, wide) · model Ce (purple) · Cp (red) · "
-                                            "target Ce (green)", legend=legend)
+    concentration = _plot("/concentration", titles[3], legend=legend)
     rows: list[rrb.Container | rrb.View] = [
         _plot("/bis", "BIS — measured (blue, gaps: signal lost or no reading) · target (green) · band target ± 5 (grey) · simulation "
               "truth (light grey) · ▼ alarm ◆ operator ■ fault ▲ target/limit", BIS_RANGE, legend=legend),
@@ -217,21 +222,19 @@ def blueprint(several_rooms: bool = False, two_drugs: bool = False) -> rrb.Bluep
         infusion,
     ]
     numbers: list[rrb.Container | rrb.View] = [_numbers(f"/{NUM_BIS}", "BIS now"), _numbers(f"/{NUM_CONTROLLER}", "Mode, target"),
-               _numbers(f"/{NUM_INFUSION}", "Infusion now")]
+                                               _numbers(f"/{NUM_INFUSION}", "Infusion now")]
     if two_drugs:
         rows.append(rrb.Horizontal(
             _plot(f"/{REMI_RATE_ML_PER_H}", "Remifentanil infusion mL/h (pump)", legend=legend),
-            _plot("/remifentanil/ug_per_kg_per_min", "Remifentanil ug/kg/min: delivered violet, requested orange",
-                  legend=legend),
+            _plot("/remifentanil/ug_per_kg_per_min", "Remi ug/kg/min · orange: requested", legend=legend),
             _plot(f"/{REMI_INFUSED_UG}", "Remifentanil cumulative dose ug", legend=legend),
         ))
         numbers.append(_numbers(f"/{NUM_REMIFENTANIL}", "Remifentanil now"))
-        rows.append(rrb.Horizontal(
+        rows.append(rrb.Horizontal(  # (no innovation: no two-drug controller publishes one)
             concentration,
-            _plot("/remifentanil/concentration", "Remifentanil ng/mL — Ce (wide) · Cp", legend=legend),
-            _plot(f"/{INNOVATION}", "Innovation ug/mL", legend=legend),
+            _plot("/remifentanil/concentration", "Remifentanil ng/mL: Ce violet, Cp red", legend=legend),
             _plot(f"/{STIMULATION}", "Stimulation +BIS", legend=legend),
-            column_shares=[2.2, 1.6, 1.0, 1.0],
+            column_shares=[2.4, 2.0, 1.0],
         ))
     else:
         rows.append(rrb.Horizontal(
@@ -254,7 +257,7 @@ def blueprint(several_rooms: bool = False, two_drugs: bool = False) -> rrb.Bluep
             _numbers(f"/{HEADER}", "Case"),
             rrb.Horizontal(main, rrb.Vertical(*numbers, row_shares=shares), column_shares=[5, 1]),
             rrb.Horizontal(events, devices, metrics, column_shares=[2.2, 0.8, 2.0]),
-            row_shares=[0.5, 9.2, 2.6],
+            row_shares=[0.8, 8.9, 2.6] if two_drugs else [0.5, 9.2, 2.6],  # (two drugs: a header of two lines)
         ),
         rrb.TimePanel(state="collapsed", timeline=CASE, play_state="Following"),
         collapse_panels=True,

@@ -338,7 +338,7 @@ def test_the_report_shows_the_second_drug(two_drug_mcap, tmp_path):
     page = render(case)
     assert "<h2>Drugs given</h2>" in page and "remifentanil 50 ug/mL" in page
     for label in ("remifentanil rate (pump)", "cumulative remifentanil", "remifentanil Ce (simulation)",
-                  "requested (controller)", "ug/kg/min"):
+                  "requested (controller)", "µg/kg/min"):
         assert label in page, label
     assert case.audit_verified and case.audit_samples == case.audit_states == 150
     no_controller = (keys.controller_state(ROOM, "controller1"), keys.device_config(ROOM, "controller", "controller1"))

@@ -491,6 +491,7 @@ def _plots(case: CaseRecord) -> str:
     with matplotlib.rc_context({"svg.fonttype": "none", "svg.hashsalt": "mcps-report", "font.size": 9,
                                 "axes.grid": True, "grid.alpha": 0.3}):
         two = s.two_drugs  # remifentanil's infusion, dose and Cp/Ce on axes of their own below propofol's
+        drug = "propofol " if two else ""  # (then every propofol axis and line names its drug)
         fig = Figure(figsize=(11, 15.0 if two else 10.2))
         ratios = [3.2, 0.6, 0.3, 2.0, 1.1, 2.2] + ([2.0, 1.1, 2.0] if two else [])
         gs = fig.add_gridspec(len(ratios), 1, height_ratios=ratios, hspace=0.14)
@@ -567,7 +568,7 @@ def _plots(case: CaseRecord) -> str:
 
         # infusion: mL/h on the left, the same line in mg/kg/h on the right, the pump's limit; cumulative dose
         if pt.size:
-            ax_inf.step(pt, s.rate_ml_per_h, where="post", color="#1f77b4", lw=1.1, label="infusion rate (pump)")
+            ax_inf.step(pt, s.rate_ml_per_h, where="post", color="#1f77b4", lw=1.1, label=f"{drug}infusion rate (pump)")
             peak = float(np.max(s.rate_ml_per_h, initial=0.0))
             if case.max_rate_ml_per_h and peak >= 0.5 * case.max_rate_ml_per_h:  # the limit, where it matters
                 ax_inf.axhline(case.max_rate_ml_per_h, color="#7f7f7f", lw=0.8, ls="--",
@@ -582,17 +583,17 @@ def _plots(case: CaseRecord) -> str:
             if case.weight_kg:
                 sec = ax_dose.secondary_yaxis("right", functions=_scale(1.0 / case.weight_kg))
                 sec.set_ylabel("mg/kg")
-        ax_inf.set_ylabel("mL/h")
+        ax_inf.set_ylabel(f"{drug}mL/h")
         ax_inf.legend(loc="upper left", bbox_to_anchor=(LEGEND_X, 1.0), fontsize=8, frameon=False)
         ax_dose.set_ylabel("mg")
         ax_dose.legend(loc="upper left", bbox_to_anchor=(LEGEND_X, 1.0), fontsize=8, frameon=False)
 
         # concentrations
         if patt.size:
-            ax_conc.plot(patt, s.cp_ug_per_ml, color="#d62728", lw=1.0, label="Cp plasma (simulation)")
+            ax_conc.plot(patt, s.cp_ug_per_ml, color="#d62728", lw=1.0, label=f"{drug}Cp plasma (simulation)")
             # wide and pale underneath: where the controller's model Ce equals the patient's, both stay visible
             ax_conc.plot(patt, s.ce_ug_per_ml, color="#ff9f40", lw=4.5, alpha=0.75, solid_capstyle="butt",
-                         label="Ce effect site (simulation)", zorder=1)
+                         label=f"{drug}Ce effect site (simulation)", zorder=1)
         if ct.size and np.isfinite(s.model_ce_ug_per_ml).any():
             ax_conc.plot(ct, s.model_ce_ug_per_ml, color="#6a3d9a", lw=1.2, ls="--", label="model Ce (controller)",
                          zorder=3)
@@ -600,7 +601,7 @@ def _plots(case: CaseRecord) -> str:
             ax_conc.step(ct, s.target_ce_ug_per_ml, where="post", color="#2ca02c", lw=0.9, ls="-.",
                          label="target Ce (controller)")
         ax_conc.set_ylim(bottom=0)
-        ax_conc.set_ylabel("µg/mL")
+        ax_conc.set_ylabel(f"{drug}µg/mL")
         ax_conc.legend(loc="upper left", bbox_to_anchor=(LEGEND_X, 1.0), fontsize=8, frameon=False)
         if two:
             _remifentanil_plots(case, remi_axes, patt, ct)
@@ -632,7 +633,7 @@ def _remifentanil_plots(case: CaseRecord, axes: list[Any], patt: np.ndarray, ct:
     rt = s.remi_pump_t_s / 60
     conc, weight = case.remi_concentration_mg_per_ml, case.weight_kg
     if rt.size:
-        ax_inf.step(rt, s.remi_rate_ml_per_h, where="post", color=REMI_COLOUR, lw=1.1,
+        ax_inf.step(rt, s.remi_rate_ml_per_h, where="post", color=REMI_COLOUR, lw=1.1, zorder=3,
                     label="remifentanil rate (pump)")
         peak = float(np.max(s.remi_rate_ml_per_h, initial=0.0))
         ax_dose.plot(rt, s.remi_infused_mg * UG_PER_MG, color=REMI_COLOUR, lw=1.1, label="cumulative remifentanil")
@@ -642,16 +643,17 @@ def _remifentanil_plots(case: CaseRecord, axes: list[Any], patt: np.ndarray, ct:
                     fontsize=8, color="#777777")
     if ct.size and conc and np.isfinite(s.remi_requested_mg_per_s).any():
         requested = s.remi_requested_mg_per_s / conc * 3600.0  # mg/s -> mL/h of the syringe
-        ax_inf.step(ct, requested, where="post", color="#ff7f0e", lw=0.9, ls="--", label="requested (controller)")
+        ax_inf.step(ct, requested, where="post", color="#ffbb78", lw=2.2, zorder=1,  # wide and pale, underneath
+                    label="requested (controller)")
         peak = max(peak, float(np.nanmax(requested)))
     ax_inf.set_ylim(0, max(peak, 1.0) * 1.08)
     if weight and conc:
         sec = ax_inf.secondary_yaxis("right", functions=_scale(conc * UG_PER_MG / 60.0 / weight))
-        sec.set_ylabel("ug/kg/min")
+        sec.set_ylabel("µg/kg/min")
         sec2 = ax_dose.secondary_yaxis("right", functions=_scale(1.0 / weight))
-        sec2.set_ylabel("ug/kg")
+        sec2.set_ylabel("µg/kg")
     ax_inf.set_ylabel("remi mL/h")
-    ax_dose.set_ylabel("ug")
+    ax_dose.set_ylabel("µg")
     ax_dose.set_ylim(bottom=0)
     if patt.size:
         ax_conc.plot(patt, s.remi_cp_ng_per_ml, color="#d62728", lw=1.0, label="remifentanil Cp (simulation)")

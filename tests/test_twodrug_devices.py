@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import subprocess
 import sys
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -154,6 +155,10 @@ def _state_of(core: TwoDrugBatch, k: int) -> dict[str, Any]:
                 cp_remifentanil_ng_per_ml=float(max(xr[0], 0.0)), ce_remifentanil_ng_per_ml=float(max(xr[3], 0.0)))
 
 
+def _at(k: int) -> Callable[[PatientState], bool]:
+    return lambda s: s.step == k
+
+
 def _fields(s: PatientState) -> dict[str, Any]:
     return {f: getattr(s, f) for f in ("t_s", "step", "cp_ug_per_ml", "ce_ug_per_ml", "bis_true", "stimulation_bis",
                                        "cp_remifentanil_ng_per_ml", "ce_remifentanil_ng_per_ml")}
@@ -176,14 +181,14 @@ def test_a_two_drug_patient_in_lockstep_equals_its_core_on_what_both_pumps_deliv
     # from step 3 on: the order the two statuses arrive in changes nothing
     plan = [(240.0, 300.0), (240.0, 0.0), (120.0, 600.0), (0.0, 150.0), (60.0, 60.0), (0.0, 0.0)]
     for k, (p_rate, r_rate) in enumerate(plan):
-        s = states.wait(lambda s, k=k: s.step == k, what=f"the patient's step {k}")
+        s = states.wait(_at(k), what=f"the patient's step {k}")
         assert _fields(s) == _state_of(ref, k)
         first, second = ((propofol, p_rate), (remi, r_rate)) if k < 3 else ((remi, r_rate), (propofol, p_rate))
         a1, st1 = first[0].step(first[1])
         n = len(states)
         # one pump has reported step k: the patient re-sends step k (twice, 0.2 s apart) and does not step
-        states.wait(lambda s, k=k: s.step == k, since=n, what=f"step {k} re-sent")
-        states.wait(lambda s, k=k: s.step == k, since=len(states), what=f"step {k} re-sent again")
+        states.wait(_at(k), since=n, what=f"step {k} re-sent")
+        states.wait(_at(k), since=len(states), what=f"step {k} re-sent again")
         assert all(s.step <= k for s in states.items)
         if k == 1:  # a status on the remifentanil pump's key naming propofol: ignored, never stepped on
             session.put(keys.pump_status(ROOM, "pump2"), encode(PumpStatus(
@@ -196,7 +201,7 @@ def test_a_two_drug_patient_in_lockstep_equals_its_core_on_what_both_pumps_deliv
         assert set(by_drug) == {PROPOFOL, REMIFENTANIL}
         ref.step(np.array([by_drug[PROPOFOL]]), np.array([by_drug[REMIFENTANIL] * 1000.0]))
         if k + 1 < steps:
-            s = states.wait(lambda s, k=k: s.step == k + 1, what=f"the patient's step {k + 1}")
+            s = states.wait(_at(k + 1), what=f"the patient's step {k + 1}")
             assert _fields(s) == _state_of(ref, k + 1)
     assert ref.xr[0, 0] > 1.0 and ref.xr[0, 3] > 0.0 and ref.x[0, 3] > 0.0  # ng/mL, ug/mL: both drugs given
     last = states.wait(lambda s: s.end_of_case, what="the end-of-case state")

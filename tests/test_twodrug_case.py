@@ -64,24 +64,27 @@ def test_lockstep_two_drug_case_equals_the_in_process_run_bit_for_bit(tmp_path):
     assert max(st[k].requested_remifentanil_rate_mg_per_s for k in range(n)) > 0
 
 
-# -- losing a pump (wall clock, real processes) --------------------------------------------------------------
-def _start_case(procs, hub_session, tmp_path: Path, *, minutes: float = 10.0, pump2: tuple[str, ...] = ()) -> dict:
-    """Recorder, monitor, both pumps, the MISO controller and the patient in wall clock (x10); inboxes of the
-    room's alarms, controller states and pump statuses."""
-    wall = ("--clock", "wall")
+# -- losing a pump (real processes, lockstep and wall clock) ------------------------------------------------
+def _start_case(procs, hub_session, tmp_path: Path, clock: str, pump2: tuple[str, ...] = ()) -> dict:
+    """Recorder, monitor, both pumps, the MISO controller and the patient in `clock` (wall: x10, 10 min; sim:
+    120 min, long enough to kill a pump mid-case); inboxes of the room's alarms, controller states and pump
+    statuses."""
+    wall = ("--clock", clock)
+    speed = ("--speed", "10") if clock == "wall" else ()
+    minutes = 10.0 if clock == "wall" else 120.0
     inbox = {"alarm": Inbox(hub_session, keys.any_of(ROOM, "*", "alarm"), Alarm),
              "state": Inbox(hub_session, keys.controller_state(ROOM, "controller1"), ControllerState),
              "status": Inbox(hub_session, keys.any_of(ROOM, "pump", "status"), PumpStatus)}
     procs.start("recorder", "record", *wall, "--out", str(tmp_path / "case.mcap"))
     wait_alive(hub_session, keys.alive(ROOM, "recorder", "*"), proc=procs.procs["recorder"])
     procs.start("monitor", "monitor", *wall, "--patient", "patient1")
-    procs.start("pump1", "pump", *wall, "--speed", "10", "--id", "pump1")
-    procs.start("pump2", "pump", *wall, "--speed", "10", "--id", "pump2", *(pump2 or ("--drug", "remifentanil")))
+    procs.start("pump1", "pump", *wall, *speed, "--id", "pump1")
+    procs.start("pump2", "pump", *wall, *speed, "--id", "pump2", *(pump2 or ("--drug", "remifentanil")))
     procs.start("controller", "controller", *wall, "--algorithm", "miso-pid", "--patient", "patient1",
                 "--monitor", "monitor1", "--pump", "pump1", "--remifentanil-pump", "pump2")
     for kind, dev in (("monitor", "monitor1"), ("pump", "pump1"), ("pump", "pump2"), ("controller", "controller1")):
         wait_alive(hub_session, keys.alive(ROOM, kind, dev), proc=procs.procs[kind if kind != "pump" else dev])
-    procs.start("patient", "patient", *wall, "--speed", "10", "--patient", str(PATIENT), "--duration-min",
+    procs.start("patient", "patient", *wall, *speed, "--patient", str(PATIENT), "--duration-min",
                 str(minutes), "--pump", "pump1", "--remifentanil-pump", "pump2")
     return inbox
 
@@ -96,7 +99,9 @@ def _recorded_alarms(procs, tmp_path: Path) -> list[Alarm]:
 
 
 def test_kill9_of_the_remifentanil_pump_leaves_propofol_alone_with_an_alarm(procs, hub, tmp_path):
-    inbox = _start_case(procs, hub[1], tmp_path)
+    # wall clock: in lockstep the patient is the case's clock and waits for every pump it follows (a killed pump
+    # halts the case there: devices.patient.node), so a pump's loss is a wall-clock story
+    inbox = _start_case(procs, hub[1], tmp_path, "wall")
     before = inbox["state"].wait(lambda s: s.t_s > 60 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0,
                                  timeout_s=90, what="both drugs given for a minute")
     procs.kill9("pump2")
@@ -118,7 +123,7 @@ def test_kill9_of_the_remifentanil_pump_leaves_propofol_alone_with_an_alarm(proc
 
 
 def test_kill9_of_the_propofol_pump_stops_remifentanil_with_a_high_alarm(procs, hub, tmp_path):
-    inbox = _start_case(procs, hub[1], tmp_path)
+    inbox = _start_case(procs, hub[1], tmp_path, "wall")
     before = inbox["state"].wait(lambda s: s.t_s > 60 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0,
                                  timeout_s=90, what="both drugs given for a minute")
     procs.kill9("pump1")

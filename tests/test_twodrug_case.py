@@ -3,6 +3,9 @@ the MISO controller node, recorder): lockstep equals the in-process run bit for 
 back as the MISO law says (alarm recorded); a pump of the wrong drug or concentration is refused with an alarm."""
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +15,16 @@ from conftest import Inbox, wait_alive
 from mcps.app.twodrug_sim import TwoDrugCase, run_twodrug_case
 from mcps.app.up import CaseRunner, CaseSpec
 from mcps.core import keys
-from mcps.core.messages import Alarm, BisMeasurement, ControllerState, PatientState, PumpCommand, PumpStatus
+from mcps.core.messages import (
+    CASE_ENDED_REASON,
+    Alarm,
+    BisMeasurement,
+    ControllerState,
+    PatientState,
+    PumpAnswer,
+    PumpCommand,
+    PumpStatus,
+)
 from recorder.reading import load
 
 ROOM = keys.DEFAULT_ROOM
@@ -163,3 +175,34 @@ def test_a_pump_of_the_wrong_drug_or_concentration_is_refused_with_an_alarm(proc
     assert all(w in a.text for w in words), a.text
     assert "refusing pump pump2" in procs.log("controller")
     assert len(commands) == 0  # never commanded
+
+
+def test_wall_clock_two_drug_case_runs_both_signed_pumps_to_its_end(tmp_path):
+    r = CaseRunner(CaseSpec(out_dir=tmp_path, patient=PATIENT, miso="miso-pid", clock="wall", speed=10.0,
+                            duration_min=1.5))
+    try:
+        r.start()
+        r.wait_end(timeout_s=120)
+    finally:
+        codes = r.stop()
+    assert all(c == 0 for c in codes), f"exit codes {codes}"
+    rec = load(r.mcap_path)
+    answers = [d.msg for d in rec.typed(PumpAnswer) if d.msg.command_source == "controller1"]
+    for pump in ("pump1", "pump2"):
+        mine = [a for a in answers if a.source == pump]
+        assert len(mine) > 60, pump
+        # every command signed and accepted until the case's end stopped the pumps
+        assert all(a.accepted for a in mine if a.reason != CASE_ENDED_REASON), [a.reason for a in mine][:3]
+        assert any(d.msg.delivered_mg_per_s > 0 for d in rec.typed(PumpStatus) if d.msg.source == pump)
+    doses = r.doses_mg()
+    assert list(doses) == ["propofol", "remifentanil"] and all(v > 0 for v in doses.values())
+
+
+def test_mcps_up_with_a_two_drug_controller_shows_both_doses(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "mcps", "up", "--controller", "miso-pid", "--duration-min", "1",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert re.search(r"doses: propofol [0-9.]+ mg; remifentanil [0-9]+ ug", out.stdout), out.stdout
+    bad = subprocess.run([sys.executable, "-m", "mcps", "up", "--controller", "pid", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "known two-drug controllers" in bad.stdout + bad.stderr

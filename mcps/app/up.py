@@ -409,8 +409,9 @@ class CaseRunner:
             return {}
         last: dict[str, float] = {}
         for d in statuses:
-            last[str(getattr(d.msg, "drug", "propofol"))] = d.msg.infused_mg
-        return last
+            last[d.msg.drug] = d.msg.infused_mg
+        order = ("propofol", "remifentanil")
+        return dict(sorted(last.items(), key=lambda kv: (order.index(kv[0]) if kv[0] in order else 2, kv[0])))
 
     def series(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t_s, measured BIS, delivered mg/s) of the case: from the recording, else from the controller's history."""

@@ -53,11 +53,14 @@ def test_the_library_holds_propofol_unchanged_and_remifentanil_at_50_ug_per_ml()
 
 
 def test_pump_roles_tell_the_pumps_apart_by_the_drug_their_statuses_name():
-    r = PumpRoles(remifentanil=ANY_PUMP)
-    assert r.presence("pump2", True) == "pump2"  # the room's single pump: taken for propofol, a guess
-    assert r.role("pump2", REMIFENTANIL) == (REMIFENTANIL, "", "")  # it was the remifentanil pump
-    assert r.presence("pump1", True) == ""  # two pumps alive: no guess
+    one = PumpRoles()  # propofol-only: the room's single pump is taken on its presence, a guess
+    assert one.presence("pump2", True) == "pump2"
+    assert one.role("pump2", REMIFENTANIL)[:2] == ("", "wrong drug")  # it was a remifentanil pump: guess dropped
+    assert one.role("pump1", PROPOFOL) == (PROPOFOL, "", "") and one.bound == {PROPOFOL: "pump1"}
+    r = PumpRoles(remifentanil=ANY_PUMP)  # two drugs: bound by the drugs the statuses name, never on presence
+    assert r.presence("pump2", True) == "" and r.presence("pump1", True) == ""
     assert r.role("pump1", PROPOFOL) == (PROPOFOL, "", "")
+    assert r.role("pump2", REMIFENTANIL) == (REMIFENTANIL, "", "")
     assert r.bound == {REMIFENTANIL: "pump2", PROPOFOL: "pump1"}
     drug, reason, why = r.role("pump1", REMIFENTANIL)  # a status of the propofol pump naming remifentanil
     assert (drug, reason) == ("", "wrong drug") and "followed as the propofol pump" in why

@@ -90,10 +90,11 @@ class PumpRoles:
 
     A role with a configured id follows that pump alone (a status of it naming another drug is ignored). A
     role without one binds, and keeps (a pump appearing later does not take it over):
-    - propofol: the room's single pump once it is the only one alive (a guess, dropped if a status of it
-      names another drug);
+    - a propofol-only patient's propofol: the room's single pump once it is the only one alive (a guess,
+      dropped if a status of it names another drug), as before two drugs;
     - either: the first pump whose status names the role's drug and that the other role does not follow
-      (with or without its liveliness token seen).
+      (with or without its liveliness token seen). A two-drug patient binds by the drugs named alone: in a
+      room of two pumps a guess from presence could hold the wrong one while the other's status is dropped.
     `named` keeps the drug of alive pumps only (forgotten with their token), so the presence guess never
     takes a pump known to carry another drug; it is bounded by the room's pumps."""
 
@@ -120,7 +121,7 @@ class PumpRoles:
         else:
             self.alive.discard(pump_id)
             self.named.pop(pump_id, None)
-        if PROPOFOL not in self.bound and len(self.alive) == 1:
+        if self.remifentanil is None and PROPOFOL not in self.bound and len(self.alive) == 1:
             (only,) = self.alive
             if self.named.get(only, PROPOFOL) == PROPOFOL and only not in self.bound.values():
                 self.bound[PROPOFOL], self.guessed = only, True
@@ -131,6 +132,7 @@ class PumpRoles:
         """(the drug a status of `pump_id` naming `drug` is followed for, "", ""), or ("", the reason for the
         log's count: "other pump" or "wrong drug", why it is not, for a person)."""
         if self.bound.get(drug) == pump_id:
+            self.guessed = False  # confirmed, if it was a guess
             return drug, "", ""
         if pump_id in self.alive:
             self.named[pump_id] = drug

@@ -3,7 +3,9 @@ the MISO controller node, recorder): lockstep equals the in-process run bit for 
 back as the MISO law says (alarm recorded); a pump of the wrong drug or concentration is refused with an alarm."""
 from __future__ import annotations
 
+import os
 import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -206,3 +208,25 @@ def test_mcps_up_with_a_two_drug_controller_shows_both_doses(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "mcps", "up", "--controller", "pid", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode != 0 and "known two-drug controllers" in bad.stdout + bad.stderr
+
+
+def test_a_hung_remifentanil_pump_is_taken_out_of_the_loop_and_back_when_it_answers_again(procs, hub, tmp_path):
+    inbox = _start_case(procs, hub[1], tmp_path, "wall")
+    inbox["state"].wait(lambda s: s.t_s > 30 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0, timeout_s=90,
+                        what="both drugs given")
+    os.killpg(procs.procs["pump2"].pid, signal.SIGSTOP)  # alive to Zenoh for its lease, silent to the loop
+    try:
+        out = inbox["alarm"].wait(lambda a: a.alarm_id == "controller1.pump-absent-remifentanil" and a.active,
+                                  timeout_s=30, what="the silent pump's alarm")
+        assert "silent" in out.text and "propofol alone" in out.text
+        since = len(inbox["state"])
+        inbox["state"].wait(lambda s: s.requested_remifentanil_rate_mg_per_s == 0.0, since=since, timeout_s=10,
+                            what="remifentanil no more asked for")
+    finally:
+        os.killpg(procs.procs["pump2"].pid, signal.SIGCONT)
+    back = inbox["alarm"].wait(lambda a: a.alarm_id == "controller1.pump-absent-remifentanil" and not a.active,
+                               timeout_s=30, what="the alarm cleared when the pump reports again")
+    assert "pump2 back" in back.text
+    since = len(inbox["state"])
+    inbox["state"].wait(lambda s: (s.requested_remifentanil_rate_mg_per_s or 0) > 0, since=since, timeout_s=30,
+                        what="remifentanil asked for again")

@@ -3,6 +3,8 @@ refused, the lockstep pairing of both pumps' deliveries, the mL/h it commands, t
 limits; and the in-process two-drug case through both pump cores."""
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import pytest
 
@@ -27,7 +29,8 @@ from mcps.core.pkpd import mg_per_s_to_ml_per_h
 NEEDS = LoopNeeds(clock="sim", dt_s=1.0)
 
 
-def pump(dev: str, drug: str, conc: float, clock: str = "sim", max_rate: float = 1200.0) -> DeviceInfo:
+def pump(dev: str, drug: str, conc: float, clock: Literal["wall", "sim"] = "sim",
+         max_rate: float = 1200.0) -> DeviceInfo:
     return DeviceInfo(source=dev, seq=0, stamp_us=1, kind="pump", room="or1", software_version="test", clock=clock,
                       dt_s=1.0, schema_versions=schema_versions(), drug=drug, concentration_mg_per_ml=conc,
                       max_rate_ml_per_h=max_rate, max_bolus_ml=10.0)

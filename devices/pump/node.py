@@ -1,7 +1,9 @@
 """Infusion pump device process: the pump core behind the command gate, on Zenoh.
 
-Every command gets a PumpAnswer (accepted with the applied rate, or refused with the reason); every
-step a PumpStatus with what was delivered. sim clock: one step per command for the current step that
+One drug per pump, from the drug library (`devices.pump.library`, `mcps pump --drug NAME`): its name and
+concentration travel in the pump's DeviceInfo and in every PumpStatus, and its gate checks the entry's own
+rate, bolus and hourly dose limits. Every command gets a PumpAnswer (accepted with the applied rate, or
+refused with the reason); every step a PumpStatus with what was delivered. sim clock: one step per command for the current step that
 the gate accepts or refuses only for what it asks (`Decision.attributed`: its sender passed identity,
 lease and freshness), so a forged or lease-less command never uses up a step; a command for the step
 just delivered is a re-send (the status and answer go out again, nothing changes), one for an older

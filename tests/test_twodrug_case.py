@@ -42,9 +42,10 @@ def by_step(rec, msg_type, source: str | None = None) -> dict:
     return out
 
 
-def test_lockstep_two_drug_case_equals_the_in_process_run_bit_for_bit(tmp_path):
+@pytest.mark.parametrize("law", ["miso-pid", "miso-mpc"])
+def test_lockstep_two_drug_case_equals_the_in_process_run_bit_for_bit(tmp_path, law):
     minutes, seed = 4.0, 3
-    r = CaseRunner(CaseSpec(out_dir=tmp_path, patient=PATIENT, miso="miso-pid", duration_min=minutes,
+    r = CaseRunner(CaseSpec(out_dir=tmp_path, patient=PATIENT, miso=law, duration_min=minutes,
                             noise_seed=seed, disturbance="step"))
     try:
         r.start()
@@ -53,7 +54,8 @@ def test_lockstep_two_drug_case_equals_the_in_process_run_bit_for_bit(tmp_path):
         codes = r.stop()
     assert all(c == 0 for c in codes), f"exit codes {codes}"
     rec = load(r.mcap_path)
-    ref = run_twodrug_case(TwoDrugCase((PATIENT,), minutes * 60.0, noise_seed=seed, disturbance="step", pumps=True))
+    ref = run_twodrug_case(TwoDrugCase((PATIENT,), minutes * 60.0, noise_seed=seed, disturbance="step", pumps=True,
+                                       controller=law))
     n = len(ref.t_s)
     p1, p2 = by_step(rec, PumpStatus, "pump1"), by_step(rec, PumpStatus, "pump2")
     assert {p1[0].drug, p2[0].drug} == {"propofol", "remifentanil"} and p2[0].concentration_mg_per_ml == 0.05
@@ -71,7 +73,7 @@ def test_lockstep_two_drug_case_equals_the_in_process_run_bit_for_bit(tmp_path):
         np.testing.assert_array_equal([getattr(pat[k], field) for k in range(n)], col[:, 0], err_msg=field)
     # the controller's states carry both requests and both deliveries it acted on (what audit re-runs)
     st = by_step(rec, ControllerState, "controller1")
-    assert all(st[k].algorithm == "miso-pid" for k in range(n))
+    assert all(st[k].algorithm == law for k in range(n))
     for k in range(1, n):
         assert st[k].input_delivered_mg_per_s == propofol[k - 1]
         assert st[k].input_remifentanil_delivered_mg_per_s == p2[k - 1].delivered_mg_per_s

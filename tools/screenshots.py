@@ -1,8 +1,8 @@
-"""Screenshots of the Rerun view of three cases, to look at the display as a clinician would.
+"""Screenshots of the Rerun view of five cases, to look at the display as a clinician would.
 
     .venv/bin/python tools/screenshots.py OUT_DIR [--minutes 25] [--work DIR]
 
-Records three cases with `mcps up` (each device its own process, recorded to MCAP):
+Records five cases with `mcps up` (each device its own process, recorded to MCAP), three with propofol alone:
 
     noise-free      lockstep, no noise, no stimulation
     struys-noisy    lockstep, BIS noise (seed 1) and the Struys 2004 stimulation profile
@@ -10,9 +10,16 @@ Records three cases with `mcps up` (each device its own process, recorded to MCA
                     case, `fault monitor/monitor1 electrode-off on` at a third and `... off` two case
                     minutes later, a 20 mg bolus at 60 %
 
+and two two-drug cases (`mcps up --controller miso-pid`: propofol on pump1, remifentanil on pump2):
+
+    two-drug        lockstep, BIS noise (seed 1) and the Struys 2004 stimulation profile
+    two-drug-occlusion  wall clock at 20x, BIS noise; with `mcps cmd`: `fault pump/pump2 occlusion on` at a
+                    third of the case and `... off` three case minutes later
+
 converts each with `mcps view FILE --save FILE.rrd` and has the Rerun viewer screenshot it under a
 virtual X server (Xvfb with Mesa's software Vulkan: Debian packages xvfb, mesa-vulkan-drivers, libvulkan1):
-OUT_DIR/<case>.png, 1400x900 logical pixels. The X server is this script's own and stops with it.
+OUT_DIR/<case>.png, 1400x900 logical pixels. The X server is this script's own and stops with it. With
+`--report`, each case's `mcps report` page is screenshot too, by headless chromium: OUT_DIR/<case>-report.png.
 """
 from __future__ import annotations
 
@@ -51,12 +58,16 @@ class Case:
     name: str
     up_args: tuple[str, ...]
     electrode_off: bool = False
+    occlusion: bool = False  # the remifentanil pump occluded (a two-drug case)
 
 
 CASES = (
     Case("noise-free", ()),
     Case("struys-noisy", ("--noise-seed", "1", "--disturbance", "struys")),
     Case("electrode-off", ("--noise-seed", "2", "--clock", "wall", "--speed", f"{SPEED:g}"), electrode_off=True),
+    Case("two-drug", ("--controller", "miso-pid", "--noise-seed", "1", "--disturbance", "struys")),
+    Case("two-drug-occlusion", ("--controller", "miso-pid", "--noise-seed", "2", "--clock", "wall", "--speed",
+                                f"{SPEED:g}"), occlusion=True),
 )
 
 
@@ -92,6 +103,8 @@ def record(case: Case, minutes: float, work: Path) -> Path:
         try:
             if case.electrode_off:
                 _electrode_off(p, log_path, port, minutes)
+            if case.occlusion:
+                _occlusion(p, log_path, port, minutes)
             rc = p.wait(timeout=600 + minutes * 60.0 / SPEED * 3)
         finally:
             if p.poll() is None:
@@ -115,7 +128,26 @@ def _signing_key(log_path: Path, p: subprocess.Popen[bytes]) -> str:
 
 def _electrode_off(p: subprocess.Popen[bytes], log_path: Path, port: int, minutes: float) -> None:
     """The issue's interactive case: the target to 45 at a fifth of the case, electrodes off at a third and
-    back on two case minutes later, a 20 mg bolus at 60 %. The case time is read from the patient's states on
+    back on two case minutes later, a 20 mg bolus at 60 %."""
+    key = _signing_key(log_path, p)
+    off_s = minutes * 60.0 / 3.0
+    _run_plan(p, log_path, port, ((minutes * 12.0, ("--signing-key", key, "set-target-bis", "45")),
+                                  (off_s, ("fault", "monitor/monitor1", "electrode-off", "on")),
+                                  (off_s + 120.0, ("fault", "monitor/monitor1", "electrode-off", "off")),
+                                  (minutes * 36.0, ("--signing-key", key, "bolus", "20"))))
+
+
+def _occlusion(p: subprocess.Popen[bytes], log_path: Path, port: int, minutes: float) -> None:
+    """The remifentanil pump occluded at a third of the case and cleared three case minutes later."""
+    _signing_key(log_path, p)  # (printed once every device runs)
+    on_s = minutes * 60.0 / 3.0
+    _run_plan(p, log_path, port, ((on_s, ("fault", "pump/pump2", "occlusion", "on")),
+                                  (on_s + 180.0, ("fault", "pump/pump2", "occlusion", "off"))))
+
+
+def _run_plan(p: subprocess.Popen[bytes], log_path: Path, port: int,
+              plan: tuple[tuple[float, tuple[str, ...]], ...]) -> None:
+    """Send each `mcps cmd` of `plan` at its case second. The case time is read from the patient's states on
     the case's own Zenoh hub; the commands are sent with `mcps cmd` (so they land within about a second of
     wall clock, SPEED case seconds, of the time asked for)."""
     sys.path.insert(0, str(ROOT))
@@ -123,7 +155,6 @@ def _electrode_off(p: subprocess.Popen[bytes], log_path: Path, port: int, minute
     from mcps.core.messages import MessageError, PatientState, decode
     from mcps.core.net import ZenohOptions, open_session
 
-    key = _signing_key(log_path, p)
     latest = [0.0]
 
     def on_state(sample: Any) -> None:
@@ -131,11 +162,6 @@ def _electrode_off(p: subprocess.Popen[bytes], log_path: Path, port: int, minute
             latest[0] = max(latest[0], decode(sample.payload.to_bytes(), PatientState).t_s)  # type: ignore[attr-defined]
         except MessageError:
             pass
-    off_s = minutes * 60.0 / 3.0
-    plan = ((minutes * 12.0, ("--signing-key", key, "set-target-bis", "45")),
-            (off_s, ("fault", "monitor/monitor1", "electrode-off", "on")),
-            (off_s + 120.0, ("fault", "monitor/monitor1", "electrode-off", "off")),
-            (minutes * 36.0, ("--signing-key", key, "bolus", "20")))
     session = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)))
     try:
         session.declare_subscriber(keys.patient_state("or1", "patient1"), on_state)
@@ -148,6 +174,22 @@ def _electrode_off(p: subprocess.Popen[bytes], log_path: Path, port: int, minute
             _cmd(port, *args)
     finally:
         session.close()
+
+
+def report_screenshot(mcap: Path, work: Path, png: Path) -> None:
+    """`mcps report` of the case, screenshot whole by headless chromium (Debian: chromium)."""
+    if shutil.which("chromium") is None:
+        raise ScreenshotError("chromium is not installed (Debian: apt-get install chromium)")
+    html = work / (png.stem + ".html")
+    r = subprocess.run([*MCPS, "report", str(mcap), "--out", str(html)], capture_output=True, text=True, timeout=300)
+    if r.returncode != 0:
+        raise ScreenshotError(f"mcps report {mcap} failed", r.stdout + r.stderr)
+    png.unlink(missing_ok=True)
+    r = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                        f"--user-data-dir={work / 'chromium'}", f"--screenshot={png}", "--window-size=1400,2700",
+                        html.as_uri()], capture_output=True, text=True, timeout=120)
+    if not png.exists():
+        raise ScreenshotError(f"chromium made no screenshot of {html}", r.stdout + r.stderr)
 
 
 def convert(mcap: Path, rrd: Path) -> None:
@@ -209,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=None,
                     help="folder for the recordings and .rrd files (default: a temporary one, removed at the end)")
     ap.add_argument("--only", choices=[c.name for c in CASES], action="append",
-                    help="make only this case (repeatable; default: all three)")
+                    help="make only this case (repeatable; default: all five)")
+    ap.add_argument("--report", action="store_true", help="screenshot each case's mcps report page too (chromium)")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     tmp = None if a.work is not None else tempfile.TemporaryDirectory(prefix="mcps-screens-")
@@ -224,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
             rrd = work / f"{case.name}.rrd"
             convert(mcap, rrd)
             rrds.append((case, rrd))
+            if a.report:
+                report_screenshot(mcap, work, a.out / f"{case.name}-report.png")
+                print(a.out / f"{case.name}-report.png")
         with VirtualDisplay() as display:
             for case, rrd in rrds:
                 png = a.out / f"{case.name}.png"

@@ -623,7 +623,9 @@ def alarm_columns(b: Batch, ch: Channel[Alarm], ctx: Context) -> None:
         if m.active:
             if key not in active:
                 _mark(b, layout.MARK_ALARM, m.t_s, w)
-            active[key] = (m.priority, m.condition)
+            # (a two-drug room: the lane says which pump, "occlusion (pump2 remifentanil)")
+            active[key] = (m.priority, m.condition if room not in ctx.remifentanil_rooms or ch.device.kind != "pump"
+                           else f"{m.condition} ({ctx.device_text(ch.device)})")
             t.add(m.t_s, w, f"{clock_text(m.t_s)}  " + ("acknowledged " if m.acknowledged else "") + text,
                   "INFO" if m.acknowledged else ALARM_LEVEL[m.priority])
         else:

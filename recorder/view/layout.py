@@ -186,7 +186,7 @@ def _numbers(origin: str, name: str) -> rrb.TextDocumentView:
 
 # rows of the main column; the numerics column beside it shares them, so each number sits by its plot
 _ROWS = [4.1, 2.8, 1.5, 1.6]
-_ROWS_TWO_DRUGS = [3.1, 2.4, 1.6, 1.6, 1.7]  # a remifentanil row below propofol's infusion (lanes and BIS give way)
+_ROWS_TWO_DRUGS = [2.8, 3.1, 1.6, 1.6, 1.7]  # a remifentanil row below propofol's infusion (lanes and BIS give way)
 
 
 def blueprint(several_rooms: bool = False, two_drugs: bool = False) -> rrb.Blueprint:
@@ -257,7 +257,7 @@ def blueprint(several_rooms: bool = False, two_drugs: bool = False) -> rrb.Bluep
             _numbers(f"/{HEADER}", "Case"),
             rrb.Horizontal(main, rrb.Vertical(*numbers, row_shares=shares), column_shares=[5, 1]),
             rrb.Horizontal(events, devices, metrics, column_shares=[2.2, 0.8, 2.0]),
-            row_shares=[0.8, 8.9, 2.6] if two_drugs else [0.5, 9.2, 2.6],  # (two drugs: a header of two lines)
+            row_shares=[0.75, 9.35, 2.3] if two_drugs else [0.5, 9.2, 2.6],  # (two drugs: a header of two lines)
         ),
         rrb.TimePanel(state="collapsed", timeline=CASE, play_state="Following"),
         collapse_panels=True,

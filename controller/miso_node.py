@@ -32,7 +32,10 @@ is taken back into the loop, the alarm cleared. What a pump does when this contr
 pump's own watchdog (`devices.pump.safety`), for either drug.
 
 Operator commands: `set-target-bis` within the clinical range is taken; any other is refused with the
-`operator-refused` alarm (a two-drug loop has no bolus, pause or switch yet). There is no standby for a MISO
+`operator-refused` alarm (a two-drug loop has no bolus, pause or switch yet). Keys (`trusted_keys_dir`) as for
+the single-drug node: operator commands obeyed only when signed by a configured operator, and in wall clock a
+BIS sample, when the directory holds the bound monitor's key, acted on only if it verifies as that monitor's;
+with `signing_key` every pump command is signed. There is no standby for a MISO
 controller (`controller.lease` tells it only not to command a pump another holds). The end of the case (its
 patient's `case-end`) ends it as it ends the single-drug controller.
 """
@@ -71,6 +74,7 @@ from controller.lease import Lease
 from controller.miso import MISO_CONTROLLERS, MisoController, make_miso
 from controller.miso_mpc import demographics_of
 from controller.miso_pid import REMIFENTANIL_CONCENTRATION_UG_PER_ML
+from controller.node import BIS_AUTH_QUIET_S, BIS_AUTH_SUFFIX
 from controller.pairing import WINDOW_STEPS, Arrival, LockstepPairing
 from mcps.core import keys
 from mcps.core.messages import (
@@ -370,6 +374,7 @@ class MisoNode:
         self.case_ended_at: float | None = None
         self._input_alarms = (False, False)
         self.refused_ops = modes.Latch()
+        self.unauthenticated_bis = modes.Latch()  # BIS samples on the bound monitor's key that did not verify
         self.state_key = keys.controller_state(cfg.room, cfg.dev_id)
         self.events_key = keys.case_events(cfg.room, cfg.dev_id, "controller")
         self.node = Node("controller", cfg.dev_id, cfg.room, cfg.net, clock=cfg.clock, dt_s=cfg.dt_s,
@@ -576,6 +581,8 @@ class MisoNode:
             self.say("foreign bis", logging.WARNING, "ignoring a BIS sample not from the bound monitor (%s on %s)",
                      m.source, key)
             return
+        if not self._authentic(m):
+            return
         if self.cfg.clock == "sim":
             arrival = self.pairing.on_bis(m)
             if arrival is Arrival.RESENT:
@@ -596,6 +603,28 @@ class MisoNode:
         self.last_bis = m
         self.status_since_bis = 0
         self._control(m, dict(self.last_delivered))
+
+    def _authentic(self, m: BisMeasurement) -> bool:
+        """Keyed mode with the bound monitor's key (wall clock, as controller.node): only a sample that verifies
+        as that monitor's is acted on; another is ignored (a rate-limited log line) under the latched medium
+        `bis-unauthenticated` alarm, cleared by a genuine sample once none failed for `BIS_AUTH_QUIET_S`."""
+        v = self.verifier
+        if v is None or m.source not in v.trusted or self.cfg.clock == "sim":
+            return True
+        why = v.verify(m)
+        if why is None:
+            n = self.unauthenticated_bis.count
+            if self.unauthenticated_bis.quiet(time.monotonic(), BIS_AUTH_QUIET_S):
+                self._alarm(modes.AlarmChange(BIS_AUTH_SUFFIX, "medium", "bis-unauthenticated", f"genuine BIS "
+                                              f"samples of {m.source} again ({n} unauthenticated ignored)", False),
+                            m.t_s, count=n)
+            return True
+        self.say("unauthenticated bis: " + why.split(":")[0], logging.ERROR,
+                 "ignoring a BIS sample on the key of %s (seq %d): %s", m.source, m.seq, why)
+        if self.unauthenticated_bis.occur(time.monotonic()):
+            self._alarm(modes.AlarmChange(BIS_AUTH_SUFFIX, "medium", "bis-unauthenticated",
+                                          f"BIS samples on the key of {m.source} ignored: {why}"), self.sample_t_s)
+        return False
 
     def _input_alarm(self, t_s: float, reason: str = "") -> None:
         a = self.gate.alarms

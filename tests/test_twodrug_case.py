@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Inbox, wait_alive
+from conftest import Inbox, wait_alive, wait_for
 
 from mcps.app.twodrug_sim import TwoDrugCase, run_twodrug_case
 from mcps.app.up import CaseRunner, CaseSpec
@@ -26,6 +26,8 @@ from mcps.core.messages import (
     PumpAnswer,
     PumpCommand,
     PumpStatus,
+    encode,
+    now_us,
 )
 from recorder.reading import load
 
@@ -186,6 +188,11 @@ def test_wall_clock_two_drug_case_runs_both_signed_pumps_to_its_end(tmp_path):
                             duration_min=1.5))
     try:
         r.start()
+        wait_for(lambda: r.step >= 10, timeout_s=60, what="ten decisions")
+        # an unsigned BIS 100 on the monitor's key (the case's monitor signs its samples): ignored, with an alarm
+        r.hub.put(keys.bis(ROOM, "monitor1"), encode(BisMeasurement(
+            source="monitor1", seq=10**6, stamp_us=now_us(), t_s=float(r.step + 1), step=-1, bis=100.0,
+            signal_quality_pct=100.0, valid=True)))
         r.wait_end(timeout_s=120)
     finally:
         codes = r.stop()
@@ -198,6 +205,8 @@ def test_wall_clock_two_drug_case_runs_both_signed_pumps_to_its_end(tmp_path):
         # every command signed and accepted until the case's end stopped the pumps
         assert all(a.accepted for a in mine if a.reason != CASE_ENDED_REASON), [a.reason for a in mine][:3]
         assert any(d.msg.delivered_mg_per_s > 0 for d in rec.typed(PumpStatus) if d.msg.source == pump)
+    assert any(d.msg.condition == "bis-unauthenticated" and d.msg.active for d in rec.typed(Alarm))
+    assert all(d.msg.input_bis != 100.0 for d in rec.typed(ControllerState))
     doses = r.doses_mg()
     assert list(doses) == ["propofol", "remifentanil"] and all(v > 0 for v in doses.values())
 

@@ -110,6 +110,7 @@ TAMPER: dict[str, dict[str, Any]] = {
               "mode": Modes.FALLBACK, "target_bis": 1.0, "requested_rate_mg_per_s": 3.0, "target_ce_ug_per_ml": 9.0,
               "model_ce_ug_per_ml": 0.0, "innovation_ug_per_ml": 1.0, "input_bis": 99.0, "input_bis_valid": False,
               "input_bis_seq": 1, "input_delivered_mg_per_s": 0.0, "loop_latency_us": 1,
+              "requested_remifentanil_rate_mg_per_s": 0.005, "input_remifentanil_delivered_mg_per_s": 0.005,
               "internal_state": {**STATE, "model_x_ug_per_ml": [0.0, 0.0, 0.0, 0.0]}, "state_schema": "pid/1"},
     "operator": {"source": "operator2", "seq": 1, "stamp_us": 2, "action": "bolus", "value": 20.0,
                  "algorithm": "pid", "alarm_id": "x"},

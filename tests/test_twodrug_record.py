@@ -18,8 +18,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import rerun.blueprint as rrb
+from conftest import free_port, wait_for
+from rerun.chunk import RrdReader
 
 from controller.base import Observation
 from controller.miso import MISO_CONTROLLERS, make_miso
@@ -39,9 +42,10 @@ from mcps.core.messages import (
     RecorderEvent,
     encode,
 )
+from mcps.core.net import ZenohOptions, open_session
 from recorder.info import summarise
 from recorder.reading import load
-from recorder.view import LiveRows, blueprint, build, layout
+from recorder.view import LiveRows, LiveView, LiveViewConfig, blueprint, build, convert, layout
 from recorder.view.columns import Batch
 from recorder.writer import McapSession, RecorderConfig, device_metadata
 
@@ -424,3 +428,58 @@ def test_a_real_two_drug_case_reads_whole_in_info_view_report_and_audit(real_cas
     assert "Drugs given" in dom and "pump2" in dom and "remifentanil 50 ug/mL" in dom
     assert re.search(r"total remifentanil</td><td>\d+ ug", dom)
     assert f"verified</span>: {res.samples} of {res.states}" in dom
+
+
+# ---------------------------------------------------------------------------------------------- files: the blueprint
+
+
+def _blueprint_text(rrd: Path) -> list[str]:
+    """The text of every blueprint the .rrd holds, in the order they were sent."""
+    rd = RrdReader(rrd)
+    out = []
+    for bp in rd.blueprints():
+        out.append(" ".join(str(col.to_pylist()) for c in rd.stream(store=bp) for col in c.to_record_batch().columns
+                            if not (pa.types.is_timestamp(col.type) or pa.types.is_duration(col.type))))
+    return out
+
+
+def test_the_converted_file_has_the_remifentanil_panels_only_for_two_drugs(two_drug_mcap, tmp_path):
+    convert(two_drug_mcap, tmp_path / "two.rrd")
+    (two,) = _blueprint_text(tmp_path / "two.rrd")
+    assert "Remifentanil infusion mL/h (pump)" in two and "Propofol cumulative dose mg" in two
+    convert(write(tmp_path / "p.mcap", two_drug_case(remifentanil=False)), tmp_path / "one.rrd")
+    (one,) = _blueprint_text(tmp_path / "one.rrd")
+    assert "emifentanil" not in one and "Cumulative dose mg" in one and "Innovation ug/mL" in one
+
+
+def test_the_live_view_adds_the_remifentanil_panels_when_a_remifentanil_pump_reports(tmp_path):
+    """A real Zenoh session: propofol statuses first (the propofol-only display), then the remifentanil pump's:
+    the view sends the two-drug blueprint once and plots the remifentanil rate."""
+    port = free_port()
+    out = tmp_path / "live.rrd"
+    view = LiveView(LiveViewConfig(room=ROOM, net=ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)), save=out))
+    session = open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",)))
+    statuses = {k: [m for key, m, _ in two_drug_case(n=6).items if key == keys.pump_status(ROOM, k)]
+                for k in ("pump1", "pump2")}
+    try:
+        pubs = {k: session.declare_publisher(keys.pump_status(ROOM, k)) for k in statuses}
+        wait_for(lambda: all(p.matching_status.matching for p in pubs.values()),  # type: ignore[attr-defined]
+                 20, "the view's subscriber")
+        for m in statuses["pump1"]:
+            pubs["pump1"].put(encode(m))
+        wait_for(lambda: view.drain() or view.rows.received == 6, 20, "the propofol statuses")
+        assert not view.two_drugs
+        for m in statuses["pump2"]:
+            pubs["pump2"].put(encode(m))
+        wait_for(lambda: view.drain() or view.rows.received == 12, 20, "the remifentanil statuses")
+        assert view.two_drugs
+    finally:
+        try:
+            view.close()
+        finally:
+            session.close()
+    sent = _blueprint_text(out)  # the propofol-only display the view opened with, and the two-drug one after it
+    assert len(sent) == 2 and sorted("Remifentanil infusion mL/h (pump)" in t for t in sent) == [False, True]
+    rows = [c for c in RrdReader(out).stream() if c.entity_path == "/remifentanil/rate_ml_per_h/pump2"
+            and not c.is_static]
+    assert sum(c.num_rows for c in rows) == 6

@@ -46,22 +46,44 @@ class SecondOrderLowPass:
             raise ValueError(f"filter time constant must be >= 0, got {self.time_constant_s!r}")
         self.passthrough = self.time_constant_s == 0
         self.tc_s = np.full(self.n, float(self.time_constant_s))
+        # (5, N): the rows a11, a21, a22, b1, b2 per channel, one array so a compiled step takes it as one argument
+        self.coef = np.zeros((5, self.n))
         if not self.passthrough:
-            c = lowpass2_coefficients(self.time_constant_s, self.dt_s)
-            self.a11, self.a21, self.a22, self.b1, self.b2 = (np.full(self.n, v) for v in c)
+            for j, v in enumerate(lowpass2_coefficients(self.time_constant_s, self.dt_s)):
+                self.coef[j] = v
         self.x1 = np.zeros(self.n)
         self.x2 = np.zeros(self.n)
+
+    # the coefficient rows by name (views of `coef`)
+    @property
+    def a11(self) -> np.ndarray:
+        return self.coef[0]
+
+    @property
+    def a21(self) -> np.ndarray:
+        return self.coef[1]
+
+    @property
+    def a22(self) -> np.ndarray:
+        return self.coef[2]
+
+    @property
+    def b1(self) -> np.ndarray:
+        return self.coef[3]
+
+    @property
+    def b2(self) -> np.ndarray:
+        return self.coef[4]
 
     def schedule(self, mask: np.ndarray, time_constant_s: float) -> None:
         """Give the channels in `mask` the time constant `time_constant_s` (> 0)."""
         if self.passthrough:
             raise ValueError("a pass-through filter (T = 0) cannot be scheduled")
         mask = np.asarray(mask, dtype=bool)
-        c = lowpass2_coefficients(time_constant_s, self.dt_s)
-        for name, v in zip(("a11", "a21", "a22", "b1", "b2"), c):
-            arr = getattr(self, name).copy()
-            arr[mask] = v
-            setattr(self, name, arr)
+        coef = self.coef.copy()  # a new array: the old one may be held elsewhere
+        for j, v in enumerate(lowpass2_coefficients(time_constant_s, self.dt_s)):
+            coef[j, mask] = v
+        self.coef = coef
         self.tc_s = np.where(mask, float(time_constant_s), self.tc_s)
 
     def reset(self, value: np.ndarray) -> None:
@@ -74,8 +96,8 @@ class SecondOrderLowPass:
         if self.passthrough:
             return np.asarray(u, dtype=float)
         y = self.x2
-        self.x1, self.x2 = _lowpass2_step(self.a11, self.a21, self.a22, self.b1, self.b2, self.x1, y,
-                                          np.asarray(u, dtype=float))
+        c = self.coef
+        self.x1, self.x2 = _lowpass2_step(c[0], c[1], c[2], c[3], c[4], self.x1, y, np.asarray(u, dtype=float))
         return y
 
 

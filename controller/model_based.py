@@ -56,6 +56,8 @@ from controller.targeting import _largest_rate
 from mcps.core.jit import kernel
 from mcps.core.pkpd import inverse_hill, inverse_hill_1, zoh_apply
 
+_CE50, _GAMMA, _EMAX = (float(AVERAGE_PD[k]) for k in ("ce50_ug_per_ml", "gamma", "emax_bis"))
+
 
 class ModelBasedState(State, frozen=True, tag="model-based/1"):
     """One patient's state of the model-based controller after a sample: the internal Schnider model
@@ -108,7 +110,8 @@ class ModelBasedController(BaseController):
         self._last_target = np.zeros(n)
         # the usual sample (every BIS valid, E0 known, F1 and F2 filtering) runs as one compiled call
         self._fused = not self.f1.passthrough and not self.f2.passthrough
-        self._f2_maintenance = lowpass2_coefficients(self.tf2_s, setup.dt_s) if self.tf2_s > 0 else None
+        self._f2_maintenance = np.array(lowpass2_coefficients(self.tf2_s, setup.dt_s)) if self.tf2_s > 0 else None
+        self._ended = np.zeros(n, dtype=bool)  # the fused sample marks here the channels whose induction ended
 
     def parameters(self) -> dict[str, Any]:
         return {"target_bis": self.target_bis, "tf1_s": self.tf1_s, "tf2_s": self.tf2_s,
@@ -169,25 +172,28 @@ class ModelBasedController(BaseController):
     def _steady_step(self, obs: Observation) -> Command:
         """`step` for a sample with every BIS valid, E0 known and no priming: the same operations in the
         same order as the general path, in one compiled call (a sample's work then costs one dispatch,
-        which matters most right after the process wakes up; tested equal bit for bit)."""
+        which matters most right after the process wakes up; tested equal bit for bit). The call takes the
+        filters' coefficients as one array each and gives its per-patient results as one fresh array (rows:
+        F1 and F2 states, target Ce, rate): each array crossing into or out of compiled code costs about as
+        much as the arithmetic of a few patients."""
         f1, f2, law = self.f1, self.f2, self.law
         assert self._f2_maintenance is not None  # fused only with a filtering F2
-        x, f1x1, f1x2, f2x1, f2x2, target, rate, ended = _closed_loop_step(
-            law._c, law.x, np.asarray(obs.delivered_mg_per_s, dtype=float),
-            f1.a11, f1.a21, f1.a22, f1.b1, f1.b2, f1.x1, f1.x2, np.asarray(obs.bis, dtype=float),
-            f2.a11, f2.a21, f2.a22, f2.b1, f2.b2, f2.x1, f2.x2, *self._f2_maintenance,
-            self.inducing, self.target_bis + self.induction_band, self.e0, AVERAGE_PD["ce50_ug_per_ml"],
-            AVERAGE_PD["gamma"], AVERAGE_PD["emax_bis"], self.ce_max, self._ce_target, law._s, law._w,
-            law.max_rate_mg_per_s)
+        x, out, n_ended = _closed_loop_step(
+            law._c, law.x, np.asarray(obs.delivered_mg_per_s, dtype=float), np.asarray(obs.bis, dtype=float),
+            f1.coef, f1.x1, f1.x2, f2.coef, f2.x1, f2.x2, self._f2_maintenance, self.inducing, self._ended,
+            self.target_bis + self.induction_band, self.e0, _CE50, _GAMMA, _EMAX, self.ce_max, self._ce_target,
+            law._s, law._w, law.max_rate_mg_per_s)
         self.innovation = f2.x2  # F2's output at this sample: its state before the update
-        law.x, f1.x1, f1.x2, f2.x1, f2.x2 = x, f1x1, f1x2, f2x1, f2x2
-        if self._inducing_any and ended.any():  # the kernel switched these channels to the maintenance F2
+        law.x = x
+        f1.x1, f1.x2, f2.x1, f2.x2, target, rate = out
+        if n_ended:  # the kernel switched these channels to the maintenance F2 (and out of `inducing`)
+            ended = self._ended.copy()
             f2.tc_s = np.where(ended, self.tf2_s, f2.tc_s)
             self.inducing = self.inducing & ~ended
             self._inducing_any = bool(self.inducing.any())
         self._last_target = target
         self.last_rate = rate
-        return Command(rate, target, law.ce_ug_per_ml, self.innovation, Modes.CLOSED_LOOP)
+        return Command(rate, target, x[:, 3], self.innovation, Modes.CLOSED_LOOP)
 
     def warm_start(self, delivered_mg_per_s: np.ndarray, e0_bis: float | None = None) -> None:
         """Join a case already under way: run the internal model through the pump's delivered history
@@ -251,26 +257,33 @@ class ModelBasedController(BaseController):
 
 
 @kernel
-def _closed_loop_step(c, x, delivered, f1a11, f1a21, f1a22, f1b1, f1b2, f1x1, f1x2, bis,
-                      f2a11, f2a21, f2a22, f2b1, f2b2, f2x1, f2x2, m11, m21, m22, mb1, mb2,
-                      inducing, induction_end_bis, e0, ce50, gamma, emax, ce_max, ce_target, s, w, max_rate):
+def _closed_loop_step(c, x, delivered, bis, f1c, f1x1, f1x2, f2c, f2x1, f2x2, m, inducing, ended,
+                      induction_end_bis, e0, ce50, gamma, emax, ce_max, ce_target, s, w, max_rate):
     """One sample of `ModelBasedController.step` with every BIS valid (seed Fig. 5): model advance, F1,
-    end of induction (F2 to its maintenance coefficients m, in place), inverse Hill (Eq. 5), innovation
-    (F2), corrected target, effect-site targeting. Built from the same kernels as the general path."""
+    end of induction (F2 to its maintenance coefficients m, in place, the channel marked in `ended` and
+    cleared in `inducing`), inverse Hill (Eq. 5), innovation (F2), corrected target, effect-site targeting.
+    Built from the same kernels as the general path. Returns the new model state, one fresh (6, N) array
+    (F1 x1, x2, F2 x1, x2, target Ce, rate) and how many channels ended their induction."""
     n = x.shape[0]
     xn = zoh_apply(c, x, delivered)
+    out = np.empty((6, n))
     y = f1x2
-    n1, n2 = _lowpass2_step(f1a11, f1a21, f1a22, f1b1, f1b2, f1x1, y, bis)
-    ended = np.zeros(n, dtype=np.bool_)
+    n1, n2 = _lowpass2_step(f1c[0], f1c[1], f1c[2], f1c[3], f1c[4], f1x1, y, bis)
+    n_ended = 0
     raw = np.empty(n)
     for i in range(n):
+        ended[i] = False
         if inducing[i] and y[i] <= induction_end_bis:
             ended[i] = True
+            n_ended += 1
             inducing[i] = False
-            f2a11[i], f2a21[i], f2a22[i], f2b1[i], f2b2[i] = m11, m21, m22, mb1, mb2
+            f2c[0, i], f2c[1, i], f2c[2, i], f2c[3, i], f2c[4, i] = m[0], m[1], m[2], m[3], m[4]
         raw[i] = inverse_hill_1(y[i], ce50, gamma, e0[i], emax, ce_max) - xn[i, 3]
-    m1, m2 = _lowpass2_step(f2a11, f2a21, f2a22, f2b1, f2b2, f2x1, f2x2, raw)
+    m1, m2 = _lowpass2_step(f2c[0], f2c[1], f2c[2], f2c[3], f2c[4], f2x1, f2x2, raw)
     target = np.empty(n)
     for i in range(n):
         target[i] = np.minimum(np.maximum(ce_target[i] - f2x2[i], 0.0), ce_max)
-    return xn, n1, n2, m1, m2, target, _largest_rate(s, w, xn, target, max_rate), ended
+    rate = _largest_rate(s, w, xn, target, max_rate)
+    for i in range(n):
+        out[0, i], out[1, i], out[2, i], out[3, i], out[4, i], out[5, i] = n1[i], n2[i], m1[i], m2[i], target[i], rate[i]
+    return xn, out, n_ended

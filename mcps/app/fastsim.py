@@ -123,7 +123,7 @@ class FastCase:
                      **config.controller_params)
         assert isinstance(one, ModelBasedController)
         law, idx = _targeting(batch.traits, dt, drug.max_rate_mg_per_s, one.law)
-        f2_maintenance = one._f2_maintenance if one._f2_maintenance is not None else (0.0,) * 5
+        f2_maintenance = tuple(map(float, one._f2_maintenance)) if one._f2_maintenance is not None else (0.0,) * 5
         t = np.arange(steps) * dt
         dist = disturbance_by_name(config.disturbance).array(t)
         noise_a, noise_g, noise_block = 0.0, 0.0, 0

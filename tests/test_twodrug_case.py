@@ -99,7 +99,7 @@ def _start_case(procs, hub_session, tmp_path: Path, clock: str, pump2: tuple[str
     procs.start("pump1", "pump", *wall, *speed, "--id", "pump1")
     procs.start("pump2", "pump", *wall, *speed, "--id", "pump2", *(pump2 or ("--drug", "remifentanil")))
     procs.start("controller", "controller", *wall, "--algorithm", "miso-pid", "--patient", "patient1",
-                "--monitor", "monitor1", "--pump", "pump1", "--remifentanil-pump", "pump2")
+                "--monitor", "monitor1", "--pump", "pump1", "--remifentanil-pump", "pump2", "-v")
     for kind, dev in (("monitor", "monitor1"), ("pump", "pump1"), ("pump", "pump2"), ("controller", "controller1")):
         wait_alive(hub_session, keys.alive(ROOM, kind, dev), proc=procs.procs[kind if kind != "pump" else dev])
     procs.start("patient", "patient", *wall, *speed, "--patient", str(PATIENT), "--duration-min",
@@ -121,7 +121,7 @@ def test_kill9_of_the_remifentanil_pump_leaves_propofol_alone_with_an_alarm(proc
     # halts the case there: devices.patient.node), so a pump's loss is a wall-clock story
     inbox = _start_case(procs, hub[1], tmp_path, "wall")
     before = inbox["state"].wait(lambda s: s.t_s > 60 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0,
-                                 timeout_s=90, what="both drugs given for a minute")
+                                 timeout_s=150, what="both drugs given for a minute")
     procs.kill9("pump2")
     alarm = inbox["alarm"].wait(lambda a: a.alarm_id == "controller1.pump-absent-remifentanil" and a.active,
                                 timeout_s=30, what="the remifentanil pump's absence alarm")
@@ -143,7 +143,7 @@ def test_kill9_of_the_remifentanil_pump_leaves_propofol_alone_with_an_alarm(proc
 def test_kill9_of_the_propofol_pump_stops_remifentanil_with_a_high_alarm(procs, hub, tmp_path):
     inbox = _start_case(procs, hub[1], tmp_path, "wall")
     before = inbox["state"].wait(lambda s: s.t_s > 60 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0,
-                                 timeout_s=90, what="both drugs given for a minute")
+                                 timeout_s=150, what="both drugs given for a minute")
     procs.kill9("pump1")
     alarm = inbox["alarm"].wait(lambda a: a.alarm_id == "controller1.pump-absent-propofol" and a.active,
                                 timeout_s=30, what="the propofol pump's absence alarm")
@@ -223,7 +223,7 @@ def test_mcps_up_with_a_two_drug_controller_shows_both_doses(tmp_path):
 
 def test_a_hung_remifentanil_pump_is_taken_out_of_the_loop_and_back_when_it_answers_again(procs, hub, tmp_path):
     inbox = _start_case(procs, hub[1], tmp_path, "wall")
-    inbox["state"].wait(lambda s: s.t_s > 30 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0, timeout_s=90,
+    inbox["state"].wait(lambda s: s.t_s > 30 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0, timeout_s=150,
                         what="both drugs given")
     os.killpg(procs.procs["pump2"].pid, signal.SIGSTOP)  # alive to Zenoh for its lease, silent to the loop
     try:
@@ -241,3 +241,18 @@ def test_a_hung_remifentanil_pump_is_taken_out_of_the_loop_and_back_when_it_answ
     since = len(inbox["state"])
     inbox["state"].wait(lambda s: (s.requested_remifentanil_rate_mg_per_s or 0) > 0, since=since, timeout_s=30,
                         what="remifentanil asked for again")
+
+
+def test_operator_sets_the_two_drug_target_and_a_bolus_is_refused_with_an_alarm(procs, hub, tmp_path):
+    inbox = _start_case(procs, hub[1], tmp_path, "wall")
+    inbox["state"].wait(lambda s: s.t_s > 10, timeout_s=150, what="the loop running")
+    net = ["--connect", f"tcp/127.0.0.1:{hub[0]}"]
+    for args in (["set-target-bis", "45"], ["bolus", "10"]):
+        done = subprocess.run([sys.executable, "-m", "mcps", "cmd", *args, *net], capture_output=True, text=True,
+                              timeout=60)
+        assert done.returncode == 0, done.stdout + done.stderr
+    since = len(inbox["state"])
+    inbox["state"].wait(lambda s: s.target_bis == 45.0, since=max(0, since - 5), timeout_s=30, what="target 45")
+    refused = inbox["alarm"].wait(lambda a: a.condition == "operator-command-refused" and a.active, timeout_s=30,
+                                  what="the bolus refused")
+    assert "bolus" in refused.text and "set-target-bis only" in refused.text

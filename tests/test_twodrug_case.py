@@ -256,3 +256,14 @@ def test_operator_sets_the_two_drug_target_and_a_bolus_is_refused_with_an_alarm(
     refused = inbox["alarm"].wait(lambda a: a.condition == "operator-command-refused" and a.active, timeout_s=30,
                                   what="the bolus refused")
     assert "bolus" in refused.text and "set-target-bis only" in refused.text
+
+
+def test_kill9_of_the_two_drug_controller_sends_each_pump_to_its_own_safe_state(procs, hub, tmp_path):
+    inbox = _start_case(procs, hub[1], tmp_path, "wall")
+    inbox["state"].wait(lambda s: s.t_s > 20 and (s.requested_remifentanil_rate_mg_per_s or 0) > 0, timeout_s=150,
+                        what="both drugs given")
+    since = len(inbox["status"])
+    procs.kill9("controller")
+    for pump in ("pump1", "pump2"):  # each pump's watchdog, whatever its drug: the lease holder gone
+        inbox["status"].wait(lambda s, p=pump: s.source == p and s.state in ("safe-hold", "fallback"), since=since,
+                             timeout_s=30, what=f"{pump} in its safe state")

@@ -29,7 +29,10 @@ gains (a medium `pump-absent-remifentanil` alarm); propofol pump lost -> both ra
 pump is commanded to 0: no opioid without the hypnotic), mode waiting-for-devices and a high
 `pump-absent-propofol` alarm. A pump that comes back (a status again, or a new token with valid information)
 is taken back into the loop, the alarm cleared. What a pump does when this controller falls silent is the
-pump's own watchdog (`devices.pump.safety`), for either drug.
+pump's own watchdog (`devices.pump.safety`), for either drug. In lockstep the patient is the case's clock and
+steps only once every pump it follows has delivered (`devices.patient.node`), so a killed pump halts a lockstep
+case there; this node's side is the same in both clocks (the alarm, and no step waits for that pump's delivery).
+The loop is built once the patient, its monitor and both pumps were found (a case starts with both drugs).
 
 Operator commands: `set-target-bis` within the clinical range is taken; any other is refused with the
 `operator-refused` alarm (a two-drug loop has no bolus, pause or switch yet). Keys (`trusted_keys_dir`) as for
@@ -394,8 +397,8 @@ class MisoNode:
     # -- helpers --------------------------------------------------------------------------------------------
     @property
     def ready(self) -> bool:
-        """The law is built and its propofol pump was found (a lost pump later does not stop the loop: the law's
-        fallback rules take over); in wall clock once that pump has named its lease holder."""
+        """The law is built (both pumps were found; a pump lost later does not stop the loop: the law's fallback
+        rules take over); in wall clock once the propofol pump has named its lease holder."""
         return self.ctrl is not None and (self.cfg.clock == "sim" or self.leases[PROPOFOL].status_seen)
 
     def _alarm(self, a: modes.AlarmChange | None, t_s: float, count: int = 1) -> None:

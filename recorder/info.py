@@ -1,6 +1,10 @@
 """`mcps info`: what a recording holds, in one screen. Every message is read through the project's one
 typed decoder (`Recording.typed`); a payload that does not validate is counted, never trusted.
 
+Every pump is summarised with the drug and concentration its statuses name and the dose it delivered
+(`pump_doses`: remifentanil in ug); the case series and its metrics are the propofol pumps' (a two-drug
+case's remifentanil pump has its own line, never a share of the propofol rate).
+
 Durations, rates and the times of gaps and presence changes are in the file's time base: case time in a
 lockstep recording (its MCAP log times are case time: a 60-minute 1 Hz case lasts 3600 s at 1 Hz, and
 times are case seconds), receive time (seconds from the first message) in a wall-clock one."""

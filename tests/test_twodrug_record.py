@@ -47,7 +47,7 @@ from recorder.info import summarise
 from recorder.reading import load
 from recorder.view import LiveRows, LiveView, LiveViewConfig, blueprint, build, convert, layout
 from recorder.view.columns import Batch
-from recorder.writer import McapSession, RecorderConfig, device_metadata
+from recorder.writer import McapSession, Recorder, RecorderConfig, device_metadata
 
 ROOM = "or1"
 WEIGHT_KG = 65.0
@@ -483,3 +483,36 @@ def test_the_live_view_adds_the_remifentanil_panels_when_a_remifentanil_pump_rep
     rows = [c for c in RrdReader(out).stream() if c.entity_path == "/remifentanil/rate_ml_per_h/pump2"
             and not c.is_static]
     assert sum(c.num_rows for c in rows) == 6
+
+
+# ---------------------------------------------------------------------------------------------- the recorder
+
+
+def test_the_recorder_writes_the_second_pump_with_its_gaps_and_presence(hub, tmp_path):
+    """A real recorder on Zenoh: both pumps' statuses get channels of their own; a status of the remifentanil
+    pump lost is a gap on its key, its leaving a presence change; `mcps info`'s summary names both."""
+    out = tmp_path / "pumps.mcap"
+    port, session = hub
+    statuses = {k: [m for key, m, _ in two_drug_case(n=6).items if key == keys.pump_status(ROOM, k)]
+                for k in ("pump1", "pump2")}
+    with Recorder(RecorderConfig(out, room=ROOM, net=ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",),
+                                                                  listen=("tcp/127.0.0.1:0",)))) as r:
+        tokens = {k: session.liveliness().declare_token(keys.alive(ROOM, "pump", k)) for k in statuses}
+        wait_for(lambda: r.drain() or len(r.present) == 2, 20, "both pumps present")
+        pubs = {k: session.declare_publisher(keys.pump_status(ROOM, k)) for k in statuses}
+        wait_for(lambda: all(p.matching_status.matching for p in pubs.values()),
+                 20, "the recorder's subscriber")
+        for k, msgs in statuses.items():
+            for m in msgs:
+                if not (k == "pump2" and m.seq in (2, 3)):  # two of pump2's statuses lost
+                    pubs[k].put(encode(m))
+        tokens["pump2"].undeclare()
+        wait_for(lambda: r.drain() or (r.counts["messages"] >= 10 and len(r.present) == 1), 20, "every status")
+    rec = load(out)
+    s = summarise(rec)
+    topics = {t: n for t, _, n, _ in s.channels}
+    assert topics[keys.pump_status(ROOM, "pump1")] == 6 and topics[keys.pump_status(ROOM, "pump2")] == 4
+    assert [(g.key, g.missing) for g in s.gaps] == [(keys.pump_status(ROOM, "pump2"), 2)]
+    assert [p.event for p in s.presence if p.key == keys.alive(ROOM, "pump", "pump2")] == ["device-joined",
+                                                                                          "device-left"]
+    assert [(p.pump, p.drug, p.statuses) for p in s.pumps] == [("pump1", "propofol", 6), ("pump2", "remifentanil", 4)]

@@ -50,7 +50,7 @@ def record(
 
 
 def info(file: Path = typer.Argument(..., help="MCAP recording.")) -> None:
-    """Duration, channels, gaps, alarms, devices and the case's metrics of a recording."""
+    """Duration, channels, gaps, alarms, devices, each pump's drug and dose, and the case's metrics of a recording."""
     from rich.markup import escape as rich_escape
     from rich.table import Table
 

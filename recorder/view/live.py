@@ -8,7 +8,9 @@ converter uses (`columns.py`); each drain goes out with `send_columns`, so a loc
 ~300 Hz per signal keeps up. Presence comes from the room's liveliness tokens directly (the
 recorder's joined/left events would only repeat them); when a device's token appears the view asks the
 device for its information (its `info` queryable: the patient's weight for mg/kg/h, the case header), as
-the recorder does.
+the recorder does. The view opens with the propofol-only display; the first remifentanil signal (a
+remifentanil pump's status, a two-drug patient's or controller's remifentanil) sends the two-drug one
+(`layout.blueprint(two_drugs=True)`), once.
 """
 from __future__ import annotations
 

@@ -278,8 +278,13 @@ def test_mcps_up_takes_the_pumps_and_monitors_options_with_their_defaults_and_ha
     spec = CaseSpec(target_bis=45.0)
     args = pump_args(spec)
     options = args[::2]
+    from devices.pump.library import DRUG_LIBRARY
+    entry = DRUG_LIBRARY[str(default("pump", "--drug"))]  # the pump's drug limits default to its --drug's entry
+    limits = {"--max-rate-ml-per-h": entry.max_rate_ml_per_h, "--concentration-mg-per-ml": entry.concentration_mg_per_ml,
+              "--max-bolus-ml": entry.max_bolus_ml, "--max-dose-mg-per-h": entry.max_dose_mg_per_h}
     for option, value in zip(options, args[1::2]):  # every pump option mcps up hands on, with the pump's default
-        assert default("up", option) == default("pump", option) == float(value), option
+        pump_default = limits[option] if option in limits else default("pump", option)
+        assert default("up", option) == pump_default == float(value), option
     assert default("up", "--noise-std") == default("monitor", "--noise-std") == spec.noise_std_bis
     assert default("up", "--disturbance") == default("patient", "--disturbance") == spec.disturbance
     assert [p.opts[0] for p in commands["up"].params if not getattr(p, "help", "")] == []  # each says what it is

@@ -191,7 +191,8 @@ def pump(
 
 @zenoh_options
 def controller(
-    algorithm: str = typer.Option(ControllerNodeConfig.algorithm, "--algorithm", help="model-based, pid or tci."),
+    algorithm: str = typer.Option(ControllerNodeConfig.algorithm, "--algorithm", help="model-based, pid or tci; "
+                                  "a two-drug law (miso-pid, miso-mpc) commands a propofol and a remifentanil pump."),
     dev_id: str = typer.Option(ControllerNodeConfig.dev_id, "--id", help="The controller's device id."),
     room: str = RoomOpt, clock: str = FollowClockOpt,
     dt: float = DtOpt,

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mcps.core.errors import McpsError
+from mcps.core.jit import kernel
 from mcps.core.pkpd import (  # noqa: F401
     DEFAULT_CONCENTRATION_MG_PER_ML,
     DEFAULT_DRUG,
@@ -84,10 +85,16 @@ class PumpCore:
         """Deliver over dt seconds; returns the drug delivered in mg per pump (N,)."""
         if not self._bolus_or_occlusion():
             # Fast path, same numbers as the general one: with no bolus, bolus_ml = bolus_time = 0
-            # and x + 0.0, x - 0.0 are exact, so want = rate * dt / 3600.
-            got_ml = np.minimum(self.rate_ml_per_h * dt_s / 3600.0, self.remaining_ml)
-            self.remaining_ml = self.remaining_ml - got_ml
-            self.infused_ml = self.infused_ml + got_ml
+            # and x + 0.0, x - 0.0 are exact, so want = rate * dt / 3600: one compiled call (fresh arrays)
+            # when the rates are one per pump, as numpy expressions (broadcasting) otherwise.
+            rate, left, infused = self.rate_ml_per_h, self.remaining_ml, self.infused_ml
+            if rate.ndim == 1 and rate.shape == left.shape == infused.shape:
+                out = _deliver(rate, left, infused, float(dt_s), float(self.drug.concentration_mg_per_ml))
+                self.remaining_ml, self.infused_ml = out[1], out[2]
+                return out[0]
+            got_ml = np.minimum(rate * dt_s / 3600.0, left)
+            self.remaining_ml = left - got_ml
+            self.infused_ml = infused + got_ml
             return got_ml * self.drug.concentration_mg_per_ml
         max_step_ml = self.drug.max_rate_ml_per_h * dt_s / 3600.0
         bolus_ml = np.minimum(self.bolus_remaining_ml, max_step_ml)
@@ -109,3 +116,21 @@ class PumpCore:
     @property
     def infused_mg(self) -> np.ndarray:
         return self.infused_ml * self.drug.concentration_mg_per_ml
+
+
+@kernel
+def _deliver(rate_ml_per_h, remaining_ml, infused_ml, dt_s, concentration_mg_per_ml):
+    """`PumpCore.step` without bolus or occlusion, per pump, operation for operation as numpy does it:
+    got = minimum(rate * dt / 3600, remaining) (numpy's minimum: the first unless it is not below the
+    second and is a number, so ties and signed zeros come out as numpy's), then remaining - got,
+    infused + got, got * concentration. One fresh (3, N) array: mg delivered, mL remaining, mL infused."""
+    n = rate_ml_per_h.shape[0]
+    out = np.empty((3, n))
+    for i in range(n):
+        want = rate_ml_per_h[i] * dt_s / 3600.0
+        left = remaining_ml[i]
+        got = want if (want < left or want != want) else left
+        out[0, i] = got * concentration_mg_per_ml
+        out[1, i] = left - got
+        out[2, i] = infused_ml[i] + got
+    return out

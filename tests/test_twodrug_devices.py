@@ -20,7 +20,7 @@ import pytest
 from conftest import Inbox, wait_alive
 
 from devices.patient.model import TruthError, patient_by_id, two_drug_truth
-from devices.patient.node import ANY_PUMP, PumpRoles
+from devices.patient.node import ANY_PUMP, PatientNode, PatientNodeConfig, PumpRoles
 from devices.pump.library import DRUG_LIBRARY, UnknownDrugError, drug_entry
 from devices.pump.model import DrugLibraryEntry
 from mcps.core import keys
@@ -33,9 +33,10 @@ from mcps.core.messages import (
     PumpCommand,
     PumpStatus,
     encode,
+    history_chunks,
     now_us,
 )
-from mcps.core.net import replies
+from mcps.core.net import ZenohOptions, replies
 from mcps.core.twodrug import TwoDrugBatch
 
 ROOM, CTL = "or1", "ctl1"
@@ -216,3 +217,40 @@ def test_a_two_drug_patient_in_lockstep_equals_its_core_on_what_both_pumps_deliv
     for pump in (propofol, remi):
         assert pump.status.wait(lambda s: s.state == "stopped", what=f"{pump.dev} stopped").rate_ml_per_h == 0.0
     states.close()
+
+
+# -- a restarted two-drug patient -----------------------------------------------------------------------
+def _serve_history(session: Any, dev: str, rates: list[float]) -> Any:
+    """Answer history queries on `dev`'s key as a pump does, with these delivered mg/s."""
+    chunks = history_chunks(dev, 1.0, rates, "wall", float(len(rates)), now_us())
+    return session.declare_queryable(keys.pump_history(ROOM, dev),
+                                     lambda q: [q.reply(q.key_expr, encode(c)) for c in chunks])
+
+
+@pytest.mark.parametrize("remifentanil_pump", ["pump2", ANY_PUMP])
+def test_a_restarted_two_drug_patient_resumes_from_both_pumps_histories_when_both_are_named(hub, remifentanil_pump):
+    port, session = hub
+    propofol = [2.0] * 30 + [0.5] * 90  # mg/s per second: 120 s of the case so far
+    remi = [0.01] * 60 + [0.004] * 59  # mg/s (10 and 4 ug/s); one step shorter (its pump's tick not yet come)
+    serving = [_serve_history(session, "pump1", propofol), _serve_history(session, "pump2", remi)]
+    tokens = [session.liveliness().declare_token(keys.alive(ROOM, "pump", p)) for p in ("pump1", "pump2")]
+    cfg = PatientNodeConfig(patient_by_id(13), room=ROOM, clock="wall", pump_id="pump1",
+                            remifentanil_pump=remifentanil_pump,
+                            net=ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), listen=("tcp/127.0.0.1:0",)))
+    try:
+        with PatientNode(cfg) as patient:
+            assert patient.two is not None
+            if remifentanil_pump == ANY_PUMP:  # a history does not name its drug: no resume without both ids
+                assert patient.k == 0 and not patient.two.x.any() and not patient.two.xr.any()
+                return
+            ref = TwoDrugBatch((patient_by_id(13),), 1.0)
+            for i, p in enumerate(propofol):
+                ref.step(np.array([p]), np.array([(remi[i] if i < len(remi) else 0.0) * 1000.0]))
+            assert patient.k == patient.k0 == len(propofol)
+            assert np.array_equal(patient.two.x, ref.x) and np.array_equal(patient.two.xr, ref.xr)
+            assert patient.two.xr[0, 3] > 1.0  # ng/mL: the remifentanil given so far is in its state
+    finally:
+        for t in tokens:
+            t.undeclare()
+        for q in serving:
+            q.undeclare()

@@ -467,11 +467,11 @@ def test_the_live_view_adds_the_remifentanil_panels_when_a_remifentanil_pump_rep
                  20, "the view's subscriber")
         for m in statuses["pump1"]:
             pubs["pump1"].put(encode(m))
-        wait_for(lambda: view.drain() or view.rows.received == 6, 20, "the propofol statuses")
+        wait_for(lambda: view.drain() >= 0 and view.rows.received == 6, 20, "the propofol statuses")
         assert not view.two_drugs
         for m in statuses["pump2"]:
             pubs["pump2"].put(encode(m))
-        wait_for(lambda: view.drain() or view.rows.received == 12, 20, "the remifentanil statuses")
+        wait_for(lambda: view.drain() >= 0 and view.rows.received == 12, 20, "the remifentanil statuses")
         assert view.two_drugs
     finally:
         try:
@@ -495,10 +495,13 @@ def test_the_recorder_writes_the_second_pump_with_its_gaps_and_presence(hub, tmp
     port, session = hub
     statuses = {k: [m for key, m, _ in two_drug_case(n=6).items if key == keys.pump_status(ROOM, k)]
                 for k in ("pump1", "pump2")}
+
+    def pumps_present(r: Recorder) -> int:
+        return sum(1 for d in r.present if d[1] == "pump")
     with Recorder(RecorderConfig(out, room=ROOM, net=ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",),
                                                                   listen=("tcp/127.0.0.1:0",)))) as r:
         tokens = {k: session.liveliness().declare_token(keys.alive(ROOM, "pump", k)) for k in statuses}
-        wait_for(lambda: r.drain() or len(r.present) == 2, 20, "both pumps present")
+        wait_for(lambda: r.drain() >= 0 and pumps_present(r) == 2, 20, "both pumps present")
         pubs = {k: session.declare_publisher(keys.pump_status(ROOM, k)) for k in statuses}
         wait_for(lambda: all(p.matching_status.matching for p in pubs.values()),
                  20, "the recorder's subscriber")
@@ -507,7 +510,8 @@ def test_the_recorder_writes_the_second_pump_with_its_gaps_and_presence(hub, tmp
                 if not (k == "pump2" and m.seq in (2, 3)):  # two of pump2's statuses lost
                     pubs[k].put(encode(m))
         tokens["pump2"].undeclare()
-        wait_for(lambda: r.drain() or (r.counts["messages"] >= 10 and len(r.present) == 1), 20, "every status")
+        wait_for(lambda: r.drain() >= 0 and r.counts["messages"] >= 10 and pumps_present(r) == 1, 20,
+                 "every status")
     rec = load(out)
     s = summarise(rec)
     topics = {t: n for t, _, n, _ in s.channels}

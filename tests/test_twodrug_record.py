@@ -31,6 +31,7 @@ from mcps.app.audit import audit
 from mcps.app.record_html import read_case, render
 from mcps.core import keys
 from mcps.core.messages import (
+    Alarm,
     BisMeasurement,
     CaseEvent,
     ControllerState,
@@ -46,7 +47,7 @@ from mcps.core.net import ZenohOptions, open_session
 from recorder.info import summarise
 from recorder.reading import load
 from recorder.view import LiveRows, LiveView, LiveViewConfig, blueprint, build, convert, layout
-from recorder.view.columns import Batch
+from recorder.view.columns import Batch, LaneStyle
 from recorder.writer import McapSession, Recorder, RecorderConfig, device_metadata
 
 ROOM = "or1"
@@ -520,3 +521,21 @@ def test_the_recorder_writes_the_second_pump_with_its_gaps_and_presence(hub, tmp
     assert [p.event for p in s.presence if p.key == keys.alive(ROOM, "pump", "pump2")] == ["device-joined",
                                                                                           "device-left"]
     assert [(p.pump, p.drug, p.statuses) for p in s.pumps] == [("pump1", "propofol", 6), ("pump2", "remifentanil", 4)]
+
+
+def test_the_alarm_lane_says_which_drug_an_alarm_is_about(tmp_path):
+    c = two_drug_case(n=70)
+    lost = Alarm(source="controller1", seq=0, stamp_us=STAMP0_US, t_s=30.0, alarm_id="controller1.pump-absent-remifentanil",
+                 priority="medium", condition="pump-absent", text="remifentanil pump pump2 disappeared: propofol alone")
+    occluded = Alarm(source="pump2", seq=0, stamp_us=STAMP0_US, t_s=50.0, alarm_id="pump2.occlusion", priority="high",
+                     condition="occlusion", text="occlusion: no flow")
+    c.items += [(keys.alarm(ROOM, "controller", "controller1"), lost, 30_000_000_000),
+                (keys.alarm(ROOM, "pump", "pump2"), occluded, 50_000_000_000)]
+    b = build(load(write(tmp_path / "a.mcap", c)))
+    style = b.styles[layout.room_lane(layout.LANE_ALARMS, ROOM)]
+    assert isinstance(style, LaneStyle)
+    assert set(style.labels) == {"pump-absent remifentanil", "occlusion (pump2 remifentanil) +1"}
+    one = two_drug_case(n=70, remifentanil=False)
+    one.items.append((keys.alarm(ROOM, "controller", "controller1"), lost, 30_000_000_000))
+    style = build(load(write(tmp_path / "b.mcap", one))).styles[layout.room_lane(layout.LANE_ALARMS, ROOM)]
+    assert isinstance(style, LaneStyle) and style.labels == ("pump-absent",)  # propofol alone: as before

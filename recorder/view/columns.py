@@ -57,6 +57,7 @@ from mcps.core.messages import (
 from mcps.core.metrics import CaseMetrics, metric_headings
 from recorder.info import (
     MODE_COLOURS,
+    PROPOFOL,
     REMIFENTANIL,
     TARGET_BAND_BIS,
     UG_PER_MG,
@@ -611,6 +612,17 @@ def _alarm_lane(b: Batch, ctx: Context, room: str, case_s: float, wall_ns: int) 
         b.styles.setdefault(ent, ctx.lanes.get(ent, LaneStyle()))
 
 
+def _alarm_label(ctx: Context, device: Device, m: Alarm) -> str:
+    """An alarm as the alarm lane names it: its condition; in a two-drug room also which drug it is about (a
+    pump's: "occlusion (pump2 remifentanil)"; a controller's about one drug: "pump-absent remifentanil")."""
+    if device.room not in ctx.remifentanil_rooms:
+        return m.condition
+    if device.kind == "pump":
+        return f"{m.condition} ({ctx.device_text(device)})"
+    drug = next((d for d in (REMIFENTANIL, PROPOFOL) if d in m.alarm_id and d not in m.condition), "")
+    return f"{m.condition} {drug}".rstrip()
+
+
 def alarm_columns(b: Batch, ch: Channel[Alarm], ctx: Context) -> None:
     """Alarms raised (at their priority's level, with a marker), acknowledged and cleared; the room's
     alarm lane."""
@@ -623,9 +635,7 @@ def alarm_columns(b: Batch, ch: Channel[Alarm], ctx: Context) -> None:
         if m.active:
             if key not in active:
                 _mark(b, layout.MARK_ALARM, m.t_s, w)
-            # (a two-drug room: the lane says which pump, "occlusion (pump2 remifentanil)")
-            active[key] = (m.priority, m.condition if room not in ctx.remifentanil_rooms or ch.device.kind != "pump"
-                           else f"{m.condition} ({ctx.device_text(ch.device)})")
+            active[key] = (m.priority, _alarm_label(ctx, ch.device, m))
             t.add(m.t_s, w, f"{clock_text(m.t_s)}  " + ("acknowledged " if m.acknowledged else "") + text,
                   "INFO" if m.acknowledged else ALARM_LEVEL[m.priority])
         else:

@@ -393,12 +393,12 @@ def _fields(m: Message) -> dict:
 # ---------------------------------------------------------------------------------------------- a real case
 
 
-@pytest.fixture(scope="module")
-def real_case(tmp_path_factory) -> Path:
-    """A real two-drug case: `mcps up --controller miso-pid` (patient, monitor, pump1, pump2, controller, recorder
-    as processes on Zenoh), lockstep, 5 minutes with BIS noise."""
+@pytest.fixture(scope="module", params=["miso-pid", "miso-mpc"])
+def real_case(request, tmp_path_factory) -> Path:
+    """A real two-drug case: `mcps up --controller <law>` (patient, monitor, pump1, pump2, controller, recorder
+    as processes on Zenoh), lockstep, 5 minutes with BIS noise; each registered two-drug law."""
     out = tmp_path_factory.mktemp("realtwo")
-    r = subprocess.run([sys.executable, "-m", "mcps", "up", "--controller", "miso-pid", "--duration-min", "5",
+    r = subprocess.run([sys.executable, "-m", "mcps", "up", "--controller", request.param, "--duration-min", "5",
                         "--noise-seed", "3", "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     (path,) = out.glob("*/session.mcap")

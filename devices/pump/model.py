@@ -83,15 +83,18 @@ class PumpCore:
 
     def step(self, dt_s: float) -> np.ndarray:
         """Deliver over dt seconds; returns the drug delivered in mg per pump (N,)."""
-        if not self._bolus_or_occlusion():
-            # Fast path, same numbers as the general one: with no bolus, bolus_ml = bolus_time = 0
-            # and x + 0.0, x - 0.0 are exact, so want = rate * dt / 3600: one compiled call (fresh arrays)
-            # when the rates are one per pump, as numpy expressions (broadcasting) otherwise.
-            rate, left, infused = self.rate_ml_per_h, self.remaining_ml, self.infused_ml
-            if rate.ndim == 1 and rate.shape == left.shape == infused.shape:
-                out = _deliver(rate, left, infused, float(dt_s), float(self.drug.concentration_mg_per_ml))
+        # Fast path, same numbers as the general one: with no bolus, bolus_ml = bolus_time = 0 and x + 0.0,
+        # x - 0.0 are exact, so want = rate * dt / 3600: one compiled call (fresh arrays) when every array holds
+        # one value per pump (it also checks for a bolus or an occlusion), else numpy expressions (broadcasting).
+        rate, left, infused = self.rate_ml_per_h, self.remaining_ml, self.infused_ml
+        bolus, occluded = self.bolus_remaining_ml, self.occluded
+        if rate.ndim == 1 and rate.shape == left.shape == infused.shape == bolus.shape == occluded.shape:
+            out = _deliver(rate, left, infused, bolus, occluded, float(dt_s),
+                           float(self.drug.concentration_mg_per_ml))
+            if out.shape[1]:  # (none: a bolus or an occlusion, the general path below)
                 self.remaining_ml, self.infused_ml = out[1], out[2]
                 return out[0]
+        elif not self._bolus_or_occlusion():
             got_ml = np.minimum(rate * dt_s / 3600.0, left)
             self.remaining_ml = left - got_ml
             self.infused_ml = infused + got_ml
@@ -119,12 +122,16 @@ class PumpCore:
 
 
 @kernel
-def _deliver(rate_ml_per_h, remaining_ml, infused_ml, dt_s, concentration_mg_per_ml):
+def _deliver(rate_ml_per_h, remaining_ml, infused_ml, bolus_remaining_ml, occluded, dt_s, concentration_mg_per_ml):
     """`PumpCore.step` without bolus or occlusion, per pump, operation for operation as numpy does it:
     got = minimum(rate * dt / 3600, remaining) (numpy's minimum: the first unless it is not below the
     second and is a number, so ties and signed zeros come out as numpy's), then remaining - got,
-    infused + got, got * concentration. One fresh (3, N) array: mg delivered, mL remaining, mL infused."""
+    infused + got, got * concentration. One fresh (3, N) array: mg delivered, mL remaining, mL infused;
+    (3, 0) when a pump has a bolus pending (any value but 0, NaN included) or is occluded."""
     n = rate_ml_per_h.shape[0]
+    for i in range(n):
+        if bolus_remaining_ml[i] != 0.0 or occluded[i]:
+            return np.empty((3, 0))
     out = np.empty((3, n))
     for i in range(n):
         want = rate_ml_per_h[i] * dt_s / 3600.0

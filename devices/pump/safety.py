@@ -172,6 +172,8 @@ class AlarmLatch:
         return True
 
     def update(self, now_s: float) -> None:
+        if not self.active:  # (every command and every tick: usually nothing is active)
+            return
         for condition, a in list(self.active.items()):
             if a.transient and now_s - a.last_s >= self.clear_s:
                 self.clear(condition, now_s, f"{condition}: no occurrence for {self.clear_s:g} s "
@@ -186,6 +188,8 @@ class AlarmLatch:
 
     def drain(self) -> list[AlarmChange]:
         """The changes since the last drain, oldest first."""
+        if not self._changes:
+            return []
         out = list(self._changes)
         self._changes.clear()
         return out

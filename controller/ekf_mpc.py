@@ -164,19 +164,7 @@ class EkfMpcController(BaseController):
         b = max(1, int(round(block_s / dt)))
         # plasma responses over the horizon from the internal model's exact ZOH (N, h+1): the free response's
         # row of Ad^j (c1 from x), and c1 per mg/s held over the first block, and over the rest
-        ad, bd = self.law.ad, self.law.bd
-        self._free = np.empty((n, h + 1, 4))
-        self._u0 = np.zeros((n, h + 1))
-        self._u1 = np.zeros((n, h + 1))
-        p = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
-        x0 = np.zeros((n, 4))
-        x1 = np.zeros((n, 4))
-        for j in range(h + 1):
-            self._free[:, j] = p[:, 0, :]
-            self._u0[:, j], self._u1[:, j] = x0[:, 0], x1[:, 0]
-            x0 = np.einsum("nij,nj->ni", ad, x0) + (bd if j < b else 0.0)
-            x1 = np.einsum("nij,nj->ni", ad, x1) + (bd if j >= b else 0.0)
-            p = np.einsum("nij,njk->nik", p, ad)
+        self._free, self._u0, self._u1 = horizon_responses(self.law.ad, self.law.bd, h, b, 0)
         self._eval = max(1, int(round(eval_every_s / dt)))
         self.z = np.zeros((n, _N_Z))
         self.p = np.zeros((n, _N_Z, _N_Z))
@@ -311,6 +299,152 @@ class EkfMpcController(BaseController):
         self._k = int(st.samples_since_baseline)
 
 
+def horizon_responses(ad: np.ndarray, bd: np.ndarray, h: int, b: int,
+                      row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Over j = 0..h of N discrete models (x' = Ad x + Bd u, exact ZOH): row `row` of Ad^j (N, h+1, 4), and
+    state `row` per unit input held over the first b samples (N, h+1) and over the samples after them (N, h+1).
+    Both MPCs' predictions are affine in their two-block plan through these."""
+    n = ad.shape[0]
+    free = np.empty((n, h + 1, 4))
+    g0 = np.zeros((n, h + 1))
+    g1 = np.zeros((n, h + 1))
+    p = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    x0 = np.zeros((n, 4))
+    x1 = np.zeros((n, 4))
+    for j in range(h + 1):
+        free[:, j] = p[:, row, :]
+        g0[:, j], g1[:, j] = x0[:, row], x1[:, row]
+        x0 = np.einsum("nij,nj->ni", ad, x0) + (bd if j < b else 0.0)
+        x1 = np.einsum("nij,nj->ni", ad, x1) + (bd if j >= b else 0.0)
+        p = np.einsum("nij,njk->nik", p, ad)
+    return np.ascontiguousarray(free), g0, g1
+
+
+# ---- compiled pieces shared by this module's kernel and controller/miso_mpc.py's (numba inlines a call of
+# one compiled function from another). numba's cache tracks only the calling kernel's own file: after a change
+# here, controller/miso_mpc.py's cached kernel must be recompiled (touch that file or clear __pycache__).
+
+@kernel
+def effect_site_decay(ke0_nom, a, dt):
+    """The estimated effect-site rate ke0 = ke0_nominal e^a (1/s) and its decay over one sample e^(-ke0 dt)."""
+    k = ke0_nom * np.exp(a)
+    return k, np.exp(-k * dt)
+
+
+@kernel
+def ekf_predict(z, p, i, pn, fp, ke0_nom, dt, cp_prev, cp_now, q_a, q_b, q_g):
+    """EKF predict of patient i (z updated in place, the predicted covariance into pn): Ce' = ke0 e^a (Cp - Ce),
+    trapezoidal Cp over the sample, a, b, c random walks of variances q_a, q_b, q_g per sample."""
+    ce, a = z[i, 0], z[i, 1]
+    k, al = effect_site_decay(ke0_nom, a, dt)
+    cp_mid = 0.5 * (cp_prev + cp_now)
+    f01 = -k * dt * al * (ce - cp_mid)  # d ce_new / d a
+    z[i, 0] = al * ce + (1.0 - al) * cp_mid
+    # P = F P F' + Q, F the identity but for row 0: [al, f01, 0, 0]
+    for c in range(_NZ):
+        fp[c] = al * p[i, 0, c] + f01 * p[i, 1, c]  # row 0 of F P
+    for r in range(_NZ):
+        for c in range(_NZ):
+            pn[r, c] = p[i, r, c]
+    pn[0, 0] = al * fp[0] + f01 * fp[1] + 1e-8
+    for c in range(1, _NZ):
+        pn[0, c] = fp[c]
+        pn[c, 0] = fp[c]
+    pn[1, 1] += q_a
+    pn[2, 2] += q_b
+    pn[3, 3] += q_g
+
+
+@kernel
+def ekf_update(z, i, pn, hz, ph, r_var, innov):
+    """EKF update of patient i with one BIS (measurement row hz, variance r_var, innovation BIS - predicted):
+    S = H P H' + R; K = P H' / S; z += K innov; P -= K H P (z and pn in place)."""
+    sv = r_var
+    for r in range(_NZ):
+        ph[r] = 0.0
+        for c in range(_NZ):
+            ph[r] += pn[r, c] * hz[c]
+        sv += hz[r] * ph[r]
+    for r in range(_NZ):
+        z[i, r] += ph[r] / sv * innov
+    for r in range(_NZ):
+        for c in range(_NZ):
+            pn[r, c] -= ph[r] * ph[c] / sv
+
+
+@kernel
+def ekf_store(z, p, i, pn, bound):
+    """Patient i's estimate clamped (Ce >= 0, |z_r| <= bound_r) and its covariance pn stored into p."""
+    z[i, 0] = max(z[i, 0], 0.0)
+    for r in range(1, _NZ):
+        z[i, r] = min(max(z[i, r], -bound[r]), bound[r])
+    for r in range(_NZ):
+        for c in range(_NZ):
+            p[i, r, c] = pn[r, c]
+
+
+@kernel
+def target_ratio(e0, target, emax):
+    """(E0 - target, Emax - E0 + target): the Hill curve reaches the target where r = first / second."""
+    return e0 - target, emax - e0 + target
+
+
+@kernel
+def effect_site_horizon(free, g0, g1, i, x, ce, al, ce_f, ce_a, ce_b):
+    """Patient i's effect site over the horizon, affine in the plan: ce_f free (from the plasma model's state
+    x[i] and today's ce), ce_a and ce_b per mg/s of the first block and of the rest (trapezoidal Cp, decay al)."""
+    h = ce_f.shape[0] - 1
+    x0, x1, x2, x3 = x[i, 0], x[i, 1], x[i, 2], x[i, 3]
+    cf_prev = free[i, 0, 0] * x0 + free[i, 0, 1] * x1 + free[i, 0, 2] * x2 + free[i, 0, 3] * x3
+    ce_f[0], ce_a[0], ce_b[0] = ce, 0.0, 0.0
+    for j in range(h):
+        cf = free[i, j + 1, 0] * x0 + free[i, j + 1, 1] * x1 + free[i, j + 1, 2] * x2 + free[i, j + 1, 3] * x3
+        ce_f[j + 1] = al * ce_f[j] + (1.0 - al) * 0.5 * (cf_prev + cf)
+        ce_a[j + 1] = al * ce_a[j] + (1.0 - al) * 0.5 * (g0[i, j] + g0[i, j + 1])
+        ce_b[j + 1] = al * ce_b[j] + (1.0 - al) * 0.5 * (g1[i, j] + g1[i, j + 1])
+        cf_prev = cf
+
+
+@kernel
+def solve_2x2(a00, a01, a11, r0, r1):
+    """(det, d0, d1) with (d0, d1) = A^-1 r for the symmetric A = [[a00, a01], [a01, a11]]; (0, 0, 0) where
+    det is 0 (a Gauss-Newton step then stops; the regularised least-squares plan never meets it)."""
+    det = a00 * a11 - a01 * a01
+    if det == 0.0:
+        return det, 0.0, 0.0
+    return det, (a11 * r0 - a01 * r1) / det, (a00 * r1 - a01 * r0) / det
+
+
+@kernel
+def clip(u, u_max):
+    """u within [0, u_max]."""
+    return min(max(u, 0.0), u_max)
+
+
+@kernel
+def tracking_weight(e, low_w):
+    """The weight of a predicted BIS error e: low_w below the target (e < 0), 1 above."""
+    return low_w if e < 0.0 else 1.0
+
+
+@kernel
+def rate_cost(u0, u1, u_prev, lam0, lam1):
+    """The plan's rate penalty lambda0 (u0 - u_prev)^2 + lambda1 (u1 - u0)^2."""
+    return lam0 * (u0 - u_prev) ** 2 + lam1 * (u1 - u0) ** 2
+
+
+@kernel
+def rate_gauss_newton(u0, u1, u_prev, lam0, lam1):
+    """The rate penalty's Gauss-Newton terms (h00, h01, h11, g0, g1): its Hessian and gradient in (u0, u1)."""
+    return lam0 + lam1, -lam1, lam1, lam0 * (u0 - u_prev) + lam1 * (u0 - u1), lam1 * (u1 - u0)
+
+
+@kernel
+def gauss_newton_add(h00, h01, h11, g0, g1, w, j0, j1, e):
+    """One residual e of weight w and Jacobian row (j0, j1) added to the normal equations (h, g)."""
+    return h00 + w * j0 * j0, h01 + w * j0 * j1, h11 + w * j1 * j1, g0 + w * j0 * e, g1 + w * j1 * e
+
+
 @kernel
 def _hill(ce, ce50, gamma, e0, emax):
     """BIS and dBIS/dce and dBIS/d(ln ce50) of the controller's Hill model at one ce."""
@@ -326,11 +460,11 @@ def _hill(ce, ce50, gamma, e0, emax):
 def _cost(u0, u1, ce_f, ce_a, ce_b, every, ce50, gamma, e0, emax, ref, low_w, u_prev, lam0, lam1):
     """The MPC's cost J of the plan (u0, u1)."""
     h = ce_f.shape[0] - 1
-    cost = lam0 * (u0 - u_prev) ** 2 + lam1 * (u1 - u0) ** 2
+    cost = rate_cost(u0, u1, u_prev, lam0, lam1)
     for j in range(every, h + 1, every):
         y, _, _ = _hill(ce_f[j] + u0 * ce_a[j] + u1 * ce_b[j], ce50, gamma, e0, emax)
         e = y - ref
-        cost += (low_w if e < 0.0 else 1.0) * e * e
+        cost += tracking_weight(e, low_w) * e * e
     return cost
 
 
@@ -355,57 +489,20 @@ def _ekf_mpc_step(x, c1_prev, z, p, bis, valid, e0, ke0_nom, ce50_prior, gamma, 
     hz = np.empty(_NZ)
     pn = np.empty((_NZ, _NZ))
     for i in range(n):
-        # --- EKF predict: Ce' = ke0 e^a (Cp - Ce); a, b and c random walks
-        ce, a = z[i, 0], z[i, 1]
-        k = ke0_nom[i] * np.exp(a)
-        al = np.exp(-k * dt)
-        cp_mid = 0.5 * (c1_prev[i] + x[i, 0])
-        f01 = -k * dt * al * (ce - cp_mid)  # d ce_new / d a
-        z[i, 0] = al * ce + (1.0 - al) * cp_mid
-        # P = F P F' + Q, F the identity but for row 0: [al, f01, 0, 0]
-        for c in range(_NZ):
-            fp[c] = al * p[i, 0, c] + f01 * p[i, 1, c]  # row 0 of F P
-        for r in range(_NZ):
-            for c in range(_NZ):
-                pn[r, c] = p[i, r, c]
-        pn[0, 0] = al * fp[0] + f01 * fp[1] + 1e-8
-        for c in range(1, _NZ):
-            pn[0, c] = fp[c]
-            pn[c, 0] = fp[c]
-        pn[1, 1] += q_a
-        pn[2, 2] += q_b_i if inducing[i] else q_b
-        pn[3, 3] += q_g
+        ekf_predict(z, p, i, pn, fp, ke0_nom[i], dt, c1_prev[i], x[i, 0], q_a, q_b_i if inducing[i] else q_b, q_g)
         if valid[i]:
             ce50 = ce50_prior * np.exp(z[i, 2])
             gam = gamma * np.exp(z[i, 3])
             y, hc, hb = _hill(z[i, 0], ce50, gam, e0[i], emax)
             hz[0], hz[1], hz[2] = hc, 0.0, hb
             hz[3] = -hb * np.log(z[i, 0] / ce50) if z[i, 0] > 0.0 else 0.0  # dBIS / d ln gamma
-            # S = H P H' + R; K = P H' / S; P -= K H P
-            sv = r_var
-            for r in range(_NZ):
-                ph[r] = 0.0
-                for c in range(_NZ):
-                    ph[r] += pn[r, c] * hz[c]
-                sv += hz[r] * ph[r]
-            innov = bis[i] - y
-            for r in range(_NZ):
-                z[i, r] += ph[r] / sv * innov
-            for r in range(_NZ):
-                for c in range(_NZ):
-                    pn[r, c] -= ph[r] * ph[c] / sv
-        z[i, 0] = max(z[i, 0], 0.0)
-        for r in range(1, _NZ):
-            z[i, r] = min(max(z[i, r], -bound[r]), bound[r])
-        for r in range(_NZ):
-            for c in range(_NZ):
-                p[i, r, c] = pn[r, c]
+            ekf_update(z, i, pn, hz, ph, r_var, bis[i] - y)
+        ekf_store(z, p, i, pn, bound)
         ce, a, b = z[i, 0], z[i, 1], z[i, 2]
         gam = gamma * np.exp(z[i, 3])
         # --- the target: the Ce that gives the target BIS on the estimated curve, capped
         ce50 = ce50_prior * np.exp(b)
-        num = e0[i] - target
-        den = emax - e0[i] + target
+        num, den = target_ratio(e0[i], target, emax)
         if num > 0.0 and den > 0.0:
             tce = min(ce50 * (num / den) ** (1.0 / gam), ce_max)
         elif num > 0.0:
@@ -420,42 +517,24 @@ def _ekf_mpc_step(x, c1_prev, z, p, bis, valid, e0, ke0_nom, ce50_prior, gamma, 
                 inducing[i] = False
         lam0 = lam_i if inducing[i] else lam_m
         if not decide:  # between decisions: hold the rate, keep the plan
-            rate[i] = min(max(u_prev[i], 0.0), u_max)
+            rate[i] = clip(u_prev[i], u_max)
             plan_out[i] = plan[i]
             at_limit[i] = False
             continue
         # --- prediction: Ce over the horizon, affine in (u0, u1), with the estimated ke0
-        k = ke0_nom[i] * np.exp(a)
-        al = np.exp(-k * dt)
-        x0, x1, x2, x3 = x[i, 0], x[i, 1], x[i, 2], x[i, 3]
-        cf_prev = free[i, 0, 0] * x0 + free[i, 0, 1] * x1 + free[i, 0, 2] * x2 + free[i, 0, 3] * x3
-        ce_f[0], ce_a[0], ce_b[0] = ce, 0.0, 0.0
-        for j in range(h):
-            cf = free[i, j + 1, 0] * x0 + free[i, j + 1, 1] * x1 + free[i, j + 1, 2] * x2 + free[i, j + 1, 3] * x3
-            ce_f[j + 1] = al * ce_f[j] + (1.0 - al) * 0.5 * (cf_prev + cf)
-            ce_a[j + 1] = al * ce_a[j] + (1.0 - al) * 0.5 * (g0[i, j] + g0[i, j + 1])
-            ce_b[j + 1] = al * ce_b[j] + (1.0 - al) * 0.5 * (g1[i, j] + g1[i, j + 1])
-            cf_prev = cf
+        _, al = effect_site_decay(ke0_nom[i], a, dt)
+        effect_site_horizon(free, g0, g1, i, x, ce, al, ce_f, ce_a, ce_b)
         # --- projected Gauss-Newton on J(u0, u1), started at the better of the previous plan (last rate, last
         # plan) and the least-squares plan on Ce itself (the Hill curve is flat at Ce = 0, where the BIS
         # gradient alone would never leave a zero infusion)
-        u0 = min(max(u_prev[i], 0.0), u_max)
-        u1 = min(max(plan[i], 0.0), u_max)
-        a00 = 1e-9
-        a01 = 0.0
-        a11 = 1e-9
-        r0 = 0.0
-        r1 = 0.0
+        u0 = clip(u_prev[i], u_max)
+        u1 = clip(plan[i], u_max)
+        a00, a01, a11, r0, r1 = 1e-9, 0.0, 1e-9, 0.0, 0.0
         for j in range(every, h + 1, every):
-            e = tce - ce_f[j]
-            a00 += ce_a[j] * ce_a[j]
-            a01 += ce_a[j] * ce_b[j]
-            a11 += ce_b[j] * ce_b[j]
-            r0 += ce_a[j] * e
-            r1 += ce_b[j] * e
-        det = a00 * a11 - a01 * a01
-        v0 = min(max((a11 * r0 - a01 * r1) / det, 0.0), u_max)
-        v1 = min(max((a00 * r1 - a01 * r0) / det, 0.0), u_max)
+            a00, a01, a11, r0, r1 = gauss_newton_add(a00, a01, a11, r0, r1, 1.0, ce_a[j], ce_b[j], tce - ce_f[j])
+        _, d0, d1 = solve_2x2(a00, a01, a11, r0, r1)
+        v0 = clip(d0, u_max)
+        v1 = clip(d1, u_max)
         # candidates: the previous plan and the Ce plan scaled by 1, 1/2, 1/4, 1/8 (a plan whose Ce overshoot costs
         # more than it gains must not leave the previous plan, a zero infusion, the only start)
         best = _cost(u0, u1, ce_f, ce_a, ce_b, every, ce50, gam, e0[i], emax, ref, low_w, u_prev[i], lam0, lam1)
@@ -467,28 +546,18 @@ def _ekf_mpc_step(x, c1_prev, z, p, bis, valid, e0, ke0_nom, ce50_prior, gamma, 
                 best, u0, u1 = cv, f * v0, f * v1
             f *= 0.5
         for _ in range(iters):
-            h00 = lam0 + lam1
-            h01 = -lam1
-            h11 = lam1
-            g_0 = lam0 * (u0 - u_prev[i]) + lam1 * (u0 - u1)
-            g_1 = lam1 * (u1 - u0)
+            h00, h01, h11, g_0, g_1 = rate_gauss_newton(u0, u1, u_prev[i], lam0, lam1)
             for j in range(every, h + 1, every):
                 c = ce_f[j] + u0 * ce_a[j] + u1 * ce_b[j]
                 y, dy, _ = _hill(c, ce50, gam, e0[i], emax)
                 e = y - ref
-                w = low_w if e < 0.0 else 1.0
-                j0 = dy * ce_a[j]
-                j1 = dy * ce_b[j]
-                h00 += w * j0 * j0
-                h01 += w * j0 * j1
-                h11 += w * j1 * j1
-                g_0 += w * j0 * e
-                g_1 += w * j1 * e
-            det = h00 * h11 - h01 * h01
+                h00, h01, h11, g_0, g_1 = gauss_newton_add(h00, h01, h11, g_0, g_1, tracking_weight(e, low_w),
+                                                           dy * ce_a[j], dy * ce_b[j], e)
+            det, d0, d1 = solve_2x2(h00, h01, h11, g_0, g_1)
             if not det > 0.0:
                 break
-            u0 = min(max(u0 - (h11 * g_0 - h01 * g_1) / det, 0.0), u_max)
-            u1 = min(max(u1 - (h00 * g_1 - h01 * g_0) / det, 0.0), u_max)
+            u0 = clip(u0 - d0, u_max)
+            u1 = clip(u1 - d1, u_max)
         at_limit[i] = u0 >= u_max
         rate[i] = u0
         plan_out[i] = u1

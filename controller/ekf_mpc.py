@@ -422,6 +422,30 @@ def clip(u, u_max):
 
 
 @kernel
+def gauss_newton_step(h00, h01, h11, g0, g1, u0, u1, u_max):
+    """One projected Gauss-Newton step of the plan (u0, u1) on the normal equations (h, g), within [0, u_max]:
+    (True, new u0, new u1), or (False, u0, u1) unchanged where the Hessian is not positive (the search stops)."""
+    det, d0, d1 = solve_2x2(h00, h01, h11, g0, g1)
+    if not det > 0.0:
+        return False, u0, u1
+    return True, clip(u0 - d0, u_max), clip(u1 - d1, u_max)
+
+
+@kernel
+def step_outputs(n):
+    """A kernel's results for n patients, zero until set: rate, planned rate, a third rate or target, at limit."""
+    return np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_)
+
+
+@kernel
+def scratch(h):
+    """A kernel's work arrays: the effect site over the horizon (free, per first-block and per later mg/s; h+1
+    each) and the EKF's row of F P, P H', measurement row H and predicted covariance."""
+    return (np.empty(h + 1), np.empty(h + 1), np.empty(h + 1), np.empty(_NZ), np.empty(_NZ), np.empty(_NZ),
+            np.empty((_NZ, _NZ)))
+
+
+@kernel
 def tracking_weight(e, low_w):
     """The weight of a predicted BIS error e: low_w below the target (e < 0), 1 above."""
     return low_w if e < 0.0 else 1.0
@@ -477,17 +501,8 @@ def _ekf_mpc_step(x, c1_prev, z, p, bis, valid, e0, ke0_nom, ce50_prior, gamma, 
     (rate, planned rate, target Ce, rate at the pump limit)."""
     n = x.shape[0]
     h = free.shape[1] - 1
-    rate = np.empty(n)
-    plan_out = np.empty(n)
-    target_ce = np.empty(n)
-    at_limit = np.zeros(n, dtype=np.bool_)
-    ce_f = np.empty(h + 1)
-    ce_a = np.empty(h + 1)
-    ce_b = np.empty(h + 1)
-    fp = np.empty(_NZ)
-    ph = np.empty(_NZ)
-    hz = np.empty(_NZ)
-    pn = np.empty((_NZ, _NZ))
+    rate, plan_out, target_ce, at_limit = step_outputs(n)
+    ce_f, ce_a, ce_b, fp, ph, hz, pn = scratch(h)
     for i in range(n):
         ekf_predict(z, p, i, pn, fp, ke0_nom[i], dt, c1_prev[i], x[i, 0], q_a, q_b_i if inducing[i] else q_b, q_g)
         if valid[i]:
@@ -553,11 +568,9 @@ def _ekf_mpc_step(x, c1_prev, z, p, bis, valid, e0, ke0_nom, ce50_prior, gamma, 
                 e = y - ref
                 h00, h01, h11, g_0, g_1 = gauss_newton_add(h00, h01, h11, g_0, g_1, tracking_weight(e, low_w),
                                                            dy * ce_a[j], dy * ce_b[j], e)
-            det, d0, d1 = solve_2x2(h00, h01, h11, g_0, g_1)
-            if not det > 0.0:
+            stepped, u0, u1 = gauss_newton_step(h00, h01, h11, g_0, g_1, u0, u1, u_max)
+            if not stepped:
                 break
-            u0 = clip(u0 - d0, u_max)
-            u1 = clip(u1 - d1, u_max)
         at_limit[i] = u0 >= u_max
         rate[i] = u0
         plan_out[i] = u1

@@ -60,6 +60,24 @@ from typing import Any, Final
 import numpy as np
 
 from controller.base import AVERAGE_PD, ControllerError, Observation, State
+from controller.ekf_mpc import (
+    clip,
+    effect_site_decay,
+    effect_site_horizon,
+    ekf_predict,
+    ekf_store,
+    ekf_update,
+    gauss_newton_add,
+    gauss_newton_step,
+    horizon_responses,
+    rate_cost,
+    rate_gauss_newton,
+    scratch,
+    solve_2x2,
+    step_outputs,
+    target_ratio,
+    tracking_weight,
+)
 from controller.miso_pid import (
     DEFAULT_PROPOFOL_MAX_ML_PER_H,
     DEFAULT_RATIO_UG_PER_MG,
@@ -256,8 +274,8 @@ class MisoMPC:
         self._decide_every = max(1, int(round(decision_every_s / dt)))
         # responses over the horizon from the internal models' exact ZOH, (N, h+1): propofol plasma (row 0 of
         # Ad^j, and c1 per mg/s held over the first block / the rest), remifentanil effect site (row 3)
-        self._free, self._g0, self._g1 = _responses(self._pk.ad, self._pk.bd, h, b, 0)
-        self._free_r, self._r0, self._r1 = _responses(self._rk.pk.ad, self._rk.pk.bd, h, b, 3)
+        self._free, self._g0, self._g1 = horizon_responses(self._pk.ad, self._pk.bd, h, b, 0)
+        self._free_r, self._r0, self._r1 = horizon_responses(self._rk.pk.ad, self._rk.pk.bd, h, b, 3)
         self._pd = (float(AVERAGE_PD["ce50_ug_per_ml"]), float(AVERAGE_PD["gamma"]), float(AVERAGE_PD["emax_bis"]))
         self.x = np.zeros((n_patients, 4))
         self.xr = np.zeros((n_patients, 4))
@@ -389,25 +407,6 @@ class MisoMPC:
         self.loop = np.array([LOOPS.index(state.loop)])
 
 
-def _responses(ad: np.ndarray, bd: np.ndarray, h: int, b: int, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Over j = 0..h of N discrete models: row `row` of Ad^j (N, h+1, 4), and state `row` per unit input held
-    over the first b samples (N, h+1) and over the samples after them (N, h+1)."""
-    n = ad.shape[0]
-    free = np.empty((n, h + 1, 4))
-    g0 = np.zeros((n, h + 1))
-    g1 = np.zeros((n, h + 1))
-    p = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
-    x0 = np.zeros((n, 4))
-    x1 = np.zeros((n, 4))
-    for j in range(h + 1):
-        free[:, j] = p[:, row, :]
-        g0[:, j], g1[:, j] = x0[:, row], x1[:, row]
-        x0 = np.einsum("nij,nj->ni", ad, x0) + (bd if j < b else 0.0)
-        x1 = np.einsum("nij,nj->ni", ad, x1) + (bd if j >= b else 0.0)
-        p = np.einsum("nij,njk->nik", p, ad)
-    return np.ascontiguousarray(free), g0, g1
-
-
 @kernel
 def _surface(cp, cr, c50p, c50r, gamma, e0, emax):
     """BIS of the additive surface at (Ce_p, Ce_r), -dBIS/d ln I (s) and I."""
@@ -426,12 +425,12 @@ def _cost(u0, u1, ce_f, ce_a, ce_b, cr_f, cr_a, cr_b, rho, ur_max, every, c50p, 
     h = ce_f.shape[0] - 1
     v0 = min(rho * u0, ur_max)
     v1 = min(rho * u1, ur_max)
-    cost = lam0 * (u0 - u_prev) ** 2 + lam1 * (u1 - u0) ** 2
+    cost = rate_cost(u0, u1, u_prev, lam0, lam1)
     for j in range(every, h + 1, every):
         y, _, _ = _surface(ce_f[j] + u0 * ce_a[j] + u1 * ce_b[j], cr_f[j] + v0 * cr_a[j] + v1 * cr_b[j], c50p, c50r,
                            gamma, e0, emax)
         e = y - ref
-        cost += (low_w if e < 0.0 else 1.0) * e * e
+        cost += tracking_weight(e, low_w) * e * e
     return cost
 
 
@@ -444,38 +443,12 @@ def _miso_mpc_step(x, c1_prev, xr, z, p, bis, valid, e0, ke0_nom, c50p_prior, ga
     plan with remifentanil at the ratio. Returns (propofol rate, planned rate, remifentanil rate, at limit)."""
     n = x.shape[0]
     h = free.shape[1] - 1
-    rate = np.zeros(n)
-    plan_out = np.zeros(n)
-    ur = np.zeros(n)
-    at_limit = np.zeros(n, dtype=np.bool_)
-    ce_f = np.empty(h + 1)
-    ce_a = np.empty(h + 1)
-    ce_b = np.empty(h + 1)
+    rate, plan_out, ur, at_limit = step_outputs(n)
+    ce_f, ce_a, ce_b, fp, ph, hz, pn = scratch(h)
     cr_f = np.empty(h + 1)
-    fp = np.empty(_NZ)
-    ph = np.empty(_NZ)
-    hz = np.empty(_NZ)
-    pn = np.empty((_NZ, _NZ))
     for i in range(n):
-        # --- EKF predict: Ce' = ke0 e^a (Cp - Ce); a, b, c random walks (ekf_mpc.py's filter)
-        ce, a = z[i, 0], z[i, 1]
-        k = ke0_nom[i] * np.exp(a)
-        al = np.exp(-k * dt)
-        cp_mid = 0.5 * (c1_prev[i] + x[i, 0])
-        f01 = -k * dt * al * (ce - cp_mid)
-        z[i, 0] = al * ce + (1.0 - al) * cp_mid
-        for c in range(_NZ):
-            fp[c] = al * p[i, 0, c] + f01 * p[i, 1, c]
-        for r in range(_NZ):
-            for c in range(_NZ):
-                pn[r, c] = p[i, r, c]
-        pn[0, 0] = al * fp[0] + f01 * fp[1] + 1e-8
-        for c in range(1, _NZ):
-            pn[0, c] = fp[c]
-            pn[c, 0] = fp[c]
-        pn[1, 1] += q_a
-        pn[2, 2] += q_b_i if inducing[i] else q_b
-        pn[3, 3] += q_g
+        # --- EKF predict and update: ekf_mpc.py's filter, the measurement through the surface at the Minto Ce_r
+        ekf_predict(z, p, i, pn, fp, ke0_nom[i], dt, c1_prev[i], x[i, 0], q_a, q_b_i if inducing[i] else q_b, q_g)
         cer = xr[i, 3]
         if valid[i]:
             c50p = c50p_prior * np.exp(z[i, 2])
@@ -488,24 +461,8 @@ def _miso_mpc_step(x, c1_prev, xr, z, p, bis, valid, e0, ke0_nom, c50p_prior, ga
             else:
                 hz[0], hz[2], hz[3] = 0.0, 0.0, 0.0
             hz[1] = 0.0
-            sv = r_var
-            for r in range(_NZ):
-                ph[r] = 0.0
-                for c in range(_NZ):
-                    ph[r] += pn[r, c] * hz[c]
-                sv += hz[r] * ph[r]
-            innov = bis[i] - y
-            for r in range(_NZ):
-                z[i, r] += ph[r] / sv * innov
-            for r in range(_NZ):
-                for c in range(_NZ):
-                    pn[r, c] -= ph[r] * ph[c] / sv
-        z[i, 0] = max(z[i, 0], 0.0)
-        for r in range(1, _NZ):
-            z[i, r] = min(max(z[i, r], -bound[r]), bound[r])
-        for r in range(_NZ):
-            for c in range(_NZ):
-                p[i, r, c] = pn[r, c]
+            ekf_update(z, i, pn, hz, ph, r_var, bis[i] - y)
+        ekf_store(z, p, i, pn, bound)
         ce, a = z[i, 0], z[i, 1]
         c50p = c50p_prior * np.exp(z[i, 2])
         gam = gamma_prior * np.exp(z[i, 3])
@@ -518,54 +475,36 @@ def _miso_mpc_step(x, c1_prev, xr, z, p, bis, valid, e0, ke0_nom, c50p_prior, ga
             continue
         lam0 = lam_i if inducing[i] else lam_m
         if not decide[i]:  # between decisions: hold the rates, keep the plan
-            rate[i] = min(max(u_prev[i], 0.0), u_max)
+            rate[i] = clip(u_prev[i], u_max)
             ur[i] = min(rho[i] * rate[i], ur_max)
             plan_out[i] = plan[i]
             continue
         # --- prediction over the horizon: Ce_p affine in (u0, u1) with the estimated ke0; Ce_r from Minto
-        k = ke0_nom[i] * np.exp(a)
-        al = np.exp(-k * dt)
-        x0, x1, x2, x3 = x[i, 0], x[i, 1], x[i, 2], x[i, 3]
+        _, al = effect_site_decay(ke0_nom[i], a, dt)
+        effect_site_horizon(free, g0, g1, i, x, ce, al, ce_f, ce_a, ce_b)
         r0_, r1_, r2_, r3_ = xr[i, 0], xr[i, 1], xr[i, 2], xr[i, 3]
-        cf_prev = free[i, 0, 0] * x0 + free[i, 0, 1] * x1 + free[i, 0, 2] * x2 + free[i, 0, 3] * x3
-        ce_f[0], ce_a[0], ce_b[0] = ce, 0.0, 0.0
         cr_f[0] = cer
         for j in range(h):
-            cf = free[i, j + 1, 0] * x0 + free[i, j + 1, 1] * x1 + free[i, j + 1, 2] * x2 + free[i, j + 1, 3] * x3
-            ce_f[j + 1] = al * ce_f[j] + (1.0 - al) * 0.5 * (cf_prev + cf)
-            ce_a[j + 1] = al * ce_a[j] + (1.0 - al) * 0.5 * (g0[i, j] + g0[i, j + 1])
-            ce_b[j + 1] = al * ce_b[j] + (1.0 - al) * 0.5 * (g1[i, j] + g1[i, j + 1])
             cr_f[j + 1] = (free_r[i, j + 1, 0] * r0_ + free_r[i, j + 1, 1] * r1_ + free_r[i, j + 1, 2] * r2_
                            + free_r[i, j + 1, 3] * r3_)
-            cf_prev = cf
         cr_a = r0[i]
         cr_b = r1[i]
         rh = rho[i]
         # the target interaction I* that gives the target BIS on the estimated curve
-        num = e0[i] - target
-        den = emax - e0[i] + target
+        num, den = target_ratio(e0[i], target, emax)
         i_target = (num / den) ** (1.0 / gam) if (num > 0.0 and den > 0.0) else 0.0
         ref = target if num > 0.0 else e0[i]
         # --- least-squares plan on I (affine in the plan while remifentanil stays below its limit)
-        u0 = min(max(u_prev[i], 0.0), u_max)
-        u1 = min(max(plan[i], 0.0), u_max)
-        a00 = 1e-9
-        a01 = 0.0
-        a11 = 1e-9
-        q0 = 0.0
-        q1 = 0.0
+        u0 = clip(u_prev[i], u_max)
+        u1 = clip(plan[i], u_max)
+        a00, a01, a11, q0, q1 = 1e-9, 0.0, 1e-9, 0.0, 0.0
         for j in range(every, h + 1, every):
-            e = i_target - ce_f[j] / c50p - cr_f[j] / c50r
-            ga = ce_a[j] / c50p + rh * cr_a[j] / c50r
-            gb = ce_b[j] / c50p + rh * cr_b[j] / c50r
-            a00 += ga * ga
-            a01 += ga * gb
-            a11 += gb * gb
-            q0 += ga * e
-            q1 += gb * e
-        det = a00 * a11 - a01 * a01
-        v0 = min(max((a11 * q0 - a01 * q1) / det, 0.0), u_max)
-        v1 = min(max((a00 * q1 - a01 * q0) / det, 0.0), u_max)
+            a00, a01, a11, q0, q1 = gauss_newton_add(
+                a00, a01, a11, q0, q1, 1.0, ce_a[j] / c50p + rh * cr_a[j] / c50r, ce_b[j] / c50p + rh * cr_b[j] / c50r,
+                i_target - ce_f[j] / c50p - cr_f[j] / c50r)
+        _, d0, d1 = solve_2x2(a00, a01, a11, q0, q1)
+        v0 = clip(d0, u_max)
+        v1 = clip(d1, u_max)
         best = _cost(u0, u1, ce_f, ce_a, ce_b, cr_f, cr_a, cr_b, rh, ur_max, every, c50p, c50r, gam, e0[i], emax,
                      ref, low_w, u_prev[i], lam0, lam1)
         f = 1.0
@@ -577,11 +516,7 @@ def _miso_mpc_step(x, c1_prev, xr, z, p, bis, valid, e0, ke0_nom, c50p_prior, ga
             f *= 0.5
         # --- projected Gauss-Newton on J(u0, u1)
         for _ in range(iters):
-            h00 = lam0 + lam1
-            h01 = -lam1
-            h11 = lam1
-            g_0 = lam0 * (u0 - u_prev[i]) + lam1 * (u0 - u1)
-            g_1 = lam1 * (u1 - u0)
+            h00, h01, h11, g_0, g_1 = rate_gauss_newton(u0, u1, u_prev[i], lam0, lam1)
             d0 = rh if rh * u0 < ur_max else 0.0  # d u_r / d u_p of each block (0 at the remifentanil limit)
             d1 = rh if rh * u1 < ur_max else 0.0
             w0 = min(rh * u0, ur_max)
@@ -592,20 +527,13 @@ def _miso_mpc_step(x, c1_prev, xr, z, p, bis, valid, e0, ke0_nom, c50p_prior, ga
                 if ii <= 0.0:
                     continue
                 e = y - ref
-                wt = low_w if e < 0.0 else 1.0
                 dy = -s / ii  # dBIS / dI
-                j0 = dy * (ce_a[j] / c50p + d0 * cr_a[j] / c50r)
-                j1 = dy * (ce_b[j] / c50p + d1 * cr_b[j] / c50r)
-                h00 += wt * j0 * j0
-                h01 += wt * j0 * j1
-                h11 += wt * j1 * j1
-                g_0 += wt * j0 * e
-                g_1 += wt * j1 * e
-            det = h00 * h11 - h01 * h01
-            if not det > 0.0:
+                h00, h01, h11, g_0, g_1 = gauss_newton_add(
+                    h00, h01, h11, g_0, g_1, tracking_weight(e, low_w), dy * (ce_a[j] / c50p + d0 * cr_a[j] / c50r),
+                    dy * (ce_b[j] / c50p + d1 * cr_b[j] / c50r), e)
+            stepped, u0, u1 = gauss_newton_step(h00, h01, h11, g_0, g_1, u0, u1, u_max)
+            if not stepped:
                 break
-            u0 = min(max(u0 - (h11 * g_0 - h01 * g_1) / det, 0.0), u_max)
-            u1 = min(max(u1 - (h00 * g_1 - h01 * g_0) / det, 0.0), u_max)
         at_limit[i] = u0 >= u_max
         rate[i] = u0
         plan_out[i] = u1

@@ -76,7 +76,7 @@ from controller.base import (
     register,
     state_schema,
 )
-from mcps.core.jit import kernel
+from mcps.core.jit import inline_kernel, kernel
 from mcps.core.pkpd import schnider_parameters
 
 _N_Z = _NZ = 4  # estimated state: Ce, ln ke0 factor, ln Ce50 factor, ln gamma factor
@@ -320,18 +320,18 @@ def horizon_responses(ad: np.ndarray, bd: np.ndarray, h: int, b: int,
     return np.ascontiguousarray(free), g0, g1
 
 
-# ---- compiled pieces shared by this module's kernel and controller/miso_mpc.py's (numba inlines a call of
-# one compiled function from another). numba's cache tracks only the calling kernel's own file: after a change
-# here, controller/miso_mpc.py's cached kernel must be recompiled (touch that file or clear __pycache__).
+# ---- compiled pieces shared by this module's kernel and controller/miso_mpc.py's, inlined into each (numba's
+# IR). numba's cache tracks only the calling kernel's own file: after a change here, controller/miso_mpc.py's
+# cached kernel must be recompiled (touch that file or clear its __pycache__).
 
-@kernel
+@inline_kernel
 def effect_site_decay(ke0_nom, a, dt):
     """The estimated effect-site rate ke0 = ke0_nominal e^a (1/s) and its decay over one sample e^(-ke0 dt)."""
     k = ke0_nom * np.exp(a)
     return k, np.exp(-k * dt)
 
 
-@kernel
+@inline_kernel
 def ekf_predict(z, p, i, pn, fp, ke0_nom, dt, cp_prev, cp_now, q_a, q_b, q_g):
     """EKF predict of patient i (z updated in place, the predicted covariance into pn): Ce' = ke0 e^a (Cp - Ce),
     trapezoidal Cp over the sample, a, b, c random walks of variances q_a, q_b, q_g per sample."""
@@ -355,7 +355,7 @@ def ekf_predict(z, p, i, pn, fp, ke0_nom, dt, cp_prev, cp_now, q_a, q_b, q_g):
     pn[3, 3] += q_g
 
 
-@kernel
+@inline_kernel
 def ekf_update(z, i, pn, hz, ph, r_var, innov):
     """EKF update of patient i with one BIS (measurement row hz, variance r_var, innovation BIS - predicted):
     S = H P H' + R; K = P H' / S; z += K innov; P -= K H P (z and pn in place)."""
@@ -372,7 +372,7 @@ def ekf_update(z, i, pn, hz, ph, r_var, innov):
             pn[r, c] -= ph[r] * ph[c] / sv
 
 
-@kernel
+@inline_kernel
 def ekf_store(z, p, i, pn, bound):
     """Patient i's estimate clamped (Ce >= 0, |z_r| <= bound_r) and its covariance pn stored into p."""
     z[i, 0] = max(z[i, 0], 0.0)
@@ -383,13 +383,13 @@ def ekf_store(z, p, i, pn, bound):
             p[i, r, c] = pn[r, c]
 
 
-@kernel
+@inline_kernel
 def target_ratio(e0, target, emax):
     """(E0 - target, Emax - E0 + target): the Hill curve reaches the target where r = first / second."""
     return e0 - target, emax - e0 + target
 
 
-@kernel
+@inline_kernel
 def effect_site_horizon(free, g0, g1, i, x, ce, al, ce_f, ce_a, ce_b):
     """Patient i's effect site over the horizon, affine in the plan: ce_f free (from the plasma model's state
     x[i] and today's ce), ce_a and ce_b per mg/s of the first block and of the rest (trapezoidal Cp, decay al)."""
@@ -405,7 +405,7 @@ def effect_site_horizon(free, g0, g1, i, x, ce, al, ce_f, ce_a, ce_b):
         cf_prev = cf
 
 
-@kernel
+@inline_kernel
 def solve_2x2(a00, a01, a11, r0, r1):
     """(det, d0, d1) with (d0, d1) = A^-1 r for the symmetric A = [[a00, a01], [a01, a11]]; (0, 0, 0) where
     det is 0 (a Gauss-Newton step then stops; the regularised least-squares plan never meets it)."""
@@ -415,13 +415,13 @@ def solve_2x2(a00, a01, a11, r0, r1):
     return det, (a11 * r0 - a01 * r1) / det, (a00 * r1 - a01 * r0) / det
 
 
-@kernel
+@inline_kernel
 def clip(u, u_max):
     """u within [0, u_max]."""
     return min(max(u, 0.0), u_max)
 
 
-@kernel
+@inline_kernel
 def gauss_newton_step(h00, h01, h11, g0, g1, u0, u1, u_max):
     """One projected Gauss-Newton step of the plan (u0, u1) on the normal equations (h, g), within [0, u_max]:
     (True, new u0, new u1), or (False, u0, u1) unchanged where the Hessian is not positive (the search stops)."""
@@ -431,13 +431,13 @@ def gauss_newton_step(h00, h01, h11, g0, g1, u0, u1, u_max):
     return True, clip(u0 - d0, u_max), clip(u1 - d1, u_max)
 
 
-@kernel
+@inline_kernel
 def step_outputs(n):
     """A kernel's results for n patients, zero until set: rate, planned rate, a third rate or target, at limit."""
     return np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_)
 
 
-@kernel
+@inline_kernel
 def scratch(h):
     """A kernel's work arrays: the effect site over the horizon (free, per first-block and per later mg/s; h+1
     each) and the EKF's row of F P, P H', measurement row H and predicted covariance."""
@@ -445,25 +445,25 @@ def scratch(h):
             np.empty((_NZ, _NZ)))
 
 
-@kernel
+@inline_kernel
 def tracking_weight(e, low_w):
     """The weight of a predicted BIS error e: low_w below the target (e < 0), 1 above."""
     return low_w if e < 0.0 else 1.0
 
 
-@kernel
+@inline_kernel
 def rate_cost(u0, u1, u_prev, lam0, lam1):
     """The plan's rate penalty lambda0 (u0 - u_prev)^2 + lambda1 (u1 - u0)^2."""
     return lam0 * (u0 - u_prev) ** 2 + lam1 * (u1 - u0) ** 2
 
 
-@kernel
+@inline_kernel
 def rate_gauss_newton(u0, u1, u_prev, lam0, lam1):
     """The rate penalty's Gauss-Newton terms (h00, h01, h11, g0, g1): its Hessian and gradient in (u0, u1)."""
     return lam0 + lam1, -lam1, lam1, lam0 * (u0 - u_prev) + lam1 * (u0 - u1), lam1 * (u1 - u0)
 
 
-@kernel
+@inline_kernel
 def gauss_newton_add(h00, h01, h11, g0, g1, w, j0, j1, e):
     """One residual e of weight w and Jacobian row (j0, j1) added to the normal equations (h, g)."""
     return h00 + w * j0 * j0, h01 + w * j0 * j1, h11 + w * j1 * j1, g0 + w * j0 * e, g1 + w * j1 * e

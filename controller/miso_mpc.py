@@ -48,7 +48,8 @@ Rules of the loop (per patient, `step`'s pump arguments; MisoPID's rules, contro
 - no valid BIS yet: both 0, "waiting-for-bis".
 
 Cost: one compiled loop per patient (`mcps.core.jit`) vectorised over the batch, ekf_mpc.py's work plus one
-more linear response: measured here (2 shared cores) about 2 us per patient-step for 100 patients (a 20 min case
+more linear response (the filter, the effect-site horizon and the normal equations and steps are ekf_mpc.py's
+compiled pieces, called from this kernel): measured here (2 shared cores) about 2 us per patient-step for 100 patients (a 20 min case
 at 1 s: 0.24 s for all 100, plus 0.2 s to build the horizon responses), and at N = 1 a step of 33 us at p50, 85 us
 at p99 (a decision every 15 s). Deterministic: no random numbers, no clock.
 """

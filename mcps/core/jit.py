@@ -33,6 +33,15 @@ def kernel(fn):
     return _njit(cache=True, fastmath=False, nogil=False)(fn)
 
 
+def inline_kernel(fn):
+    """A compiled piece that other kernels call (numba njit, strict IEEE, cached), inlined into each caller at
+    numba's IR level: the same operations as if written out there (numbers unchanged), without the call's cost
+    (a plain kernel called from another stays a separate function, and each array argument crossing costs a
+    reference count). numba's cache tracks only a caller's own source file: a caller in another file must be
+    recompiled (its file touched) after the piece changes."""
+    return _njit(cache=True, fastmath=False, nogil=False, inline="always")(fn)
+
+
 def parallel_kernel(fn):
     """A compiled loop whose `prange` iterations run on numba's threads (strict IEEE, cached)."""
     return _njit(cache=True, fastmath=False, nogil=False, parallel=True)(fn)

@@ -177,9 +177,11 @@ def test_sdc_pump_commands_pass_the_gate_and_answer_with_invocation_state(room, 
 
         def first() -> PumpAnswer | None:  # until the routes are up both ways (a put with no route is dropped)
             try:
-                return command("a first rate", timeout_s=1.0, action="rate", rate_ml_per_h=0.0)
+                a = command("a first rate", timeout_s=1.0, action="rate", rate_ml_per_h=0.0)
             except AssertionError:
                 return None
+            # the bridge answers before it has seen the controller's token: refused, rightly; ask again
+            return None if not a.accepted and "no liveliness token" in a.reason else a
         a0 = wait_for(first, what="an answer to a first command", timeout_s=20)
         assert a0 is not None and a0.accepted, a0
         a = command("rate 120", action="rate", rate_ml_per_h=120.0)

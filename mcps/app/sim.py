@@ -132,7 +132,8 @@ def run_case(config: CaseConfig, patients: PatientBatch | None = None, progress=
     bis_true_s = np.empty((steps, n))
     bis_meas_s = np.empty((steps, n))
     rate_s = np.empty((steps, n))
-    x_s = np.empty((steps, n, 4))  # the patients' states; Cp and Ce are taken from it at the end
+    cp_s = np.empty((steps, n))
+    ce_s = np.empty((steps, n))
     tce_s = np.empty((steps, n))
     mce_s = np.empty((steps, n))
     inn_s = np.empty((steps, n))
@@ -153,7 +154,8 @@ def run_case(config: CaseConfig, patients: PatientBatch | None = None, progress=
         bis_true_s[k] = bis_true
         bis_meas_s[k] = y
         rate_s[k] = delivered
-        x_s[k] = x
+        cp_s[k] = x[:, 0]
+        ce_s[k] = x[:, 3]
         tce_s[k] = cmd.target_ce_ug_per_ml
         mce_s[k] = cmd.model_ce_ug_per_ml
         inn_s[k] = cmd.innovation_ug_per_ml
@@ -161,6 +163,5 @@ def run_case(config: CaseConfig, patients: PatientBatch | None = None, progress=
         if progress is not None and ((k + 1) % every == 0 or k + 1 == steps):
             progress(k + 1, steps)
     bis_obs_s = measured_bis(bis_true_s, dist[:, None], 0.0)  # element-wise, as per sample
-    cp_s, ce_s = np.ascontiguousarray(x_s[:, :, 0]), np.ascontiguousarray(x_s[:, :, 3])
     return CaseResult(config, batch.traits, t, bis_true_s, bis_meas_s, bis_obs_s, rate_s,
                       cp_s, ce_s, tce_s, mce_s, inn_s)

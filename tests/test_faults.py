@@ -54,7 +54,8 @@ class Stack:
         }
 
     def start(self, name: str, *extra: str):
-        return self.procs.start(name, *self.args[name], *extra)
+        # at INFO level: a failure's report then shows what each device found, chose and waited for
+        return self.procs.start(name, *self.args[name], "--verbose", *extra)
 
     def up(self) -> None:
         self.start("recorder")

@@ -317,6 +317,9 @@ _MANAGED_INFO = frozenset({"source", "seq", "stamp_us", "kind", "room", "softwar
                            "schema_versions", "detail"})
 
 
+RECORDER_WAIT_S, RECORDER_WARN_S = 60.0, 5.0  # --await-recorder: give up after, say so after
+
+
 class Node:
     """One device's presence on Zenoh: session, liveliness token, info queryable, numbered publishers,
     validating subscribers, queryables and alarms. Handlers run under one lock, so a node's logic is
@@ -402,10 +405,17 @@ class Node:
         """
         if self.await_recorder:
             key = keys.alive(self.room, "recorder", "*")
-            deadline = time.monotonic() + 60.0
+            start = time.monotonic()
+            warned = False
             while not any(r.ok is not None for r in self.session.liveliness().get(key, timeout=1.0)):
-                if time.monotonic() > deadline or self.stop.is_set():
-                    raise NetError(f"no recorder visible in room {self.room}")
+                waited = time.monotonic() - start
+                if waited > RECORDER_WAIT_S or self.stop.is_set():
+                    raise NetError(f"no recorder visible in room {self.room} within {RECORDER_WAIT_S:g} s")
+                if waited > RECORDER_WARN_S and not warned:  # a device that waits says what for
+                    warned = True
+                    log.warning("no recorder visible in room %s yet: waiting up to %g s before starting (peers "
+                                "this session is linked to: %d)", self.room, RECORDER_WAIT_S,
+                                len(list(self.session.info.peers_zid())))
                 time.sleep(0.05)
         # What was built so far (modules, numba's compiled kernels, the cores) lives as long as the process:
         # keep it out of the cyclic garbage collector, which otherwise walks it all again and again (seen

@@ -53,7 +53,6 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final, cast
 
-import msgspec
 import numpy as np
 from msgspec import UNSET
 
@@ -79,6 +78,7 @@ from controller.miso_mpc import demographics_of
 from controller.miso_pid import REMIFENTANIL_CONCENTRATION_UG_PER_ML
 from controller.node import BIS_AUTH_QUIET_S, BIS_AUTH_SUFFIX
 from controller.pairing import WINDOW_STEPS, Arrival, LockstepPairing
+from controller.wiring import END_LINGER_S, ControllerWiring, invalid_sample
 from mcps.core import keys
 from mcps.core.messages import (
     DEFAULT_TTL_S,
@@ -93,7 +93,6 @@ from mcps.core.messages import (
     PumpAnswer,
     PumpCommand,
     PumpStatus,
-    controller_history_chunks,
     now_us,
 )
 from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
@@ -108,7 +107,6 @@ DRUGS: Final = (PROPOFOL, REMIFENTANIL)
 # the syringes this controller doses for (issue 16): propofol 10 mg/mL, remifentanil 50 ug/mL
 EXPECTED_MG_PER_ML: Final = {PROPOFOL: DEFAULT_CONCENTRATION_MG_PER_ML,
                              REMIFENTANIL: REMIFENTANIL_CONCENTRATION_UG_PER_ML / 1000.0}
-END_LINGER_S = 3.0  # wall s it answers queries after its case ended, then exits (as controller.node)
 PUMP_SILENT_S = 3.0  # wall clock: a pump without a status for this long (monotonic s) is out of the loop
 
 
@@ -337,7 +335,7 @@ class MisoNodeConfig:
                   **{**patient_parameters(MISO_CONTROLLERS[self.algorithm], [DEFAULT_TRAITS]), **self.params})
 
 
-class MisoNode:
+class MisoNode(ControllerWiring):
     """The two-drug controller on Zenoh (module docstring)."""
 
     def __init__(self, cfg: MisoNodeConfig) -> None:
@@ -400,29 +398,6 @@ class MisoNode:
         """The law is built (both pumps were found; a pump lost later does not stop the loop: the law's fallback
         rules take over); in wall clock once the propofol pump has named its lease holder."""
         return self.ctrl is not None and (self.cfg.clock == "sim" or self.leases[PROPOFOL].status_seen)
-
-    def _alarm(self, a: modes.AlarmChange | None, t_s: float, count: int = 1) -> None:
-        if a is not None and a.active and self.case_ended_at is not None:
-            log.info("case ended: not raising %s (%s)", a.condition, a.text)
-            return
-        if a is not None:
-            self.node.raise_alarm(self.cfg.dev_id + a.suffix, a.priority, a.condition, a.text, t_s, active=a.active,
-                                  count=count)
-
-    def _event(self, kind: str, text: str, t_s: float, step: int, value: float = 0.0, detail: str = "") -> None:
-        self.node.publish(self.events_key, CaseEvent, t_s=max(0.0, t_s), step=step, kind=kind, text=text[:2000],
-                          value=value, detail=detail[:64])
-
-    def _history(self) -> list[Message]:
-        return [*controller_history_chunks(self.cfg.dev_id, list(self.taken),
-                                           (self.taken_stamps_us[0], self.taken_stamps_us[1]), now_us())]
-
-    def _on_case_event(self, key: str, ev: CaseEvent) -> None:
-        dev = keys.parse(key)[2]
-        if ev.kind == "case-end" and ev.source == dev and dev == self.discovery.source("patient") \
-                and self.case_ended_at is None:
-            log.info("case ended (%s): stopping in %g s", ev.text, END_LINGER_S)
-            self.case_ended_at = time.monotonic()
 
     # -- discovery ------------------------------------------------------------------------------------------
     def _on_presence(self, key: str, alive: bool) -> None:
@@ -602,7 +577,7 @@ class MisoNode:
         if not j.verdict.steps:
             return
         if j.verdict is Verdict.IMPLAUSIBLE:
-            m = _invalid(m)
+            m = invalid_sample(m)
         self.last_bis = m
         self.status_since_bis = 0
         self._control(m, dict(self.last_delivered))
@@ -646,7 +621,7 @@ class MisoNode:
         for m, delivered in self.pairing.ready(drugs):
             reason = self.gate.plausibility(m)
             self._input_alarm(m.t_s, reason)
-            self._control(_invalid(m) if reason else m, delivered)
+            self._control(invalid_sample(m) if reason else m, delivered)
 
     # -- the decision ---------------------------------------------------------------------------------------
     def _control(self, m: BisMeasurement, delivered: dict[str, float]) -> None:
@@ -754,18 +729,6 @@ class MisoNode:
             self._discover()
             return 0.05
         return 0.2
-
-    def run(self) -> None:
-        try:
-            self.node.run_until_stopped(self.tick)
-        finally:
-            self.node.close()
-
-
-def _invalid(m: BisMeasurement) -> BisMeasurement:
-    """The sample marked invalid: a step on the law's hold, its value recorded but not used."""
-    return msgspec.structs.replace(m, valid=False)
-
 
 def main(cfg: MisoNodeConfig) -> None:
     MisoNode(cfg).run()

@@ -38,7 +38,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, cast
 
-import msgspec
 import numpy as np
 from msgspec import UNSET, UnsetType
 
@@ -68,6 +67,7 @@ from controller.discovery import (
 from controller.inputs import InputLimits, SampleGate, Verdict
 from controller.lease import Lease, state_disagreement
 from controller.pairing import Arrival, LockstepPairing
+from controller.wiring import END_LINGER_S, ControllerWiring, invalid_sample
 from mcps.core import keys
 from mcps.core.messages import (
     DEFAULT_TTL_S,
@@ -82,7 +82,6 @@ from mcps.core.messages import (
     PumpAnswer,
     PumpCommand,
     PumpStatus,
-    controller_history_chunks,
     none_if_unset,
     now_us,
     unset_if_none,
@@ -95,7 +94,6 @@ from mcps.core.signing import SigningKey, Verifier
 log = logging.getLogger("mcps.controller")
 
 REFUSAL_REPUBLISH_S = 1.0  # the latched operator-refused alarm is published again at most this often
-END_LINGER_S = 3.0  # wall s a controller (and a pump) answers queries after its case ended, then exits
 BIS_AUTH_SUFFIX = ".bis-unauthenticated"  # the alarm id's suffix
 BIS_AUTH_QUIET_S = 5.0  # monotonic s without an unauthenticated BIS sample before a genuine one clears the alarm
 
@@ -171,7 +169,7 @@ def check_start_target(ctrl: Controller, limits: ops.ClinicalLimits, widen_bis: 
                                limits.target_ce_max_ug_per_ml, " ug/mL")
 
 
-class ControllerNode:
+class ControllerNode(ControllerWiring):
     def __init__(self, cfg: ControllerNodeConfig) -> None:
         self.cfg = cfg
         # validate early: the algorithm and its parameters, and its start-up target within the clinical range
@@ -249,36 +247,10 @@ class ControllerNode:
         return (self.loop is not None and "pump" in self.discovery.selected
                 and (self.cfg.clock == "sim" or self.lease.status_seen))
 
-    def _history(self) -> list[Message]:
-        return [*controller_history_chunks(self.cfg.dev_id, list(self.taken), (self.taken_stamps_us[0],
-                                         self.taken_stamps_us[1]), now_us())]
-
     def _t(self) -> float:
         """The case time of the latest decided sample (0.0 before the first): what an event or alarm not tied
         to a sample of its own is stamped with."""
         return self.sample_t_s
-
-    def _alarm(self, a: modes.AlarmChange | None, t_s: float, count: int = 1) -> None:
-        if a is not None and a.active and self.case_ended_at is not None:
-            log.info("case ended: not raising %s (%s)", a.condition, a.text)
-            return
-        if a is not None:
-            self.node.raise_alarm(self.cfg.dev_id + a.suffix, a.priority, a.condition, a.text, t_s, active=a.active,
-                                  count=count)
-
-    def _event(self, kind: str, text: str, t_s: float, step: int, value: float = 0.0, detail: str = "") -> None:
-        """A clinical event of the controller's (CaseEvent on its case-event key)."""
-        self.node.publish(self.events_key, CaseEvent, t_s=max(0.0, t_s), step=step, kind=kind, text=text[:2000],
-                          value=value, detail=detail[:64])
-
-    def _on_case_event(self, key: str, ev: CaseEvent) -> None:
-        """The case-end of its patient (bound, on its own key): the case is over (module docstring)."""
-        dev = keys.parse(key)[2]
-        if ev.kind != "case-end" or ev.source != dev or dev != self.discovery.source("patient"):
-            return
-        if self.case_ended_at is None:
-            log.info("case ended (%s): stopping in %g s", ev.text, END_LINGER_S)
-            self.case_ended_at = time.monotonic()
 
     # -- discovery ------------------------------------------------------------------------------
     def _on_presence(self, key: str, alive: bool) -> None:
@@ -566,7 +538,7 @@ class ControllerNode:
             if not j.verdict.steps:
                 return
             if j.verdict is Verdict.IMPLAUSIBLE:  # a step on the model alone: the value is not used
-                m = _invalid(m)
+                m = invalid_sample(m)
             self.last_bis = m
             self.status_since_bis = 0
             self._control(m, self.last_delivered)
@@ -615,7 +587,7 @@ class ControllerNode:
             for m, delivered in self.pairing.ready():
                 reason = self.gate.plausibility(m)
                 self._input_alarm(m.t_s, reason)
-                self._control(_invalid(m) if reason else m, delivered)
+                self._control(invalid_sample(m) if reason else m, delivered)
 
     def _control(self, m: BisMeasurement, delivered: float) -> None:
         assert self.loop is not None
@@ -812,18 +784,6 @@ class ControllerNode:
             self._discover()
             return 0.05
         return 0.2
-
-    def run(self) -> None:
-        try:
-            self.node.run_until_stopped(self.tick)
-        finally:
-            self.node.close()
-
-
-def _invalid(m: BisMeasurement) -> BisMeasurement:
-    """The sample marked invalid: a control step on the model alone, its value recorded but not used."""
-    return msgspec.structs.replace(m, valid=False)
-
 
 def _finite(a: np.ndarray) -> float | UnsetType:
     """A signal for ControllerState: left out (UNSET) when the algorithm has none (NaN)."""

@@ -452,4 +452,4 @@ def test_the_converter_shows_the_case_metrics_and_their_basis(tmp_path):
     m = series.metrics()
     assert m is not None and md == metrics_document(m, series.basis, 50.0)
     assert "on the **measured BIS**, induction relative to the initial target T0 = BIS 50" in md
-    assert "| TT<55 min |" in md and "| ST10 (45-55) min |" in md and f"| dose mg | {m.total_dose_mg:.1f} |" in md
+    assert "| TT<55 min |" in md and "| ST10 (45-55) min |" in md and f"| propofol dose mg | {m.total_dose_mg:.1f} |" in md

@@ -134,7 +134,7 @@ class PatientOutcome:
 SUMMARY_METRICS = (("time to BIS<55 min", "time_to_55_min", 2), ("time below 40 s", "time_below_40_s", 0),
                    ("maintenance in 40-60 %", "maintenance_in_band_pct", 1), ("IAE BIS·min", "iae_bis_min", 1),
                    ("infusion TV mg/min", "total_variation_mg_per_min", 0), ("nadir BIS", "nadir_bis", 1),
-                   ("dose mg", "total_dose_mg", 0), ("MDAPE %", "mdape_pct", 1),
+                   ("propofol dose mg", "total_dose_mg", 0), ("MDAPE %", "mdape_pct", 1),
                    ("propofol mg/kg/h", "propofol_mean_mg_per_kg_per_h", 2))
 # the remifentanil criteria, in the summary of a trial with a two-drug controller (blank for the others)
 REMIFENTANIL_METRICS = (("remifentanil dose ug", "remifentanil_dose_ug", 0),
@@ -482,7 +482,7 @@ def trial_figures(result: TrialResult, out_dir: Path) -> list[Path]:
                 ax_u.plot(t_min, r.remifentanil_ug_per_s[:, i] * 60.0, lw=0.8, ls="--", color=f"C{k}")
             ax_u.set_ylabel("remifentanil ug/min (dashed)")
         ax_r.set_xlabel("case time min")
-    fig.suptitle(f"BIS ({BIS_BASES[cfg.basis]}) and infusion; {cfg.scenario()}", fontsize=9)
+    fig.suptitle(f"{BIS_BASES[cfg.basis].capitalize()} and infusion, worst cases; {cfg.scenario()}", fontsize=9)
     worst = out_dir / "worst_cases.png"
     fig.savefig(worst, dpi=FIGURE_DPI)
     plt.close(fig)

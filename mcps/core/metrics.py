@@ -65,7 +65,7 @@ def metric_headings(target0_bis: float | None = None) -> tuple[Heading, ...]:
         st10, st20 = f"ST10 ({t - 5:g}-{t + 5:g}) min", f"ST20 ({t - 10:g}-{t + 10:g}) min"
     return ((tt, "tt_min", 2), (tt50, "tt50_min", 2), ("nadir", "nadir_bis", 2),
             (us, "undershoot_bis", 2), (st10, "st10_min", 2), (st20, "st20_min", 2),
-            ("IAE BIS·min", "iae_bis_min", 1), ("dose mg", "total_dose_mg", 1), ("MDPE %", "mdpe_pct", 2),
+            ("IAE BIS·min", "iae_bis_min", 1), ("propofol dose mg", "total_dose_mg", 1), ("MDPE %", "mdpe_pct", 2),
             ("MDAPE %", "mdape_pct", 2), ("wobble %", "wobble_pct", 2), ("div %/h", "divergence_pct_per_h", 2),
             ("ss err", "ss_error_bis", 3), ("signal lost s", "signal_lost_s", 0))
 

@@ -480,9 +480,10 @@ def trial_figures(result: TrialResult, out_dir: Path) -> list[Path]:
             ax_u = ax_r.twinx()
             for k, (i, _) in enumerate(picks):
                 ax_u.plot(t_min, r.remifentanil_ug_per_s[:, i] * 60.0, lw=0.8, ls="--", color=f"C{k}")
-            ax_u.set_ylabel("remifentanil ug/min (dashed)")
+            ax_u.set_ylabel("remifentanil ug/min (dashed; on the propofol\nline when given at a fixed ratio)", fontsize=8)
         ax_r.set_xlabel("case time min")
-    fig.suptitle(f"{BIS_BASES[cfg.basis].capitalize()} and infusion, worst cases; {cfg.scenario()}", fontsize=9)
+    basis = BIS_BASES[cfg.basis]
+    fig.suptitle(f"{basis[:1].upper()}{basis[1:]} and infusion, worst cases; {cfg.scenario()}", fontsize=9)
     worst = out_dir / "worst_cases.png"
     fig.savefig(worst, dpi=FIGURE_DPI)
     plt.close(fig)

@@ -71,7 +71,9 @@ class Procs:
         self.procs: dict[str, subprocess.Popen] = {}
 
     def net_args(self) -> list[str]:
-        return ["--connect", f"tcp/127.0.0.1:{self.hub_port}", "--listen", "tcp/127.0.0.1:0"]
+        # clients of the hub (a router): every message is routed by it, so no process depends on a direct link
+        # that Zenoh's gossip may fail to make between two peers (PROTOCOL.md, Known limitations)
+        return ["--mode", "client", "--connect", f"tcp/127.0.0.1:{self.hub_port}"]
 
     def start(self, name: str, *args: str, net: list[str] | None = None) -> subprocess.Popen:
         """Start `python -m mcps ARGS`; `net` overrides the default (a peer of the test's hub)."""
@@ -186,10 +188,11 @@ def pytest_unconfigure(config: pytest.Config) -> None:  # noqa: ARG001
 
 @pytest.fixture
 def hub(tmp_path):
-    """A Zenoh peer listening on a free loopback port that device processes connect to."""
+    """A Zenoh router listening on a free loopback port that device processes connect to as clients (`Procs`);
+    its session is the test's."""
     from mcps.core.net import open_session
     port = free_port()
-    s = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
+    s = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), mode="router"))
     yield port, s
     s.close()
 

@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import conftest
 import pytest
 from conftest import Inbox, popen, wait_alive
 
@@ -34,6 +35,37 @@ from mcps.core.signing import SigningKey
 
 ROOM = "conf1"
 FOREIGN = Path(__file__).parent / "foreign"
+
+
+class PeerProcs(conftest.Procs):
+    """Processes as peers of a peer hub: the foreign devices (Zenoh and the standard library only) are peers,
+    as a third party's device would join the embedded default."""
+
+    def net_args(self) -> list[str]:
+        return ["--connect", f"tcp/127.0.0.1:{self.hub_port}", "--listen", "tcp/127.0.0.1:0"]
+
+
+@pytest.fixture
+def hub():
+    """This module's hub: a Zenoh peer (the other modules' is a router with client devices)."""
+    from mcps.core.net import ZenohOptions, open_session
+    port = conftest.free_port()
+    s = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
+    yield port, s
+    s.close()
+
+
+@pytest.fixture
+def procs(request, tmp_path, hub):
+    p = PeerProcs(tmp_path, hub[0])
+    try:
+        yield p
+    finally:
+        p.stop_all()
+        if request.node.stash.get(conftest._FAILED, False):
+            for name in p.procs:
+                tail = p.log(name).splitlines()[-25:]
+                print(f"----- {name}.log (last {len(tail)} lines) -----", *tail, sep="\n")
 
 
 def start_foreign(procs, name: str, script: str, *args: str) -> subprocess.Popen:

@@ -210,7 +210,8 @@ _FAILED = pytest.StashKey[bool]()
 
 @pytest.fixture
 def procs(request, tmp_path, hub):
-    p = Procs(tmp_path, hub[0])
+    """A test's processes; a module may name its own `Procs` subclass as `PROCS_CLASS` (e.g. peers of a peer hub)."""
+    p = getattr(request.module, "PROCS_CLASS", Procs)(tmp_path, hub[0])
     try:
         yield p
     finally:

@@ -55,17 +55,7 @@ def hub():
     s.close()
 
 
-@pytest.fixture
-def procs(request, tmp_path, hub):
-    p = PeerProcs(tmp_path, hub[0])
-    try:
-        yield p
-    finally:
-        p.stop_all()
-        if request.node.stash.get(conftest._FAILED, False):
-            for name in p.procs:
-                tail = p.log(name).splitlines()[-25:]
-                print(f"----- {name}.log (last {len(tail)} lines) -----", *tail, sep="\n")
+PROCS_CLASS = PeerProcs  # conftest's `procs` fixture builds this module's processes with it
 
 
 def start_foreign(procs, name: str, script: str, *args: str) -> subprocess.Popen:

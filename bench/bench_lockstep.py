@@ -156,8 +156,10 @@ def summarise_profile(path: Path, top: int = 8) -> list[str]:
 
 
 def one_run_in(tree: Path, placement: str, duration_min: float) -> dict:
-    """One networked run (no recorder) of the checkout at `tree`, in a process of its own."""
-    p = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--one", placement, "--duration-min",
+    """One networked run (no recorder) of the checkout at `tree`, in a process of its own: with the tree's own
+    virtual environment when it has one (`tree/.venv`, so no editable install of the other tree is on its path)."""
+    python = tree / ".venv" / "bin" / "python"
+    p = subprocess.run([str(python) if python.exists() else sys.executable, str(Path(__file__).resolve()), "--one", placement, "--duration-min",
                         str(duration_min)], cwd=tree, env={**os.environ, "PYTHONPATH": str(tree)},
                        capture_output=True, text=True, timeout=duration_min * 60 / 5 + 300)
     if p.returncode != 0:
@@ -186,6 +188,9 @@ def against(other: Path, repeat: int, duration_min: float, placements: tuple[str
             print(f"  {p} pair {r + 1}: before {got['before'][-1]:.2f} s, after {got['after'][-1]:.2f} s", flush=True)
         b, a = statistics.median(got["before"]), statistics.median(got["after"])
         rows.append((label, b, a))
+        ratios = sorted(x / y for x, y in zip(got["after"], got["before"]))
+        print(f"  {p}: after/before pair by pair {statistics.median(ratios):.3f} (median; range {ratios[0]:.3f}-"
+              f"{ratios[-1]:.3f}); after faster in {sum(r < 1 for r in ratios)} of {len(ratios)} pairs", flush=True)
         cpu_rows.append((p, cpu))
     print(f"\n{'median of the pairs':40}{'before s':>10}{'after s':>10}{'before x':>10}{'after x':>10}"
           f"{'us/step b':>11}{'us/step a':>11}{'after/before':>14}")

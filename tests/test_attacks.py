@@ -432,6 +432,9 @@ class TestOpenNetwork:
         real = loop.states("controller1")[-1]
         poisoned = dict(real["internal_state"], model_x_ug_per_ml=[0.0, 0.0, 0.0, 0.0])
         holder = loop.procs.procs["controller1"]
+        # the publisher on the holder's key declared and matched before the hang (it sends nothing yet): the states
+        # must reach the standby while the hung holder's lease still runs (it lapses within seconds at this speed)
+        sender.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=0, fields={})
         os.killpg(holder.pid, signal.SIGSTOP)
         n0, n_ans = att.length("states"), att.length("answers")
         sender.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=3, period_s=0.2,

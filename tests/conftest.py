@@ -76,7 +76,7 @@ class Procs:
         return ["--mode", "client", "--connect", f"tcp/127.0.0.1:{self.hub_port}"]
 
     def start(self, name: str, *args: str, net: list[str] | None = None) -> subprocess.Popen:
-        """Start `python -m mcps ARGS`; `net` overrides the default (a peer of the test's hub)."""
+        """Start `python -m mcps ARGS`; `net` overrides the default (`net_args`: a client of the test's hub)."""
         net_args = self.net_args() if net is None else net
         with open(self.tmp / f"{name}.log", "ab") as log:
             p = popen([sys.executable, "-m", "mcps", *args, *net_args], stdout=log, stderr=subprocess.STDOUT,
@@ -187,12 +187,12 @@ def pytest_unconfigure(config: pytest.Config) -> None:  # noqa: ARG001
 
 
 @pytest.fixture
-def hub(tmp_path):
+def hub(request, tmp_path):
     """A Zenoh router listening on a free loopback port that device processes connect to as clients (`Procs`);
-    its session is the test's."""
+    its session is the test's. A module may name another mode as `HUB_MODE` (e.g. "peer", with peer `PROCS_CLASS`)."""
     from mcps.core.net import open_session
     port = free_port()
-    s = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), mode="router"))
+    s = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), mode=getattr(request.module, "HUB_MODE", "router")))
     yield port, s
     s.close()
 

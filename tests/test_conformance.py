@@ -45,16 +45,7 @@ class PeerProcs(conftest.Procs):
         return ["--connect", f"tcp/127.0.0.1:{self.hub_port}", "--listen", "tcp/127.0.0.1:0"]
 
 
-@pytest.fixture
-def hub():
-    """This module's hub: a Zenoh peer (the other modules' is a router with client devices)."""
-    from mcps.core.net import ZenohOptions, open_session
-    port = conftest.free_port()
-    s = open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",)))
-    yield port, s
-    s.close()
-
-
+HUB_MODE = "peer"  # conftest's `hub` fixture: this module's hub is a peer (the other modules' a router)
 PROCS_CLASS = PeerProcs  # conftest's `procs` fixture builds this module's processes with it
 
 

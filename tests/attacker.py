@@ -9,7 +9,8 @@ namespaces sees what happened through the same network. `Attacker` is the test s
 
 Requests (`op`):
 - `send`: messages of one type (`type`, `fields`) on `key`, `n` times every `period_s` (or for `duration_s`
-  as fast as it can), `vary` adding k * step to numeric fields, signed with `sign_key` if given; stamps taken at each put.
+  as fast as it can), `vary` adding k * step to numeric fields, signed with `sign_key` if given; stamps taken at each put;
+  `block`: the publisher (declared by the first send on a key) puts as the room's devices do, RELIABLE and BLOCK.
 - `put`: raw bytes (`hex`, or `size` zero bytes) on `key`, `n` times; `keys`: one put on each of `n`
   distinct keys `prefix/<k>`.
 - `token` / `untoken`: declare / undeclare a liveliness token.
@@ -71,11 +72,14 @@ class Agent:
         self.tokens: dict[str, Any] = {}
         self.pubs: dict[str, Any] = {}
 
-    def pub(self, key: str) -> Any:
+    def pub(self, key: str, block: bool = False) -> Any:
         """A publisher on `key`, once its session knows of a subscriber (a client drops puts until the router
-        has told it of one: single commands right after the declaration would be lost on the way out)."""
+        has told it of one: single commands right after the declaration would be lost on the way out).
+        Zenoh's default congestion control (drop), or with `block` the room's own (RELIABLE, BLOCK)."""
         if key not in self.pubs:
-            pub = self.session.declare_publisher(key)
+            pub = self.session.declare_publisher(key, **(
+                {"reliability": zenoh.Reliability.RELIABLE, "congestion_control": zenoh.CongestionControl.BLOCK}
+                if block else {}))
             deadline = time.monotonic() + 5.0
             while not pub.matching_status.matching and time.monotonic() < deadline:
                 time.sleep(0.01)
@@ -91,8 +95,8 @@ class Agent:
         return messages.encode(signer.sign(msg) if signer is not None else msg)
 
     def send(self, key: str, type: str, fields: dict, n: int = 1, period_s: float = 0.0,  # noqa: A002
-             duration_s: float = 0.0, vary: dict | None = None, sign_key: str = "") -> dict:
-        pub, vary = self.pub(key), vary or {}
+             duration_s: float = 0.0, vary: dict | None = None, sign_key: str = "", block: bool = False) -> dict:
+        pub, vary = self.pub(key, block), vary or {}
         signer = SigningKey.load(sign_key) if sign_key else None
         k, t0 = 0, time.monotonic()
         while (k < n) if not duration_s else (time.monotonic() - t0 < duration_s):

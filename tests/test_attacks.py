@@ -81,8 +81,14 @@ class Loop:
         for name, p in self.procs.procs.items():
             assert name in self.dead or p.poll() is None, f"{name} exited:\n{self.procs.log(name)[-3000:]}"
         n = self.att.length("states")
-        wait_for(lambda: sum(s["mode"] == Modes.CLOSED_LOOP for s in self.states(holder, n)) >= 5,
-                 what=f"{holder}'s closed loop going on", timeout_s=60)
+        try:
+            wait_for(lambda: sum(s["mode"] == Modes.CLOSED_LOOP for s in self.states(holder, n)) >= 5,
+                     what=f"{holder}'s closed loop going on", timeout_s=60)
+        except AssertionError as e:  # who holds the lease now, and what the holder did meanwhile
+            last = self.att.items("status", max(0, self.att.length("status") - 1))
+            modes = sorted({s["mode"] for s in self.states(holder, n)})
+            raise AssertionError(f"{e}: the pump's last status names {last[-1]['lease_holder'] if last else None!r} "
+                                 f"as its lease holder; {holder}'s modes since: {modes}") from None
         m = self.att.length("status")
         wait_for(lambda: [s for s in self.att.items("status", m) if s["lease_holder"] == holder
                           and s["state"] == "infusing"], what=f"the pump infusing under {holder}", timeout_s=30)
@@ -110,8 +116,11 @@ def start_room(loop: Loop, net: Any, fake_monitor0: bool = True) -> None:
     p, kd, mcap = loop.procs, loop.keys_dir, loop.mcap
     wall = ["--room", ROOM, "--clock", "wall", "--await-recorder"]
     p.start("recorder", "rec", "record", "--room", ROOM, "--id", "rec1", "--out", str(mcap), net=net("rec1", "rec"))
+    # at 10x a case second is 0.1 s of wall time; the lease and the watchdog (3 s of wall time) outlast the stalls a
+    # loaded machine puts into a flood's aftermath: a lapsed lease goes to the designated standby as readily as back
+    # to its holder, and the attacks are judged with controller1 holding it
     p.start("pump", "pump", "pump", *wall, "--id", "pump1", "--speed", SPEED, "--keys", str(kd / "pump-trusts"),
-            "--standby-controller", "controller2", "--watchdog-s", "10", net=net("pump1", "pump"))
+            "--standby-controller", "controller2", "--lease-s", "30", "--watchdog-s", "30", net=net("pump1", "pump"))
     p.start("monitor", "bedside", "monitor", *wall, "--id", "monitor1", "--patient", "patient1", "--noise-seed", "1",
             "--signing-key", str(kd / "monitor1.key"), net=net("monitor1", "bedside"))
     p.start("patient", "bedside", "patient", *wall, "--id", "patient1", "--speed", SPEED, "--duration-min", "600",
@@ -433,8 +442,9 @@ class TestOpenNetwork:
         poisoned = dict(real["internal_state"], model_x_ug_per_ml=[0.0, 0.0, 0.0, 0.0])
         holder = loop.procs.procs["controller1"]
         # the publisher on the holder's key declared and matched before the hang (it sends nothing yet): the states
-        # must reach the standby while the hung holder's lease still runs (it lapses within seconds at this speed)
-        sender.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=0, fields={})
+        # must reach the standby while the hung holder's lease still runs (it lapses 3 s after the hang)
+        sender.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=0, fields={},
+                    block=True)
         os.killpg(holder.pid, signal.SIGSTOP)
         n0, n_ans = att.length("states"), att.length("answers")
         sender.call("send", key=keys.controller_state(ROOM, "controller1"), type="ControllerState", n=3, period_s=0.2,

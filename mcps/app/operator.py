@@ -105,16 +105,23 @@ def send(action: str, args: list[str], room: str, dev_id: str | None, net: Zenoh
     # an endpoint nobody listens on is not an error of the session: the receiver's absence below says what to check
     s = open_session(dataclasses.replace(net, cfg=(("connect/exit_on_failure", "false"), *net.cfg)))
     try:
-        # A fresh session knows no routes yet. Wait until the receiver's liveliness token is visible:
-        # it declared its subscriptions before its token, so from then on the put reaches it.
+        # A fresh session knows no routes yet. Wait until the receiver's liveliness token is visible (it
+        # declared its subscriptions before its token), then until this session has been told of a subscriber.
         deadline = time.monotonic() + RECEIVER_WAIT_S
         while not any(r.ok is not None for r in s.liveliness().get(receiver, timeout=0.5)):
             if time.monotonic() > deadline:
                 raise NobodyToReceive(who, room, net)
             time.sleep(0.05)
         # blocking, not dropped, where a queue on its way is full (a link flooded by someone else)
-        s.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE,
-                            congestion_control=zenoh.CongestionControl.BLOCK).put(encode(msg))
+        pub = s.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE,
+                                  congestion_control=zenoh.CongestionControl.BLOCK)
+        # seeing the token is not enough: a session puts only to the subscribers it has been told of, and a put
+        # made before any has reached it is dropped here, silently (a command was lost so while `mcps cmd` exited 0)
+        while not pub.matching_status.matching:  # type: ignore[attr-defined]  # (the stub says bool; it is a MatchingStatus)
+            if time.monotonic() > deadline:
+                raise NobodyToReceive(who, room, net)
+            time.sleep(0.01)
+        pub.put(encode(msg))
         time.sleep(0.05)
     finally:
         s.close()

@@ -35,7 +35,7 @@ import zenoh
 
 from mcps.core import keys, messages
 from mcps.core.messages import now_us
-from mcps.core.net import ZenohOptions, open_session, replies
+from mcps.core.net import ZenohOptions, matched, open_session, replies
 from mcps.core.signing import SigningKey
 
 STREAMS = {"status": ("pump", "status"), "answers": ("pump", "answer"), "patients": ("patient", "state"),
@@ -80,9 +80,7 @@ class Agent:
             pub = self.session.declare_publisher(key, **(
                 {"reliability": zenoh.Reliability.RELIABLE, "congestion_control": zenoh.CongestionControl.BLOCK}
                 if block else {}))
-            deadline = time.monotonic() + 5.0
-            while not pub.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.01)
+            matched(pub, time.monotonic() + 5.0)
             self.pubs[key] = pub
         return self.pubs[key]
 

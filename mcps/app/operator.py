@@ -15,7 +15,7 @@ import zenoh
 from mcps.core import keys
 from mcps.core.errors import McpsError
 from mcps.core.messages import FaultInjection, Message, OperatorCommand, encode, now_us
-from mcps.core.net import DEFAULT_PORT, ZenohOptions, open_session
+from mcps.core.net import DEFAULT_PORT, ZenohOptions, matched, open_session
 from mcps.core.signing import SigningKey
 
 DEFAULT_OPERATOR = "operator1"
@@ -115,12 +115,9 @@ def send(action: str, args: list[str], room: str, dev_id: str | None, net: Zenoh
         # blocking, not dropped, where a queue on its way is full (a link flooded by someone else)
         pub = s.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE,
                                   congestion_control=zenoh.CongestionControl.BLOCK)
-        # seeing the token is not enough: a session puts only to the subscribers it has been told of, and a put
-        # made before any has reached it is dropped here, silently (a command was lost so while `mcps cmd` exited 0)
-        while not pub.matching_status.matching:  # type: ignore[attr-defined]  # (the stub says bool; it is a MatchingStatus)
-            if time.monotonic() > deadline:
-                raise NobodyToReceive(who, room, net)
-            time.sleep(0.01)
+        # seeing the token is not enough (seen: a command lost while `mcps cmd` exited 0)
+        if not matched(pub, deadline):
+            raise NobodyToReceive(who, room, net)
         pub.put(encode(msg))
         time.sleep(0.05)
     finally:

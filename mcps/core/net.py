@@ -249,6 +249,16 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
 _refused_replies = RateLimitedLog(log)  # invalid replies to gets, whoever sends them: bounded lines
 
 
+def matched(pub: zenoh.Publisher, deadline_monotonic: float) -> bool:
+    """Wait until `pub` matches a subscriber this session has been told of, or the deadline: a fresh session
+    drops, without an error, a put made before it has heard of any subscriber."""
+    while not pub.matching_status.matching:  # type: ignore[attr-defined]  # (the stub says bool; it is a MatchingStatus)
+        if time.monotonic() > deadline_monotonic:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def replies(session: zenoh.Session, key: str, msg_type: type[M], timeout_s: float,
             refused: list[str] | None = None) -> Iterator[M]:
     """The valid replies of `msg_type` to a get on `key`, as they come (an invalid one is logged, rate-limited,

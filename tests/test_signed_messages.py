@@ -270,7 +270,8 @@ def test_a_keyed_controller_obeys_only_operators_signed_commands(procs, hub, tmp
     cmd("--signing-key", str(priv["controller2"]), "set-target-bis", "45")  # a trusted key, not an operator's
 
     def refused() -> list[str]:
-        return [a["text"] for a in w.alarms[n_alarms:] if a["condition"] == "operator-command-refused"]
+        # raised ones only: after OPERATOR_QUIET_S without a refusal the alarm clears (same condition, not active)
+        return [a["text"] for a in w.alarms[n_alarms:] if a["condition"] == "operator-command-refused" and a["active"]]
     wait_for(lambda: len(refused()) >= 3, what="three published refusals")
     r = refused()
     assert any("set-target-bis from operator1" in t and "operator command not signed" in t for t in r)

@@ -1,3 +1,3 @@
-from mcps.app.cli import app
+from mcps.app.cli import main
 
-app(prog_name="mcps")
+main()

@@ -115,3 +115,19 @@ def test_every_rich_console_of_the_commands_is_the_one_helper():
               for p in sorted((root / d).rglob("*.py")) if p.name != "cli_options.py"
               for i, line in enumerate(p.read_text().splitlines(), start=1) if re.search(r"\bConsole\(", line)]
     assert makers == []
+
+
+def test_a_light_command_runs_without_the_heavy_modules_and_is_the_whole_groups_own():
+    from mcps.app.cli import COMMAND_MODULES, LIGHT_COMMANDS, build, requested
+    assert requested(["--cpus", "0", "cmd", "pause"]) == "cmd" and requested(["--help"]) is None
+    whole = {c.name: c.callback for c in app.registered_commands}
+    for name, module in LIGHT_COMMANDS.items():
+        alone = {c.name: c.callback for c in build((module,)).registered_commands}
+        assert module in COMMAND_MODULES and alone == {name: whole[name]}  # the same function, nothing else
+    # run as `mcps cmd`: it answers (here, a usage error) with none of the numerical or device modules imported
+    probe = ("import sys; sys.argv = ['mcps', 'cmd', 'bogus']\nfrom mcps.app.cli import main\ntry:\n    main()\n"
+             "except SystemExit as e:\n    print(e.code, sorted(m for m in ('numba', 'scipy', 'controller', "
+             "'devices', 'recorder') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert out.stdout.split() == ["2", "[]"], out.stdout + out.stderr
+    assert "unknown action 'bogus'" in out.stderr

@@ -1,4 +1,4 @@
-"""Device, controller, operator and router commands of `mcps` (the networked system).
+"""Device, controller and router commands of `mcps` (the networked system; `mcps cmd` is cli_operator's).
 
 Argument parsing only: each command builds its process's configuration by keyword, every default
 taken from that configuration (stated once, there), and calls the process's `main(config)`. The Zenoh
@@ -267,23 +267,6 @@ def controller(
                               signing_key=signing_key, trusted_keys_dir=keys_dir))
 
 
-@zenoh_options
-def cmd(
-    action: str = typer.Argument(..., help="set-target-bis VALUE | set-target-ce VALUE | bolus MG | pause | resume | "
-                                           "switch-algorithm NAME | ack-alarm ID | fault KIND/ID FAULT on|off"),
-    args: Optional[list[str]] = typer.Argument(None),
-    room: str = RoomOpt, dev_id: Optional[str] = typer.Option(None, "--id", help="Operator id (default: the "
-                                                                "signing key's id, else operator1)."),
-    signing_key: str = typer.Option("", "--signing-key", help="<id>.key file: sign the command (a controller "
-                                    "started with --keys obeys only signed commands of its operators).",
-                                    show_default="none: unsigned"),
-    *, net: ZenohOptions,
-) -> None:
-    """The anaesthetist's hand: send one operator command to the room's controller."""
-    from mcps.app.operator import send
-    send(action, list(args or []), room, dev_id, net, signing_key=signing_key)
-
-
 def schemas(check: bool = typer.Option(False, "--check", help="Only check that schemas/ is current."),
             out: str = typer.Option("schemas", "--out", help="Folder of the schema files.")) -> None:
     """Write the JSON Schema files of every message type (generated from mcps.core.messages)."""
@@ -346,5 +329,5 @@ def router(verbose: bool = VerboseOpt,
         s.close()
 
 
-COMMANDS = {"patient": patient, "monitor": monitor, "pump": pump, "controller": controller, "cmd": cmd,
+COMMANDS = {"patient": patient, "monitor": monitor, "pump": pump, "controller": controller,
             "schemas": schemas, "protocol-doc": protocol_doc, "router": router}

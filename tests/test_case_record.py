@@ -114,9 +114,11 @@ def test_a_lockstep_case_records_its_events_and_ends_without_alarms(tmp_path):
 
 @pytest.fixture
 def interactive(tmp_path):
-    """A wall-clock case at 10x started as `mcps up --listen ENDPOINT` does, with an electrode-off spell."""
+    """A wall-clock case at 10x started as `mcps up --listen ENDPOINT` does, with an electrode-off spell: 8 min
+    (48 s of wall time) leave the test's four `mcps cmd` processes time on a loaded machine (seen: 4 min were too
+    few, the case over before the last command)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    r = CaseRunner(CaseSpec(out_dir=tmp_path, room="or7", duration_min=4.0, clock="wall", speed=10.0),
+    r = CaseRunner(CaseSpec(out_dir=tmp_path, room="or7", duration_min=8.0, clock="wall", speed=10.0),
                    net=ZenohOptions(listen=(endpoint,)))
     assert r.endpoint == endpoint
     yield r

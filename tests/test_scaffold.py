@@ -327,3 +327,16 @@ def test_case_runner_children_get_the_hubs_network_as_arguments(tmp_path):
         child.close()
     finally:
         r.stop()
+
+
+def test_mcps_cmd_is_a_client_of_its_hub_unless_told_otherwise(tmp_path):
+    from mcps.app.operator import command_session
+    from mcps.core.net import DEFAULT_PORT
+    assert command_session(ZenohOptions()).mode == "client"  # not a peer of the room's mesh (no gossip)
+    assert command_session(ZenohOptions()).connect == (f"tcp/127.0.0.1:{DEFAULT_PORT}",)
+    given = command_session(ZenohOptions(connect=("tcp/127.0.0.1:7500",)))
+    assert given.mode == "client" and given.connect == ("tcp/127.0.0.1:7500",)
+    assert command_session(ZenohOptions(mode="peer", connect=("tcp/127.0.0.1:7500",))).mode == "peer"
+    (tmp_path / "room.json5").write_text("{}")
+    assert command_session(ZenohOptions(config_file=str(tmp_path / "room.json5"))).mode is None  # the file's own
+    assert ("connect/exit_on_failure", "false") in command_session(ZenohOptions()).cfg

@@ -38,7 +38,7 @@ from devices.patient.model import DEFAULT_TRUTH, PatientBatch, PatientTraits, tr
 from mcps.core import keys
 from mcps.core.messages import PROPOFOL, REMIFENTANIL, CaseEvent, PatientState, PumpStatus
 from mcps.core.minto import DEFAULT_REMIFENTANIL_MODEL
-from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions
+from mcps.core.net import DEFAULT_DT_S, Node, ZenohOptions, token_seen
 from mcps.core.ratelimit import RateLimitedLog
 from mcps.core.twodrug import TwoDrugBatch
 
@@ -225,10 +225,7 @@ class PatientNode:
         (a two-drug patient's from both pumps' histories, when both are named: a history does not name its
         drug)."""
         # a fresh session knows no routes yet: wait (briefly) until a pump of the room is visible
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline and not any(
-                r.ok is not None for r in self.node.session.liveliness().get(keys.alive(self.cfg.room, "pump", "*"), timeout=0.5)):
-            time.sleep(0.05)
+        token_seen(self.node.session, keys.alive(self.cfg.room, "pump", "*"), time.monotonic() + 2.0)
         hist = self.node.query_history(keys.pump_history(self.cfg.room, self.cfg.pump_id or "*"), timeout_s=1.0)
         if hist is None or not any(hist.delivered_mg_per_s) or abs(hist.dt_s - self.cfg.dt_s) > 1e-9:
             return  # no case under way (nothing delivered yet)

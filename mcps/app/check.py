@@ -53,7 +53,7 @@ from mcps.core.messages import (
     now_us,
     schema_versions,
 )
-from mcps.core.net import DEFAULT_DT_S, ZenohOptions, open_session
+from mcps.core.net import DEFAULT_DT_S, ZenohOptions, open_session, token_seen
 from mcps.core.signing import SigningKey
 
 if TYPE_CHECKING:  # the controller package (and its compiled maths) is imported when a check runs, not by every
@@ -313,18 +313,8 @@ class Collector:
         self._sub.undeclare()
 
 
-def wait_token(session: zenoh.Session, key: str, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if any(r.ok is not None for r in session.liveliness().get(key, timeout=min(1.0, timeout_s))):
-            return True
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.05)
-
-
 def _token_row(table: Table, session: zenoh.Session, token: str, timeout_s: float) -> bool:
-    seen = wait_token(session, token, timeout_s)
+    seen = token_seen(session, token, time.monotonic() + timeout_s)
     return table.add("liveliness token", seen, token if seen else f"no token on {token} within {timeout_s:g} s")
 
 

@@ -15,7 +15,7 @@ import zenoh
 from mcps.core import keys
 from mcps.core.errors import McpsError
 from mcps.core.messages import FaultInjection, Message, OperatorCommand, encode, now_us
-from mcps.core.net import DEFAULT_PORT, ZenohOptions, matched, open_session
+from mcps.core.net import DEFAULT_PORT, EndpointUnreachable, ZenohOptions, matched, open_session, token_seen
 from mcps.core.signing import SigningKey
 
 DEFAULT_OPERATOR = "operator1"
@@ -88,6 +88,17 @@ def operator_id(dev_id: str | None, signer: SigningKey | None) -> str:
     return signer.key_id
 
 
+def command_session(net: ZenohOptions) -> ZenohOptions:
+    """The network of a command's own session. Unless told otherwise (`--mode`, `--config`), a client of the
+    hub it connects to (default: the loopback one), not a peer of the room's mesh: a peer takes part in the
+    mesh's gossip and dials every device, and such a session was seen deadlocked inside Zenoh's gossip
+    handling (about one `mcps cmd` in 90 on a loaded machine, hung until killed). An endpoint nobody listens
+    on is not an error of the session: the receiver's absence then says what to check."""
+    if net.mode is None and not net.config_file:
+        net = dataclasses.replace(net, mode="client", connect=net.connect or (f"tcp/127.0.0.1:{DEFAULT_PORT}",))
+    return dataclasses.replace(net, cfg=(("connect/exit_on_failure", "false"), *net.cfg))
+
+
 def send(action: str, args: list[str], room: str, dev_id: str | None, net: ZenohOptions,
          signing_key: str = "") -> None:
     signer = SigningKey.load(signing_key) if signing_key else None  # KeyFileError (an McpsError) if unusable
@@ -102,16 +113,16 @@ def send(action: str, args: list[str], room: str, dev_id: str | None, net: Zenoh
         kind, dev = target.split("/", 1)
         key = keys.fault(room, kind, dev)
         receiver, who = keys.alive(room, kind, dev), f"{kind} {dev}"
-    # an endpoint nobody listens on is not an error of the session: the receiver's absence below says what to check
-    s = open_session(dataclasses.replace(net, cfg=(("connect/exit_on_failure", "false"), *net.cfg)))
+    deadline = time.monotonic() + RECEIVER_WAIT_S
+    try:
+        s = open_session(command_session(net), connect_wait_s=RECEIVER_WAIT_S)
+    except EndpointUnreachable:
+        raise NobodyToReceive(who, room, net) from None
     try:
         # A fresh session knows no routes yet. Wait until the receiver's liveliness token is visible (it
         # declared its subscriptions before its token), then until this session has been told of a subscriber.
-        deadline = time.monotonic() + RECEIVER_WAIT_S
-        while not any(r.ok is not None for r in s.liveliness().get(receiver, timeout=0.5)):
-            if time.monotonic() > deadline:
-                raise NobodyToReceive(who, room, net)
-            time.sleep(0.05)
+        if not token_seen(s, receiver, deadline):
+            raise NobodyToReceive(who, room, net)
         # blocking, not dropped, where a queue on its way is full (a link flooded by someone else)
         pub = s.declare_publisher(key, reliability=zenoh.Reliability.RELIABLE,
                                   congestion_control=zenoh.CongestionControl.BLOCK)

@@ -66,6 +66,10 @@ class NetError(McpsError, RuntimeError):
     """A Zenoh configuration or session that cannot be used."""
 
 
+class EndpointUnreachable(NetError):
+    """A session (a client's) that could not connect to any of its endpoints within its wait."""
+
+
 class ZenohConfigError(NetError, ValueError):
     """A `--cfg KEY:VALUE` entry that is malformed or that Zenoh's configuration refuses."""
 
@@ -221,17 +225,20 @@ def zenoh_config(opts: ZenohOptions, listen_override: list[str] | None = None) -
     return conf
 
 
-def open_session(opts: ZenohOptions) -> zenoh.Session:
-    """Open a session; with no endpoints given, the embedded loopback default (see module doc)."""
+def open_session(opts: ZenohOptions, connect_wait_s: float = CONNECT_WAIT_S) -> zenoh.Session:
+    """Open a session; with no endpoints given, the embedded loopback default (see module doc). A client
+    whose endpoints do not answer is retried for `connect_wait_s` (then EndpointUnreachable)."""
     if opts.connect or opts.listen or opts.config_file:
         conf = zenoh_config(opts)
-        deadline = time.monotonic() + CONNECT_WAIT_S
+        deadline = time.monotonic() + connect_wait_s
         while True:
             try:
                 return zenoh.open(conf)
             except zenoh.ZError as e:
                 # a client whose router is not up yet: retry for a while, then fail clearly
-                if "Unable to connect" not in str(e) or time.monotonic() > deadline:
+                if "Unable to connect" in str(e) and time.monotonic() > deadline:
+                    raise EndpointUnreachable(f"cannot open zenoh session: {zenoh_reason(e)}") from None
+                if "Unable to connect" not in str(e):
                     raise NetError(f"cannot open zenoh session: {zenoh_reason(e)}") from None
                 log.info("waiting for %s", ", ".join(opts.connect))
                 time.sleep(0.2)
@@ -247,6 +254,26 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
 
 
 _refused_replies = RateLimitedLog(log)  # invalid replies to gets, whoever sends them: bounded lines
+
+
+def token_seen(session: zenoh.Session, key: str, deadline_monotonic: float,
+               stop: threading.Event | None = None) -> bool:
+    """Wait until a liveliness token on `key` is known to `session`, or the deadline (or `stop`): a liveliness
+    subscriber with history, polled, so that the wait ends at this deadline, not at the end of a get's
+    replies (the one wait of `mcps cmd`, `mcps check`, a device awaiting the recorder, a patient its pump)."""
+    sub = session.liveliness().declare_subscriber(key, history=True)
+    try:
+        while not (stop is not None and stop.is_set()):
+            sample = sub.try_recv()
+            if sample is not None and sample.kind == zenoh.SampleKind.PUT:
+                return True
+            if sample is None:
+                if time.monotonic() > deadline_monotonic:
+                    return False
+                time.sleep(0.02)
+        return False
+    finally:
+        sub.undeclare()
 
 
 def matched(pub: zenoh.Publisher, deadline_monotonic: float) -> bool:
@@ -416,17 +443,13 @@ class Node:
         if self.await_recorder:
             key = keys.alive(self.room, "recorder", "*")
             start = time.monotonic()
-            warned = False
-            while not any(r.ok is not None for r in self.session.liveliness().get(key, timeout=1.0)):
-                waited = time.monotonic() - start
-                if waited > RECORDER_WAIT_S or self.stop.is_set():
-                    raise NetError(f"no recorder visible in room {self.room} within {RECORDER_WAIT_S:g} s")
-                if waited > RECORDER_WARN_S and not warned:  # a device that waits says what for
-                    warned = True
+            if not token_seen(self.session, key, start + RECORDER_WARN_S, self.stop):
+                if not self.stop.is_set():  # a device that waits says what for
                     log.warning("no recorder visible in room %s yet: waiting up to %g s before starting (peers "
                                 "this session is linked to: %d)", self.room, RECORDER_WAIT_S,
                                 len(list(self.session.info.peers_zid())))
-                time.sleep(0.05)
+                if not token_seen(self.session, key, start + RECORDER_WAIT_S, self.stop):
+                    raise NetError(f"no recorder visible in room {self.room} within {RECORDER_WAIT_S:g} s")
         # What was built so far (modules, numba's compiled kernels, the cores) lives as long as the process:
         # keep it out of the cyclic garbage collector, which otherwise walks it all again and again (seen
         # here: a fifth of a lockstep monitor's CPU time went to gc). Later garbage is collected as usual.

@@ -93,7 +93,8 @@ def command_session(net: ZenohOptions) -> ZenohOptions:
     hub it connects to (default: the loopback one), not a peer of the room's mesh: a peer takes part in the
     mesh's gossip and dials every device, and such a session was seen deadlocked inside Zenoh's gossip
     handling (about one `mcps cmd` in 90 on a loaded machine, hung until killed). An endpoint nobody listens
-    on is not an error of the session: the receiver's absence then says what to check."""
+    on ends, either way, in NobodyToReceive: a client's session does not open (EndpointUnreachable), a peer's
+    opens without it (`exit_on_failure` false) and sees no receiver."""
     if net.mode is None and not net.config_file:
         net = dataclasses.replace(net, mode="client", connect=net.connect or (f"tcp/127.0.0.1:{DEFAULT_PORT}",))
     return dataclasses.replace(net, cfg=(("connect/exit_on_failure", "false"), *net.cfg))

@@ -6,8 +6,8 @@ error (`McpsError`) ends any command with `error: <its message>` and exit code 2
 errors do; anything else is a bug and shows its traceback.
 
 `main` is the program: a light command (`LIGHT_COMMANDS`, today `mcps cmd`) is registered alone when it is
-the one run, so it starts without importing the devices, controllers and their numba kernels (about 0.3 s
-in place of about 3 s). `app`, the whole command group, is built when first asked for (tests, docs).
+the one run, so it starts without importing the devices, controllers and their numba kernels (measured:
+`mcps cmd --help` 0.78 s, `mcps --help` 3.51 s). `app`, the whole command group, is built when first asked for (tests, docs).
 """
 from __future__ import annotations
 

@@ -236,10 +236,10 @@ def open_session(opts: ZenohOptions, connect_wait_s: float = CONNECT_WAIT_S) -> 
                 return zenoh.open(conf)
             except zenoh.ZError as e:
                 # a client whose router is not up yet: retry for a while, then fail clearly
-                if "Unable to connect" in str(e) and time.monotonic() > deadline:
-                    raise EndpointUnreachable(f"cannot open zenoh session: {zenoh_reason(e)}") from None
                 if "Unable to connect" not in str(e):
                     raise NetError(f"cannot open zenoh session: {zenoh_reason(e)}") from None
+                if time.monotonic() > deadline:
+                    raise EndpointUnreachable(f"cannot open zenoh session: {zenoh_reason(e)}") from None
                 log.info("waiting for %s", ", ".join(opts.connect))
                 time.sleep(0.2)
                 conf = zenoh_config(opts)
